@@ -1,0 +1,1 @@
+"""File formats at the edges of the pipeline (PLY, TUM trajectories, cover CSV, reports)."""

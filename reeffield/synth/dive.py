@@ -1,0 +1,444 @@
+"""Render a whole synthetic dive and write it with its ground truth (``reeffield synth``).
+
+Output folder (written to a temporary sibling and renamed at the end, so a failed run leaves
+nothing half-written):
+
+    dive.mp4                 the video (H.264 through ffmpeg when present, else MPEG-4 Part 2)
+    scene.json               every parameter, the seed and the reeffield version
+    gt/intrinsics.json       the camera at the video size (K, RADIAL distortion k1 k2)
+    gt/trajectory.txt        TUM, T_world_cam, metres, seconds
+    gt/gravity.csv           frame, t, gx, gy, gz: unit gravity in the camera frame
+    gt/depth/NNNNNN.tiff     float32 z-depth in metres, 0 = open water (every ``gt_every`` frame)
+    gt/labels/NNNNNN.png     uint8 Coralscapes class ids (same frames)
+    gt/cover.csv             true cover of the surveyed corridor, top-down from the class map
+    gt/markers.json          ground markers: ids, centres, corners, measured pairwise distances
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from .. import __version__
+from .. import classes as C
+from ..camera import Camera, profile
+from ..errors import InputError, OutputError
+from ..io.atomic import atomic_dir
+from ..io.cover_csv import cover_rows, format_cover
+from ..io.trajectory import tum_line
+from .fish import FishSchool, screen_boxes
+from .path import CameraPath, PathParams, gravity_in_camera
+from .render import Optics, render_frame
+from .world import Layout, SceneParams, TilePool, colony_free, ground, tape_y
+
+Progress = Callable[[int, int], None]
+
+LENSES = ("hero10", "pinhole")
+
+
+@dataclass(frozen=True)
+class DiveSpec:
+    """All options of a synthetic dive (echoed into scene.json)."""
+
+    seed: int = 0
+    width: int = 1280
+    height: int = 720
+    fps: float = 30.0
+    duration_s: float = 20.0
+    length_m: float | None = None  # if given, the dive lasts until the diver has covered it
+    corridor_width_m: float = 2.0
+    lens: str = "hero10"  # GoPro HERO10 Linear in housing (radial distortion) or plain pinhole
+    gt_every: int = 5  # write depth and labels for every k-th frame
+    fish_per_10m: float = 4.0
+    markers: int = 10
+    marker_side_m: float = 0.15
+    codec: str = "h264"  # h264 (ffmpeg libx264) or mp4v (OpenCV)
+    crf: int = 18
+    scene: SceneParams = field(default_factory=SceneParams)
+    path: PathParams = field(default_factory=PathParams)
+    optics: Optics = field(default_factory=Optics)
+
+    def camera(self) -> Camera:
+        if self.lens == "hero10":
+            return profile("hero10-linear-housing").scaled(self.width, self.height)
+        rect = profile("hero10-linear-housing-rectified").scaled(self.width, self.height)
+        return replace(rect, name="pinhole")
+
+
+def validate(spec: DiveSpec) -> None:
+    """One clear InputError for the first bad option."""
+    checks = [
+        (spec.width >= 16 and spec.height >= 16, f"video size {spec.width}x{spec.height} is too small", "use at least 16x16, e.g. --size 608x352"),
+        (spec.width % 2 == 0 and spec.height % 2 == 0, f"video size {spec.width}x{spec.height} has an odd side", "H.264 needs even sizes, e.g. --size 608x352"),
+        (spec.fps > 0, f"fps must be positive (got {spec.fps})", "use e.g. --fps 30"),
+        (spec.duration_s > 0, f"duration must be positive (got {spec.duration_s} s)", "use e.g. --duration 20"),
+        (spec.length_m is None or spec.length_m > 0, f"length must be positive (got {spec.length_m} m)", "use e.g. --length 25"),
+        (spec.corridor_width_m > 0, f"corridor width must be positive (got {spec.corridor_width_m} m)", "use e.g. --width 2"),
+        (spec.gt_every >= 1, f"--gt-every must be at least 1 (got {spec.gt_every})", "1 writes ground truth for every frame"),
+        (spec.fish_per_10m >= 0, f"fish count must not be negative (got {spec.fish_per_10m})", "use 0 for no fish"),
+        (spec.markers >= 0, f"marker count must not be negative (got {spec.markers})", "use 0 for no markers"),
+        (spec.marker_side_m > 0, f"marker side must be positive (got {spec.marker_side_m} m)", "use e.g. 0.15"),
+        (spec.lens in LENSES, f"unknown lens '{spec.lens}'", f"use one of: {', '.join(LENSES)}"),
+        (spec.codec in ("h264", "mp4v"), f"unknown codec '{spec.codec}'", "use h264 or mp4v"),
+        (0.05 <= spec.path.speed_mps <= 3.0, f"speed {spec.path.speed_mps} m/s is outside 0.05–3", "divers swim 0.2–0.6 m/s"),
+        (0.3 <= spec.path.altitude_m <= 20.0, f"altitude {spec.path.altitude_m} m is outside 0.3–20", "transects are filmed from 1–5 m"),
+        (-89.0 <= spec.path.pitch_deg <= 10.0, f"pitch {spec.path.pitch_deg}° is outside -89–10", "negative looks down, e.g. --pitch -25"),
+        (spec.optics.turbidity >= 0, f"turbidity must not be negative (got {spec.optics.turbidity})", "0 = clear water, 1 = default, 3 = murky"),
+    ]
+    for ok, message, hint in checks:
+        if not ok:
+            raise InputError(message, hint)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'608x352' -> (608, 352)."""
+    try:
+        w, h = text.lower().split("x")
+        w, h = int(w), int(h)
+    except ValueError:
+        raise InputError(f"unknown size format '{text}'", "give WIDTHxHEIGHT, e.g. 608x352 or 1920x1080") from None
+    if w <= 0 or h <= 0:
+        raise InputError(f"size '{text}' must be positive", "give WIDTHxHEIGHT, e.g. 608x352")
+    return w, h
+
+
+class Dive:
+    """A synthetic dive: the scene, the layout on it, the camera path and the camera. Pure: every
+    frame can be rendered independently, in any order."""
+
+    def __init__(self, spec: DiveSpec):
+        validate(spec)
+        self.spec = spec
+        self.camera = spec.camera()
+        self.scene = replace(spec.scene, seed=spec.seed) if spec.scene.seed != spec.seed else spec.scene
+        self.path = CameraPath(replace(spec.path, seed=spec.seed), self.scene.seed, self.scene.relief_m)
+        self.duration_s = self._duration()
+        self.n_frames = max(1, int(round(self.duration_s * spec.fps)))
+        self.corridor = self._corridor()
+        self.layout = self._layout()
+        self.pool = TilePool(self.scene, self.layout)
+        self.P = self.scene.as_array()
+        self.fish = FishSchool(spec.seed, spec.fish_per_10m, lambda x, y: ground(x, y, self.scene.seed, self.P)[0])
+        self.optics_array = spec.optics.as_array(self.scene.water_depth_m)
+        self.rays = self.camera.pixel_rays()
+        self.marker_bits = _aruco_bits(self.layout.marker_array()[:, 0].astype(int))
+        self._last_view = None
+
+    # --- geometry of the survey --------------------------------------------------------------
+    def _duration(self) -> float:
+        if self.spec.length_m is None:
+            return self.spec.duration_s
+        lo, hi = 0.0, self.spec.length_m / self.spec.path.speed_mps * 2 + 10
+        for _ in range(60):  # bisection on the monotonic distance travelled
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.path.x(mid) < self.spec.length_m else (lo, mid)
+        return hi
+
+    def _near_offset(self) -> float:
+        """How far ahead of the diver the bottom edge of the view meets the seabed (nominal)."""
+        rect = self.camera.rectified()
+        half_vfov = math.atan((rect.height / 2) / rect.fy)
+        down = max(math.radians(5.0), -math.radians(self.spec.path.pitch_deg) + half_vfov)
+        return self.spec.path.altitude_m / math.tan(min(down, math.radians(89.0)))
+
+    def _corridor(self) -> dict:
+        near = self._near_offset()
+        x0 = self.path.x(0.0) + near
+        x1 = self.path.x(self.duration_s) + near
+        w = self.spec.corridor_width_m
+        return {"x0": x0, "x1": x1, "y0": -w / 2, "y1": w / 2, "frame": "world",
+                "note": "the strip the bottom edge of the view sweeps over, as wide as the survey corridor"}
+
+    def _layout(self) -> Layout:
+        spec = self.spec
+        rng = np.random.default_rng([spec.seed, 5])
+        c = self.corridor
+        tape = (self.path.x(0.0) - 1.0, c["x1"] + 3.0)
+        plate_half = spec.marker_side_m * 4.0 / 6.0
+        rows = []
+        length = max(c["x1"] - c["x0"], 0.1)
+        mean_step = min(0.9, length / max(spec.markers, 1))
+        x = c["x0"] + 0.2 * mean_step
+        P = self.scene.as_array()
+        for i in range(spec.markers):
+            # a diver drops a marker on open ground beside the tape, not on a colony
+            for attempt in range(200):
+                y = rng.uniform(c["y0"] + plate_half, c["y1"] - plate_half)
+                xi = x + rng.uniform(-0.3, 0.3) * mean_step * min(1.0, attempt / 20)
+                if abs(y - tape_y(xi, self.scene.seed)) > plate_half * 1.5 + 0.03 and colony_free(
+                        xi, y, plate_half * 1.5, self.scene.seed, P):
+                    break
+            rows.append((i, xi, y, rng.uniform(0, 2 * np.pi)))
+            x += mean_step * rng.uniform(0.6, 1.4)
+        markers = np.array(rows, dtype=np.float64).reshape(-1, 4)
+        return Layout(tape_x=tape, marker_side_m=spec.marker_side_m, markers=markers)
+
+    # --- rendering -----------------------------------------------------------------------------
+    def time(self, k: int) -> float:
+        return k / self.spec.fps
+
+    def tiles_in_view(self, T_world_cam: np.ndarray) -> list[tuple[int, int]]:
+        """Tiles the view can reach: rays sampled over the image, clipped at the lowest possible
+        seabed and the visibility distance; each sample claims the tiles within 0.35 m of it."""
+        cam = self.camera
+        us = np.linspace(0, cam.width - 1, 25)
+        vs = np.linspace(0, cam.height - 1, 15)
+        rays = self.rays[np.ix_(vs.astype(int), us.astype(int))].reshape(-1, 3).astype(np.float64)
+        d = rays @ T_world_cam[:3, :3].T
+        o = T_world_cam[:3, 3]
+        vis = self.spec.optics.visibility_m / np.linalg.norm(rays, axis=1)
+        zlow = -self.scene.relief_m - 0.1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_ground = np.where(d[:, 2] < 0, (o[2] - zlow) / -d[:, 2], np.inf)
+        t_end = np.minimum(vis, t_ground)
+        s = np.linspace(0.0, 1.0, 48)[None, :, None] * t_end[:, None, None]
+        pts = o[None, None, :2] + s * d[:, None, :2]
+        size = self.scene.tile_nodes * self.scene.cell_m
+        pts = pts.reshape(-1, 2)
+        # pack (tx, ty) into one int64 so unique is a 1-D sort
+        keys = []
+        for ox in (-0.35, 0.35):
+            for oy in (-0.35, 0.35):
+                ij = np.floor((pts + (ox, oy)) / size).astype(np.int64)
+                keys.append((ij[:, 0] << 32) + (ij[:, 1] & 0xFFFFFFFF))
+        packed = np.unique(np.concatenate(keys))
+        tx = packed >> 32
+        ty = (packed & 0xFFFFFFFF).astype(np.int64)
+        ty = np.where(ty >= 1 << 31, ty - (1 << 32), ty)
+        keys = list(zip(tx.tolist(), ty.tolist()))
+        return sorted(keys)
+
+    def _view_tiles(self, T: np.ndarray):
+        """Resident tiles for pose T. The tile set is recomputed only when the camera has moved
+        more than the 0.35 m margin tiles_in_view leaves can absorb (0.1 m or 0.5°)."""
+        last = self._last_view
+        if last is not None:
+            dR = last[0][:3, :3].T @ T[:3, :3]
+            angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(dR) - 1) / 2))))
+            if np.linalg.norm(last[0][:3, 3] - T[:3, 3]) < 0.1 and angle < 0.5:
+                return last[1]
+        view = self.pool.ensure(self.tiles_in_view(T))
+        self._last_view = (T, view)
+        return view
+
+    def render(self, k: int):
+        """Frame k -> (rgb (H, W, 3) u1, depth (H, W) f4 m, labels (H, W) u1, T_world_cam 4x4)."""
+        t = self.time(k)
+        T = self.path.pose(t)
+        lut, tx0, ty0 = self._view_tiles(T)
+        zmin, zmax = self.pool.height_range(lut)
+        fish = self.fish.at(t, T[0, 3])
+        boxes = screen_boxes(fish, T, self.camera)
+        H, W = self.camera.height, self.camera.width
+        rgb = np.empty((H, W, 3), np.uint8)
+        depth = np.empty((H, W), np.float32)
+        labels = np.empty((H, W), np.uint8)
+        p = self.pool
+        render_frame(self.rays, T[:3, :3].copy(), T[:3, 3].copy(), lut, tx0, ty0, p.heights, p.classes,
+                     p.albedo, p.ao, p.grad, p.mips, p.mip_offsets, self.scene.tile_nodes, self.scene.cell_m, zmin - 1e-3, zmax + 1e-3,
+                     self.optics_array, fish, boxes, self.layout.marker_array(), self.marker_bits,
+                     self.layout.marker_side_m * 4.0 / 6.0,
+                     np.array([*self.layout.tape_x, self.layout.tape_half_width_m]), self.spec.seed, t, k,
+                     rgb, depth, labels)
+        if self.spec.optics.motion_blur:
+            rgb = self._motion_blur(rgb, depth, T, t)
+        return rgb, depth, labels, T
+
+    def _motion_blur(self, rgb, depth, T, t):
+        """Blur along the image motion of the centre of view during the exposure."""
+        cam = self.camera
+        v, u = cam.height // 2, cam.width // 2
+        d = float(depth[v, u])
+        if d <= 0:
+            return rgb
+        p_world = T[:3, :3] @ (d * self.rays[v, u].astype(np.float64)) + T[:3, 3]
+        T2 = self.path.pose(t + self.spec.optics.exposure_s)
+        p2 = T2[:3, :3].T @ (p_world - T2[:3, 3])
+        if p2[2] <= 0:
+            return rgb
+        duv = cam.project(p2[None])[0] - (u, v)
+        length = float(np.hypot(*duv))
+        if length < 1.0:
+            return rgb
+        n = int(math.ceil(length)) | 1
+        kernel = np.zeros((n, n), np.float32)
+        c = (n - 1) / 2
+        h = duv / 2
+        cv2.line(kernel, (int(round(c - h[0])), int(round(c - h[1]))), (int(round(c + h[0])), int(round(c + h[1]))), 1.0, 1, cv2.LINE_AA)
+        kernel /= kernel.sum()
+        return cv2.filter2D(rgb, -1, kernel, borderType=cv2.BORDER_REFLECT)
+
+    # --- ground truth that is not per frame -----------------------------------------------------
+    def cover_counts(self) -> dict[int, int]:
+        """Class of every seabed node inside the corridor (top-down), with the tape and markers."""
+        c = self.corridor
+        cell = self.scene.cell_m
+        T = self.scene.tile_nodes
+        size = T * cell
+        counts: dict[int, int] = {}
+        tx_range = range(int(math.floor(c["x0"] / size)), int(math.floor(c["x1"] / size)) + 1)
+        ty_range = range(int(math.floor(c["y0"] / size)), int(math.floor(c["y1"] / size)) + 1)
+        tape_x0, tape_x1 = self.layout.tape_x
+        for tx in tx_range:
+            xs = (tx * T + np.arange(T)) * cell
+            tape_ys = np.array([tape_y(float(x), self.scene.seed) for x in xs])
+            for ty in ty_range:
+                ys = (ty * T + np.arange(T)) * cell
+                cls = self.pool.tile_arrays(tx, ty)[1]
+                cls = cls[:T, :T].copy()
+                on_tape = (np.abs(ys[:, None] - tape_ys[None, :]) < self.layout.tape_half_width_m) & (
+                    (xs >= tape_x0) & (xs <= tape_x1))[None, :]
+                cls[on_tape] = C.TRANSECT_LINE
+                inside = ((xs >= c["x0"]) & (xs < c["x1"]))[None, :] & ((ys >= c["y0"]) & (ys < c["y1"]))[:, None]
+                ids, n = np.unique(cls[inside], return_counts=True)
+                for i, k in zip(ids.tolist(), n.tolist()):
+                    counts[i] = counts.get(i, 0) + k
+        return counts
+
+    def markers_truth(self) -> dict:
+        mk = self.layout.marker_array()
+        s = self.layout.marker_side_m
+        out = []
+        for mid, x, y, yaw in mk:
+            z = float(ground(x, y, self.scene.seed, self.P)[0]) + 0.01
+            ca, sa = math.cos(yaw), math.sin(yaw)
+            corners = []
+            # ArUco corner order: top-left, top-right, bottom-right, bottom-left of the marker image
+            for u, v in ((-s / 2, s / 2), (s / 2, s / 2), (s / 2, -s / 2), (-s / 2, -s / 2)):
+                corners.append([x + u * ca - v * sa, y + u * sa + v * ca, z])
+            out.append({"id": int(mid), "dictionary": "DICT_4X4_50", "center": [x, y, z], "corners": corners})
+        pos = np.array([m["center"] for m in out]).reshape(-1, 3)
+        pairs = [(i, j, float(np.linalg.norm(pos[i] - pos[j]))) for i in range(len(pos)) for j in range(i + 1, len(pos))]
+        good = [p for p in pairs if 0.7 <= p[2] <= 3.7]
+        rng = np.random.default_rng([self.spec.seed, 9])
+        if len(good) > 12:
+            good = [good[i] for i in sorted(rng.choice(len(good), 12, replace=False))]
+        return {"side_m": s, "frame": "world", "markers": out,
+                "distances": [{"a": out[i]["id"], "b": out[j]["id"], "distance_m": d} for i, j, d in good]}
+
+    def scene_record(self) -> dict:
+        return {
+            "reeffield_version": __version__, "seed": self.spec.seed, "spec": _jsonable(asdict(self.spec)),
+            "camera": self.camera.to_dict(), "frames": self.n_frames, "duration_s": self.duration_s,
+            "corridor": self.corridor, "layout": {"tape_x": list(self.layout.tape_x),
+                                                 "tape_half_width_m": self.layout.tape_half_width_m},
+            "world_frame": "metres; x along the transect, y left, z up (against gravity); seabed near z=0",
+        }
+
+
+def _jsonable(d):
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
+    return d
+
+
+def _aruco_bits(ids: np.ndarray) -> np.ndarray:
+    """(M, 6, 6) uint8 module images (0 black, 255 white, border included) of DICT_4X4_50 ids."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    if len(ids) > 50:
+        raise InputError(f"{len(ids)} markers requested", "DICT_4X4_50 has 50 ids: use --markers 50 or fewer")
+    bits = np.zeros((max(len(ids), 1), 6, 6), np.uint8)
+    for m, i in enumerate(ids):
+        bits[m] = cv2.aruco.generateImageMarker(dictionary, int(i), 6)
+    return bits
+
+
+class VideoSink:
+    """Frames in, an MP4 out: ffmpeg/libx264 through a pipe (bit-exact flags, so the same frames give
+    the same file), or OpenCV's MPEG-4 writer."""
+
+    def __init__(self, path: Path, width: int, height: int, fps: float, codec: str, crf: int):
+        self.path = path
+        self.proc = None
+        self.writer = None
+        if codec == "h264":
+            ffmpeg = shutil.which("ffmpeg")
+            if ffmpeg is None:
+                raise InputError("ffmpeg is not installed, so H.264 cannot be written",
+                                 "install ffmpeg (Debian: apt install ffmpeg) or pass --codec mp4v")
+            cmd = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
+                   "-s", f"{width}x{height}", "-r", f"{fps}", "-i", "-", "-c:v", "libx264", "-preset", "veryfast",
+                   "-crf", str(crf), "-pix_fmt", "yuv420p", "-threads", "2", "-fflags", "+bitexact",
+                   "-flags:v", "+bitexact", "-map_metadata", "-1", "-movflags", "+faststart", str(path)]
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+        else:
+            self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+            if not self.writer.isOpened():
+                raise OutputError(f"OpenCV cannot open a video writer for {path}", "check the folder is writable")
+
+    def write(self, rgb: np.ndarray) -> None:
+        if self.proc is not None:
+            try:
+                self.proc.stdin.write(rgb.tobytes())
+            except BrokenPipeError:
+                raise OutputError(f"ffmpeg stopped while writing {self.path}: {self._stderr()}",
+                                  "check free disk space") from None
+        else:
+            self.writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+    def _stderr(self) -> str:
+        return self.proc.stderr.read().decode(errors="replace").strip().splitlines()[-1:] or ""
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.stdin.close()
+            if self.proc.wait() != 0:
+                raise OutputError(f"ffmpeg failed writing {self.path}: {self._stderr()}", "check free disk space")
+        elif self.writer is not None:
+            self.writer.release()
+
+    def abort(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        elif self.writer is not None:
+            self.writer.release()
+
+
+def write_dive(spec: DiveSpec, out_dir: str | Path, force: bool = False, progress: Progress | None = None) -> Path:
+    """Render ``spec`` into ``out_dir`` (see the module docstring). Returns the folder."""
+    dive = Dive(spec)
+    out_dir = Path(out_dir)
+    with atomic_dir(out_dir, force=force) as tmp:
+        gt = tmp / "gt"
+        (gt / "depth").mkdir(parents=True)
+        (gt / "labels").mkdir()
+        sink = VideoSink(tmp / "dive.mp4", dive.camera.width, dive.camera.height, spec.fps, spec.codec, spec.crf)
+        traj, grav = [], ["frame,t,gx,gy,gz\n"]
+        try:
+            for k in range(dive.n_frames):
+                rgb, depth, labels, T = dive.render(k)
+                sink.write(rgb)
+                t = dive.time(k)
+                traj.append(tum_line(t, T))
+                g = gravity_in_camera(T)
+                grav.append(f"{k},{t:.6f},{g[0]:.9f},{g[1]:.9f},{g[2]:.9f}\n")
+                if k % spec.gt_every == 0:
+                    cv2.imwrite(str(gt / "depth" / f"{k:06d}.tiff"), depth,
+                                [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW])
+                    cv2.imwrite(str(gt / "labels" / f"{k:06d}.png"), labels, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                if progress:
+                    progress(k + 1, dive.n_frames)
+            sink.close()
+        except BaseException:
+            sink.abort()
+            raise
+        (gt / "trajectory.txt").write_text("".join(traj))
+        (gt / "gravity.csv").write_text("".join(grav))
+        (gt / "intrinsics.json").write_text(json.dumps({**dive.camera.to_dict(), "fps": spec.fps}, indent=2))
+        counts = dive.cover_counts()
+        rows = cover_rows(counts, spec.scene.cell_m ** 2, C.CORALSCAPES)
+        (gt / "cover.csv").write_text(format_cover(rows, metric=True))
+        (gt / "markers.json").write_text(json.dumps(dive.markers_truth(), indent=2))
+        (tmp / "scene.json").write_text(json.dumps(dive.scene_record(), indent=2))
+    return out_dir

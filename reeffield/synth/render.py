@@ -1,0 +1,447 @@
+"""Numba ray caster for the procedural reef: RGB as a GoPro would see it, z-depth and class labels.
+
+Image formation (per colour channel c, linear light):
+    J = albedo · ao · E_c(z) · (ambient + (1 - ambient) · max(0, n·l) · (1 + caustics))
+    I = J · exp(-β_c d) + B_c · (1 - exp(-β_c d))
+with E_c(z) = exp(-β_c (z_surface - z)) the sunlight left at the point's depth below the surface,
+d the distance along the ray, B the veiling light (backscatter). Far surfaces fade into the water
+colour before ``visibility_m``; rays that hit nothing within it are open water (class background).
+Sensor noise is added per pixel from a hash of (seed, frame, pixel), so a frame renders the same
+whatever order frames are rendered in. Motion blur and compression are applied after the kernel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .. import classes as C
+from .noise import hash01, smoothstep, value_noise
+from .world import DETAIL, tape_y
+
+
+@dataclass(frozen=True)
+class Optics:
+    """Water, light and sensor. ``turbidity`` scales attenuation and backscatter together."""
+
+    turbidity: float = 1.0
+    beta: tuple[float, float, float] = (0.30, 0.085, 0.065)  # attenuation per metre at turbidity 1 (R, G, B)
+    backscatter: tuple[float, float, float] = (0.015, 0.09, 0.14)  # veiling light colour (linear)
+    visibility_m: float = 14.0  # beyond this distance everything is water
+    sun: tuple[float, float, float] = (0.35, 0.2, 0.91)  # direction to the sun (world)
+    ambient: float = 0.4
+    caustics: float = 0.7  # strength of the moving caustic pattern (0 = off)
+    gain: float = 1.5  # exposure
+    white_balance: float = 0.7  # how far the camera's auto white balance undoes the water's colour cast
+    noise: float = 0.012  # sensor noise std (linear units)
+    motion_blur: bool = True
+    exposure_s: float = 1.0 / 120.0
+
+    def as_array(self, water_depth_m: float) -> np.ndarray:
+        sun = np.asarray(self.sun, np.float64)
+        sun = sun / np.linalg.norm(sun)
+        t = self.turbidity
+        beta = np.asarray(self.beta) * t
+        # per-channel gains of an auto white balance tuned to the seabed's depth below the surface
+        down = np.exp(-beta * water_depth_m)
+        wb = (down[1] / np.maximum(down, 1e-6)) ** self.white_balance
+        return np.array([
+            *beta, *(np.asarray(self.backscatter) * min(1.0, 0.35 + 0.65 * t)),
+            self.visibility_m, *sun, self.ambient, self.caustics, self.noise, water_depth_m,
+            *(self.gain * wb),
+        ], dtype=np.float64)
+
+
+# indices into the optics vector
+_BETA, _BACK, _VIS, _SUN, _AMB, _CAUS, _NOISE, _SURF, _GAIN = 0, 3, 6, 7, 10, 11, 12, 13, 14
+
+# fish colour patterns: base and stripe colours (linear RGB)
+FISH_COLORS = np.array([
+    [[0.85, 0.75, 0.15], [0.15, 0.12, 0.08]],  # yellow with dark bars
+    [[0.15, 0.30, 0.70], [0.80, 0.85, 0.90]],  # blue and white
+    [[0.70, 0.72, 0.75], [0.40, 0.42, 0.45]],  # silver
+    [[0.85, 0.45, 0.15], [0.95, 0.95, 0.95]],  # orange and white
+    [[0.35, 0.25, 0.20], [0.60, 0.55, 0.45]],  # brown grouper-ish
+], dtype=np.float32)
+
+
+# linear [0, 1] in 4096 steps -> sRGB-like gamma 1/2.2, uint8
+_GAMMA = np.round(255.0 * np.linspace(0.0, 1.0, 4096) ** (1 / 2.2)).astype(np.uint8)
+
+
+@njit(cache=True, inline="always")
+def _lookup(x, y, lut, tx0, ty0, T, cell):
+    """Slot and local node coordinates of the cell containing (x, y); slot -1 if not resident."""
+    gx = x / cell
+    gy = y / cell
+    fx = math.floor(gx)
+    fy = math.floor(gy)
+    ix = int(fx)
+    iy = int(fy)
+    tx = ix // T
+    ty = iy // T
+    lx = tx - tx0
+    ly = ty - ty0
+    if lx < 0 or ly < 0 or ly >= lut.shape[0] or lx >= lut.shape[1]:
+        return -1, 0, 0, 0.0, 0.0
+    return lut[ly, lx], ix - tx * T, iy - ty * T, gx - fx, gy - fy
+
+
+@njit(cache=True)
+def height_at(x, y, lut, tx0, ty0, heights, T, cell):
+    """Bilinear seabed height at (x, y); -1e9 where no tile is resident."""
+    s, j, i, fx, fy = _lookup(x, y, lut, tx0, ty0, T, cell)
+    if s < 0:
+        return -1e9
+    h00 = heights[s, i, j]
+    h01 = heights[s, i, j + 1]
+    h10 = heights[s, i + 1, j]
+    h11 = heights[s, i + 1, j + 1]
+    return (h00 + (h01 - h00) * fx) * (1.0 - fy) + (h10 + (h11 - h10) * fx) * fy
+
+
+@njit(cache=True, inline="always")
+def _cell_hit(ox, oy, oz, dx, dy, dz, ta, tb, x0, y0, cell, h00, h01, h10, h11):
+    """Smallest t in [ta, tb] where the ray meets the bilinear patch of one cell, or -1.
+
+    Along the ray, z(t) - h(s(t), r(t)) is a quadratic in t (s, r: the cell's local coordinates),
+    so the crossing is solved exactly rather than sampled.
+    """
+    inv = 1.0 / cell
+    s0 = (ox + ta * dx - x0) * inv
+    r0 = (oy + ta * dy - y0) * inv
+    ds = dx * inv
+    dr = dy * inv
+    b = h01 - h00
+    c = h10 - h00
+    d = h00 - h01 - h10 + h11
+    A = -d * ds * dr
+    B = dz - b * ds - c * dr - d * (s0 * dr + r0 * ds)
+    C = oz + ta * dz - (h00 + b * s0 + c * r0 + d * s0 * r0)
+    if C <= 0.0:
+        return ta
+    tau_max = tb - ta
+    if abs(A) < 1e-12:
+        if B >= 0.0:
+            return -1.0
+        tau = -C / B
+        return ta + tau if tau <= tau_max else -1.0
+    disc = B * B - 4.0 * A * C
+    if disc < 0.0:
+        return -1.0
+    sq = math.sqrt(disc)
+    q = -0.5 * (B + sq) if B >= 0.0 else -0.5 * (B - sq)
+    r1 = q / A
+    r2 = C / q if q != 0.0 else 1e30
+    lo = min(r1, r2)
+    hi = max(r1, r2)
+    if 0.0 <= lo <= tau_max:
+        return ta + lo
+    if 0.0 <= hi <= tau_max:
+        return ta + hi
+    return -1.0
+
+
+@njit(cache=True, fastmath=True)
+def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell):
+    """First t in (0, tmax] where o + t d meets the seabed, or -1.
+
+    Max-mipmap traversal (after Tevs et al. 2008): a node whose highest point is below the ray over
+    the node's extent is skipped whole; otherwise the walk descends, down to single cells, which are
+    intersected exactly. After a skip it climbs to the largest node the ray has newly entered (the
+    ancestors it shares with the skipped node were already found not skippable).
+    """
+    t = 0.0
+    t1 = tmax
+    if abs(dz) < 1e-12:
+        if oz > zmax or oz < zmin:
+            return -1.0
+    else:
+        ta = (zmax - oz) / dz
+        tb = (zmin - oz) / dz
+        if ta > tb:
+            ta, tb = tb, ta
+        t = max(t, ta)
+        t1 = min(t1, tb)
+    if t >= t1:
+        return -1.0
+    inv_c = 1.0 / cell
+    idx = 1.0 / dx if abs(dx) > 1e-12 else 0.0
+    idy = 1.0 / dy if abs(dy) > 1e-12 else 0.0
+    # boundary offsets: which side of a node the ray leaves through
+    sx = 1 if idx > 0.0 else 0
+    sy = 1 if idy > 0.0 else 0
+    eps = 1e-7
+    level = LT
+    ny_lut = lut.shape[0]
+    nx_lut = lut.shape[1]
+    mask = T - 1
+    gx_old = 0
+    gy_old = 0
+    climb = False
+    tx_c = -(1 << 40)
+    ty_c = 0
+    slot = -1
+    for _ in range(20000):
+        if t >= t1:
+            return -1.0
+        gx = int(math.floor((ox + t * dx) * inv_c))
+        gy = int(math.floor((oy + t * dy) * inv_c))
+        if climb:
+            while level < LT and ((gx >> (level + 1)) != (gx_old >> (level + 1)) or
+                                  (gy >> (level + 1)) != (gy_old >> (level + 1))):
+                level += 1
+            climb = False
+        tx = gx >> LT
+        ty = gy >> LT
+        if tx != tx_c or ty != ty_c:
+            tx_c = tx
+            ty_c = ty
+            lx = tx - tx0
+            ly = ty - ty0
+            slot = -1
+            if 0 <= lx < nx_lut and 0 <= ly < ny_lut:
+                slot = lut[ly, lx]
+        if slot < 0:
+            level = LT  # no tile here: skip it whole
+        nx = gx >> level
+        ny = gy >> level
+        cl = cell * (1 << level)
+        tex = ((nx + sx) * cl - ox) * idx if idx != 0.0 else 1e30
+        tey = ((ny + sy) * cl - oy) * idy if idy != 0.0 else 1e30
+        t_exit = min(tex, tey, t1)
+        if slot >= 0:
+            z_low = min(oz + t * dz, oz + t_exit * dz)
+            node_max = mips[slot, offs[level] + ((gy & mask) >> level) * (T >> level) + ((gx & mask) >> level)]
+            if z_low <= node_max:
+                if level > 0:
+                    level -= 1
+                    continue
+                j = gx & mask
+                i = gy & mask
+                th = _cell_hit(ox, oy, oz, dx, dy, dz, t, t_exit, gx * cell, gy * cell, cell, heights[slot, i, j],
+                               heights[slot, i, j + 1], heights[slot, i + 1, j], heights[slot, i + 1, j + 1])
+                if th >= 0.0:
+                    return th
+        t = t_exit + eps
+        gx_old = gx
+        gy_old = gy
+        climb = True
+    return -1.0
+
+
+@njit(cache=True, inline="always")
+def _caustic(x, y, depth_below_surface, time, strength, seed):
+    if strength <= 0.0:
+        return 0.0
+    a = value_noise(x / 0.33 + 0.21 * time, y / 0.33 - 0.13 * time, seed + 70)
+    b = value_noise(x / 0.27 - 0.17 * time, y / 0.27 + 0.19 * time, seed + 71)
+    ra = 1.0 - abs(2.0 * a - 1.0)
+    rb = 1.0 - abs(2.0 * b - 1.0)
+    c = ra ** 8 + rb ** 8
+    return strength * c * math.exp(-0.12 * depth_below_surface)
+
+
+@njit(cache=True, inline="always")
+def _gauss(seed, frame, u, v, c):
+    # sum of two uniforms, scaled to unit variance: cheap, deterministic per pixel
+    h1 = hash01(u * 3 + c, v, seed * 7919 + frame)
+    h2 = hash01(v * 3 + c, u, seed * 104729 + frame)
+    return (h1 + h2 - 1.0) * 2.449489742783178
+
+
+@njit(cache=True)
+def _fish_hit(f, ox, oy, oz, dx, dy, dz):
+    """Nearest positive t where the ray meets fish ellipsoid f (row of the fish table), or -1."""
+    px = ox - f[0]
+    py = oy - f[1]
+    pz = oz - f[2]
+    # fish frame = R^T (world): R columns are the fish axes in world
+    lpx = (f[3] * px + f[6] * py + f[9] * pz) / f[12]
+    lpy = (f[4] * px + f[7] * py + f[10] * pz) / f[13]
+    lpz = (f[5] * px + f[8] * py + f[11] * pz) / f[14]
+    ldx = (f[3] * dx + f[6] * dy + f[9] * dz) / f[12]
+    ldy = (f[4] * dx + f[7] * dy + f[10] * dz) / f[13]
+    ldz = (f[5] * dx + f[8] * dy + f[11] * dz) / f[14]
+    a = ldx * ldx + ldy * ldy + ldz * ldz
+    b = 2.0 * (lpx * ldx + lpy * ldy + lpz * ldz)
+    c = lpx * lpx + lpy * lpy + lpz * lpz - 1.0
+    disc = b * b - 4.0 * a * c
+    if disc < 0.0:
+        return -1.0
+    sq = math.sqrt(disc)
+    t = (-b - sq) / (2.0 * a)
+    if t <= 1e-6:
+        t = (-b + sq) / (2.0 * a)
+    return t if t > 1e-6 else -1.0
+
+
+@njit(cache=True)
+def _marker_at(x, y, markers, bits, half_plate):
+    """(index, is_black) of the marker plate under (x, y), or (-1, False)."""
+    for m in range(markers.shape[0]):
+        ddx = x - markers[m, 1]
+        ddy = y - markers[m, 2]
+        if ddx * ddx + ddy * ddy > 2.0 * half_plate * half_plate:
+            continue
+        ca = math.cos(markers[m, 3])
+        sa = math.sin(markers[m, 3])
+        u = ddx * ca + ddy * sa
+        v = -ddx * sa + ddy * ca
+        if abs(u) > half_plate or abs(v) > half_plate:
+            continue
+        module = half_plate / 4.0  # plate = 8 modules: 6 of marker + 1 white quiet zone each side
+        col = int(math.floor((u + 3.0 * module) / module))
+        row = int(math.floor((3.0 * module - v) / module))
+        if 0 <= col < 6 and 0 <= row < 6:
+            return m, bits[m, row, col] == 0
+        return m, False
+    return -1, False
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, mips, offs, T, cell, zmin, zmax,
+                 opt, fish, fish_box, markers, marker_bits, half_plate, tape, seed, time, frame,
+                 out_rgb, out_depth, out_label):
+    """Render one frame.
+
+    rays (H, W, 3) f4: camera-frame pixel rays with z = 1 (see Camera.pixel_rays).
+    R (3, 3), o (3,): camera-to-world rotation and camera centre (world, metres).
+    out_rgb (H, W, 3) u1 sRGB; out_depth (H, W) f4 z-depth in metres, 0 = open water;
+    out_label (H, W) u1 class ids.
+    """
+    H, W = rays.shape[0], rays.shape[1]
+    LT = offs.shape[0] - 2  # log2(T)
+    vis = opt[_VIS]
+    surf = opt[_SURF]
+    half = (H + 1) // 2
+    for row in prange(H):
+        # even rows first, then odd ones: each thread's half of the range gets its share of the
+        # costly rows near the horizon
+        v = 2 * row if row < half else 2 * (row - half) + 1
+        for u in range(W):
+            rx = rays[v, u, 0]
+            ry = rays[v, u, 1]
+            dx = R[0, 0] * rx + R[0, 1] * ry + R[0, 2]
+            dy = R[1, 0] * rx + R[1, 1] * ry + R[1, 2]
+            dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2]
+            norm = math.sqrt(rx * rx + ry * ry + 1.0)  # distance per unit of depth
+            tmax = vis / norm
+            t = march(o[0], o[1], o[2], dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell)
+            # fish in front of the seabed?
+            fi = -1
+            for f in range(fish.shape[0]):
+                if u < fish_box[f, 0] or u > fish_box[f, 2] or v < fish_box[f, 1] or v > fish_box[f, 3]:
+                    continue
+                tf = _fish_hit(fish[f], o[0], o[1], o[2], dx, dy, dz)
+                if tf > 0.0 and tf < tmax and (t < 0.0 or tf < t):
+                    t = tf
+                    fi = f
+            wr = opt[_BACK] * (0.75 + 0.5 * max(0.0, dz / norm))
+            wg = opt[_BACK + 1] * (0.75 + 0.5 * max(0.0, dz / norm))
+            wb = opt[_BACK + 2] * (0.75 + 0.5 * max(0.0, dz / norm))
+            if t < 0.0:
+                r, g, b = wr, wg, wb
+                out_depth[v, u] = 0.0
+                out_label[v, u] = C.BACKGROUND
+            else:
+                px = o[0] + t * dx
+                py = o[1] + t * dy
+                pz = o[2] + t * dz
+                if fi >= 0:
+                    fr = fish[fi]
+                    # normal of the ellipsoid, and a stripe pattern along the body
+                    qx = px - fr[0]
+                    qy = py - fr[1]
+                    qz = pz - fr[2]
+                    lx = fr[3] * qx + fr[6] * qy + fr[9] * qz
+                    ly = fr[4] * qx + fr[7] * qy + fr[10] * qz
+                    lz = fr[5] * qx + fr[8] * qy + fr[11] * qz
+                    gx = lx / (fr[12] * fr[12])
+                    gy = ly / (fr[13] * fr[13])
+                    gz = lz / (fr[14] * fr[14])
+                    nx = fr[3] * gx + fr[4] * gy + fr[5] * gz
+                    ny = fr[6] * gx + fr[7] * gy + fr[8] * gz
+                    nz = fr[9] * gx + fr[10] * gy + fr[11] * gz
+                    pat = int(fr[15])
+                    stripe = 0.5 + 0.5 * math.sin(lx / fr[12] * 9.0 + fr[16])
+                    mix = smoothstep(0.55, 0.8, stripe)
+                    ar = FISH_COLORS[pat, 0, 0] * (1 - mix) + FISH_COLORS[pat, 1, 0] * mix
+                    ag = FISH_COLORS[pat, 0, 1] * (1 - mix) + FISH_COLORS[pat, 1, 1] * mix
+                    ab = FISH_COLORS[pat, 0, 2] * (1 - mix) + FISH_COLORS[pat, 1, 2] * mix
+                    occ = 1.0
+                    label = C.FISH
+                    caus = 0.0
+                else:
+                    s, j, i, fx, fy = _lookup(px, py, lut, tx0, ty0, T, cell)
+                    jn = j + (1 if fx >= 0.5 else 0)
+                    i_n = i + (1 if fy >= 0.5 else 0)
+                    label = classes[s, i_n, jn]
+                    w00 = (1.0 - fx) * (1.0 - fy)
+                    w01 = fx * (1.0 - fy)
+                    w10 = (1.0 - fx) * fy
+                    w11 = fx * fy
+                    ar = (w00 * albedo[s, i, j, 0] + w01 * albedo[s, i, j + 1, 0] + w10 * albedo[s, i + 1, j, 0] + w11 * albedo[s, i + 1, j + 1, 0]) / 255.0
+                    ag = (w00 * albedo[s, i, j, 1] + w01 * albedo[s, i, j + 1, 1] + w10 * albedo[s, i + 1, j, 1] + w11 * albedo[s, i + 1, j + 1, 1]) / 255.0
+                    ab = (w00 * albedo[s, i, j, 2] + w01 * albedo[s, i, j + 1, 2] + w10 * albedo[s, i + 1, j, 2] + w11 * albedo[s, i + 1, j + 1, 2]) / 255.0
+                    occ = (w00 * ao[s, i, j] + w01 * ao[s, i, j + 1] + w10 * ao[s, i + 1, j] + w11 * ao[s, i + 1, j + 1]) / 255.0
+                    # fine texture below the node spacing, so close-ups are not blurry
+                    amp = DETAIL[label]
+                    if amp > 0.0:
+                        dn = value_noise(px / 0.008, py / 0.008, seed + 60) - 0.5
+                        dn += 0.5 * (value_noise(px / 0.003, py / 0.003, seed + 61) - 0.5)
+                        k = 1.0 + amp * dn
+                        ar *= k
+                        ag *= k
+                        ab *= k
+                    mi, black = _marker_at(px, py, markers, marker_bits, half_plate)
+                    if mi >= 0:
+                        label = C.TRANSECT_TOOLS
+                        ar = ag = ab = 0.04 if black else 0.85
+                        occ = 1.0
+                    elif tape[0] <= px <= tape[1] and abs(py) < 0.3 and abs(py - tape_y(px, seed)) < tape[2]:
+                        label = C.TRANSECT_LINE
+                        tick = (px - tape[0]) / 0.1
+                        tick = tick - math.floor(tick)
+                        metre = (px - tape[0]) - math.floor(px - tape[0])
+                        if tick < 0.05 or metre < 0.012:
+                            ar = ag = ab = 0.05
+                        else:
+                            ar, ag, ab = 0.9, 0.86, 0.62
+                    # surface normal from the interpolated node gradients
+                    nx = -(w00 * grad[s, i, j, 0] + w01 * grad[s, i, j + 1, 0] + w10 * grad[s, i + 1, j, 0] + w11 * grad[s, i + 1, j + 1, 0])
+                    ny = -(w00 * grad[s, i, j, 1] + w01 * grad[s, i, j + 1, 1] + w10 * grad[s, i + 1, j, 1] + w11 * grad[s, i + 1, j + 1, 1])
+                    nz = 1.0
+                    caus = _caustic(px, py, surf - pz, time, opt[_CAUS], seed)
+                nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+                ndl = max(0.0, (nx * opt[_SUN] + ny * opt[_SUN + 1] + nz * opt[_SUN + 2]) / nn)
+                light = (opt[_AMB] + (1.0 - opt[_AMB]) * ndl * (1.0 + caus)) * occ
+                dist = t * norm
+                down = max(0.0, surf - pz)
+                tr = math.exp(-opt[_BETA] * dist)
+                tg = math.exp(-opt[_BETA + 1] * dist)
+                tb = math.exp(-opt[_BETA + 2] * dist)
+                r = ar * light * math.exp(-opt[_BETA] * down) * tr + wr * (1.0 - tr)
+                g = ag * light * math.exp(-opt[_BETA + 1] * down) * tg + wg * (1.0 - tg)
+                b = ab * light * math.exp(-opt[_BETA + 2] * down) * tb + wb * (1.0 - tb)
+                fade = smoothstep(0.7 * vis, vis, dist)
+                r += (wr - r) * fade
+                g += (wg - g) * fade
+                b += (wb - b) * fade
+                out_depth[v, u] = t
+                out_label[v, u] = C.BACKGROUND if fade > 0.5 else label
+            sigma = opt[_NOISE]
+            r *= opt[_GAIN]
+            g *= opt[_GAIN + 1]
+            b *= opt[_GAIN + 2]
+            if sigma > 0.0:
+                # read noise plus a little shot noise
+                r += (sigma + 0.02 * math.sqrt(max(r, 0.0))) * _gauss(seed, frame, u, v, 0)
+                g += (sigma + 0.02 * math.sqrt(max(g, 0.0))) * _gauss(seed, frame, u, v, 1)
+                b += (sigma + 0.02 * math.sqrt(max(b, 0.0))) * _gauss(seed, frame, u, v, 2)
+            out_rgb[v, u, 0] = _GAMMA[int(min(1.0, max(0.0, r)) * 4095.0 + 0.5)]
+            out_rgb[v, u, 1] = _GAMMA[int(min(1.0, max(0.0, g)) * 4095.0 + 0.5)]
+            out_rgb[v, u, 2] = _GAMMA[int(min(1.0, max(0.0, b)) * 4095.0 + 0.5)]
