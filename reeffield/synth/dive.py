@@ -169,14 +169,16 @@ class Dive:
         x = c["x0"] + 0.2 * mean_step
         P = self.scene.as_array()
         for i in range(spec.markers):
-            # a diver drops a marker on open ground beside the tape, not on a colony
+            # a diver drops a marker on open ground beside the tape, not on a colony nor on another
+            # marker; where the corridor has no room left, fewer markers are laid
             for attempt in range(200):
                 y = rng.uniform(c["y0"] + plate_half, c["y1"] - plate_half)
                 xi = x + rng.uniform(-0.3, 0.3) * mean_step * min(1.0, attempt / 20)
-                if abs(y - tape_y(xi, self.scene.seed)) > plate_half * 1.5 + 0.03 and colony_free(
+                apart = all(math.hypot(xi - r[1], y - r[2]) > 3.2 * plate_half for r in rows)
+                if apart and abs(y - tape_y(xi, self.scene.seed)) > plate_half * 1.5 + 0.03 and colony_free(
                         xi, y, plate_half * 1.5, self.scene.seed, P):
+                    rows.append((len(rows), xi, y, rng.uniform(0, 2 * np.pi)))
                     break
-            rows.append((i, xi, y, rng.uniform(0, 2 * np.pi)))
             x += mean_step * rng.uniform(0.6, 1.4)
         markers = np.array(rows, dtype=np.float64).reshape(-1, 4)
         return Layout(tape_x=tape, marker_side_m=spec.marker_side_m, markers=markers)

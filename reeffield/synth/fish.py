@@ -86,5 +86,10 @@ def screen_boxes(fish: np.ndarray, T_world_cam: np.ndarray, camera: Camera) -> n
         # the distortion stretches the image by at most this factor near the corners
         stretch = 1.0 + 3.0 * (abs(camera.k1) + abs(camera.k2))
         rpx = stretch * max(camera.fx, camera.fy) * radius[i] / (z - radius[i]) + 2
-        boxes[i] = (int(uv[0] - rpx), int(uv[1] - rpx), int(uv[0] + rpx) + 1, int(uv[1] + rpx) + 1)
+        if not np.all(np.isfinite(uv)):
+            continue
+        u0, v0 = max(0.0, uv[0] - rpx), max(0.0, uv[1] - rpx)
+        u1, v1 = min(W - 1.0, uv[0] + rpx + 1), min(H - 1.0, uv[1] + rpx + 1)
+        if u0 <= u1 and v0 <= v1:
+            boxes[i] = (int(u0), int(v0), int(u1), int(v1))
     return boxes

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 from .. import classes as C
-from .noise import hash01, smoothstep, value_noise
+from .noise import hash_u32, smoothstep, value_noise
 from .world import DETAIL, tape_y
 
 
@@ -146,15 +146,17 @@ def _cell_hit(ox, oy, oz, dx, dy, dz, ta, tb, x0, y0, cell, h00, h01, h10, h11):
 
 
 @njit(cache=True, fastmath=True)
-def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell):
-    """First t in (0, tmax] where o + t d meets the seabed, or -1.
+def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell,
+          t_start=0.0, level0=-1):
+    """First t in [t_start, tmax] where o + t d meets the seabed, or -1 (nothing before t_start
+    may be in the way: see cone_start). The walk begins at mip level ``level0`` (-1 = the tile).
 
     Max-mipmap traversal (after Tevs et al. 2008): a node whose highest point is below the ray over
     the node's extent is skipped whole; otherwise the walk descends, down to single cells, which are
     intersected exactly. After a skip it climbs to the largest node the ray has newly entered (the
     ancestors it shares with the skipped node were already found not skippable).
     """
-    t = 0.0
+    t = t_start
     t1 = tmax
     if abs(dz) < 1e-12:
         if oz > zmax or oz < zmin:
@@ -175,7 +177,7 @@ def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips
     sx = 1 if idx > 0.0 else 0
     sy = 1 if idy > 0.0 else 0
     eps = 1e-7
-    level = LT
+    level = LT if level0 < 0 else level0
     ny_lut = lut.shape[0]
     nx_lut = lut.shape[1]
     mask = T - 1
@@ -234,23 +236,95 @@ def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips
 
 
 @njit(cache=True, inline="always")
+def _node_max(nx, ny, level, lut, tx0, ty0, mips, offs, T, LT):
+    """Max-mip value of global node (nx, ny) at ``level``; -1e30 where no tile is resident."""
+    shift = LT - level
+    lx = (nx >> shift) - tx0
+    ly = (ny >> shift) - ty0
+    if lx < 0 or ly < 0 or ly >= lut.shape[0] or lx >= lut.shape[1]:
+        return -1e30
+    s = lut[ly, lx]
+    if s < 0:
+        return -1e30
+    side = T >> level
+    return mips[s, offs[level] + (ny & (side - 1)) * side + (nx & (side - 1))]
+
+
+@njit(cache=True, fastmath=True)
+def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, offs, T, LT, cell):
+    """How far a cone of rays (apex o, unit axis a, half-angle atan(tan_theta)) is provably clear.
+
+    The axis walks the max-mipmap like ``march``, but a node is skipped only if the lowest point of
+    the cone's cross-section stays above the highest point of the node and its 8 neighbours (the
+    cone's footprint, of radius r <= half a node, cannot leave them). The walk stops at the level
+    where r outgrows half a node. Returns (distance, level): every ray inside the cone meets
+    nothing closer than that distance, and may start its own walk there at that level.
+    """
+    inv_c = 1.0 / cell
+    iax = 1.0 / ax if abs(ax) > 1e-12 else 0.0
+    iay = 1.0 / ay if abs(ay) > 1e-12 else 0.0
+    sx = 1 if iax > 0.0 else 0
+    sy = 1 if iay > 0.0 else 0
+    s = 0.0
+    level = LT
+    gx_old = 0
+    gy_old = 0
+    climb = False
+    for _ in range(4000):
+        if s >= smax:
+            return smax, LT
+        gx = int(math.floor((ox + s * ax) * inv_c))
+        gy = int(math.floor((oy + s * ay) * inv_c))
+        if climb:
+            while level < LT and ((gx >> (level + 1)) != (gx_old >> (level + 1)) or
+                                  (gy >> (level + 1)) != (gy_old >> (level + 1))):
+                level += 1
+            climb = False
+        nx = gx >> level
+        ny = gy >> level
+        cl = cell * (1 << level)
+        sex = ((nx + sx) * cl - ox) * iax if iax != 0.0 else 1e30
+        sey = ((ny + sy) * cl - oy) * iay if iay != 0.0 else 1e30
+        s_exit = min(sex, sey, smax)
+        r = s_exit * tan_theta
+        if r > 0.5 * cl:
+            return s, min(LT, level + 1)
+        z_low = oz + min(s * az, s_exit * az) - r
+        m = -1e30
+        for jy in range(-1, 2):
+            for jx in range(-1, 2):
+                m = max(m, _node_max(nx + jx, ny + jy, level, lut, tx0, ty0, mips, offs, T, LT))
+        if z_low > m:
+            s = s_exit + 1e-7
+            gx_old = gx
+            gy_old = gy
+            climb = True
+            continue
+        if level > 0 and r <= 0.25 * cl:
+            level -= 1
+            continue
+        return s, level
+    return s, level
+
+
+@njit(cache=True, inline="always")
 def _caustic(x, y, depth_below_surface, time, strength, seed):
     if strength <= 0.0:
         return 0.0
-    a = value_noise(x / 0.33 + 0.21 * time, y / 0.33 - 0.13 * time, seed + 70)
-    b = value_noise(x / 0.27 - 0.17 * time, y / 0.27 + 0.19 * time, seed + 71)
+    # ridges of a drifting, time-warped noise: bright thin lines that wander like caustics
+    a = value_noise(x / 0.3 + 0.21 * time + 0.3 * math.sin(1.3 * time + 4.0 * y),
+                    y / 0.3 - 0.13 * time + 0.3 * math.sin(1.1 * time + 4.0 * x), seed + 70)
     ra = 1.0 - abs(2.0 * a - 1.0)
-    rb = 1.0 - abs(2.0 * b - 1.0)
-    c = ra ** 8 + rb ** 8
-    return strength * c * math.exp(-0.12 * depth_below_surface)
+    ra2 = ra * ra
+    ra4 = ra2 * ra2
+    return 2.0 * strength * ra4 * ra4 * math.exp(-0.12 * depth_below_surface)
 
 
 @njit(cache=True, inline="always")
 def _gauss(seed, frame, u, v, c):
-    # sum of two uniforms, scaled to unit variance: cheap, deterministic per pixel
-    h1 = hash01(u * 3 + c, v, seed * 7919 + frame)
-    h2 = hash01(v * 3 + c, u, seed * 104729 + frame)
-    return (h1 + h2 - 1.0) * 2.449489742783178
+    # sum of two 16-bit uniforms from one hash, scaled to unit variance: cheap, deterministic
+    h = hash_u32(u * 3 + c, v, seed * 7919 + frame)
+    return ((h & 0xFFFF) + (h >> 16) - 65535.0) * (2.449489742783178 / 65536.0)
 
 
 @njit(cache=True)
@@ -302,6 +376,9 @@ def _marker_at(x, y, markers, bits, half_plate):
     return -1, False
 
 
+BLOCK = 8  # pixels per side of the blocks that share a cone pre-pass
+
+
 @njit(parallel=True, cache=True, fastmath=True)
 def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, mips, offs, T, cell, zmin, zmax,
                  opt, fish, fish_box, markers, marker_bits, half_plate, tape, seed, time, frame,
@@ -312,16 +389,56 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
     R (3, 3), o (3,): camera-to-world rotation and camera centre (world, metres).
     out_rgb (H, W, 3) u1 sRGB; out_depth (H, W) f4 z-depth in metres, 0 = open water;
     out_label (H, W) u1 class ids.
+
+    Each BLOCK x BLOCK block of pixels first walks one cone that holds all its rays (cone_start),
+    so the rays begin their own walk near the surface instead of at the top of the mipmap.
     """
     H, W = rays.shape[0], rays.shape[1]
     LT = offs.shape[0] - 2  # log2(T)
     vis = opt[_VIS]
+    nbv = (H + BLOCK - 1) // BLOCK
+    nbu = (W + BLOCK - 1) // BLOCK
+    cone_s = np.empty((nbv, nbu), np.float64)
+    cone_level = np.empty((nbv, nbu), np.int64)
+    half = (nbv + 1) // 2
+    for brow in prange(nbv):
+        # even block rows first, then odd ones: each thread's half of the range gets its share of
+        # the costly rows near the horizon
+        bv = 2 * brow if brow < half else 2 * (brow - half) + 1
+        v0 = bv * BLOCK
+        v1 = min(H, v0 + BLOCK)
+        for bu in range(nbu):
+            u0 = bu * BLOCK
+            u1 = min(W, u0 + BLOCK)
+            # the cone: axis through the mean of the corner rays, opening to the widest corner
+            ax = 0.0
+            ay = 0.0
+            az = 0.0
+            for cv in (v0, v1 - 1):
+                for cu in (u0, u1 - 1):
+                    n = math.sqrt(rays[cv, cu, 0] ** 2 + rays[cv, cu, 1] ** 2 + 1.0)
+                    ax += rays[cv, cu, 0] / n
+                    ay += rays[cv, cu, 1] / n
+                    az += 1.0 / n
+            n = math.sqrt(ax * ax + ay * ay + az * az)
+            ax /= n
+            ay /= n
+            az /= n
+            cos_min = 1.0
+            for cv in (v0, v1 - 1):
+                for cu in (u0, u1 - 1):
+                    n = math.sqrt(rays[cv, cu, 0] ** 2 + rays[cv, cu, 1] ** 2 + 1.0)
+                    cos_min = min(cos_min, (rays[cv, cu, 0] * ax + rays[cv, cu, 1] * ay + az) / n)
+            theta = math.acos(min(1.0, cos_min)) * 1.05 + 1e-6
+            wx = R[0, 0] * ax + R[0, 1] * ay + R[0, 2] * az
+            wy = R[1, 0] * ax + R[1, 1] * ay + R[1, 2] * az
+            wz = R[2, 0] * ax + R[2, 1] * ay + R[2, 2] * az
+            cone_s[bv, bu], cone_level[bv, bu] = cone_start(o[0], o[1], o[2], wx, wy, wz, math.tan(theta), vis, lut,
+                                                           tx0, ty0, mips, offs, T, LT, cell)
     surf = opt[_SURF]
-    half = (H + 1) // 2
+    half_rows = (H + 1) // 2
     for row in prange(H):
-        # even rows first, then odd ones: each thread's half of the range gets its share of the
-        # costly rows near the horizon
-        v = 2 * row if row < half else 2 * (row - half) + 1
+        v = 2 * row if row < half_rows else 2 * (row - half_rows) + 1
         for u in range(W):
             rx = rays[v, u, 0]
             ry = rays[v, u, 1]
@@ -330,7 +447,8 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
             dz = R[2, 0] * rx + R[2, 1] * ry + R[2, 2]
             norm = math.sqrt(rx * rx + ry * ry + 1.0)  # distance per unit of depth
             tmax = vis / norm
-            t = march(o[0], o[1], o[2], dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell)
+            t = march(o[0], o[1], o[2], dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell,
+                      cone_s[v // BLOCK, u // BLOCK] / norm, cone_level[v // BLOCK, u // BLOCK])
             # fish in front of the seabed?
             fi = -1
             for f in range(fish.shape[0]):
@@ -421,12 +539,13 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                 light = (opt[_AMB] + (1.0 - opt[_AMB]) * ndl * (1.0 + caus)) * occ
                 dist = t * norm
                 down = max(0.0, surf - pz)
+                # sunlight down to the point (E), then the view path: one exp for both is exp(-b(d+z))
                 tr = math.exp(-opt[_BETA] * dist)
                 tg = math.exp(-opt[_BETA + 1] * dist)
                 tb = math.exp(-opt[_BETA + 2] * dist)
-                r = ar * light * math.exp(-opt[_BETA] * down) * tr + wr * (1.0 - tr)
-                g = ag * light * math.exp(-opt[_BETA + 1] * down) * tg + wg * (1.0 - tg)
-                b = ab * light * math.exp(-opt[_BETA + 2] * down) * tb + wb * (1.0 - tb)
+                r = ar * light * math.exp(-opt[_BETA] * (down + dist)) + wr * (1.0 - tr)
+                g = ag * light * math.exp(-opt[_BETA + 1] * (down + dist)) + wg * (1.0 - tg)
+                b = ab * light * math.exp(-opt[_BETA + 2] * (down + dist)) + wb * (1.0 - tb)
                 fade = smoothstep(0.7 * vis, vis, dist)
                 r += (wr - r) * fade
                 g += (wg - g) * fade

@@ -1,0 +1,74 @@
+"""Shared bench helpers: machine facts, timing, peak memory, and writing result sections."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process in MiB."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def timed(fn, repeat: int = 5) -> list[float]:
+    out = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def median(xs) -> float:
+    return statistics.median(xs)
+
+
+def write_section(name: str, title: str, command: str, body: str) -> Path:
+    """Write bench/results/<name>.md with the date, machine and exact command."""
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.md"
+    stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    text = (f"## {title}\n\n_Measured {stamp} on {machine()}._  \n_Command:_ `{command}`\n\n{body.strip()}\n")
+    path.write_text(text)
+    print(text)
+    return path
+
+
+def run_json(cmd: list[str]) -> str:
+    return subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+
+
+def python() -> str:
+    return sys.executable

@@ -1,0 +1,89 @@
+"""The command line: exit codes and the one-line errors for bad input."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from reeffield import __version__
+from reeffield.cli import app
+
+runner = CliRunner()
+
+
+def test_version():
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and __version__ in r.output
+
+
+def test_importing_reeffield_never_imports_torch():
+    code = ("import sys, reeffield, reeffield.cli, reeffield.synth, reeffield.camera, reeffield.classes;"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def _one_error_line(result, *needles):
+    assert result.exit_code == 1, result.output
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    assert len(errors) == 1, result.output
+    assert "Traceback" not in result.output
+    for n in needles:
+        assert n in errors[0], errors[0]
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--length", "-3"], "length must be positive"),
+    (["--size", "big"], "unknown size format 'big'"),
+    (["--size", "640x-1"], "must be positive"),
+    (["--duration", "0"], "duration must be positive"),
+    (["--lens", "fisheye"], "unknown lens"),
+])
+def test_synth_bad_options(tmp_path, args, needle):
+    r = runner.invoke(app, ["synth", "--out", str(tmp_path / "d"), "--size", "64x48", "--duration", "0.2", *args])
+    _one_error_line(r, needle)
+    assert not (tmp_path / "d").exists()
+    assert not list(tmp_path.glob(".*partial"))
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_synth_unwritable_dir(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        r = runner.invoke(app, ["synth", "--out", str(locked / "sub" / "d"), "--size", "64x48", "--duration", "0.2"])
+        _one_error_line(r, "cannot create")
+    finally:
+        locked.chmod(0o700)
+
+
+def test_synth_out_is_a_file(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = runner.invoke(app, ["synth", "--out", str(f), "--size", "64x48", "--duration", "0.2"])
+    _one_error_line(r, "is not a folder")
+    assert f.read_text() == "x"
+
+
+def test_synth_refuses_to_replace_without_force(tmp_path):
+    out = tmp_path / "d"
+    args = ["synth", "--out", str(out), "--size", "64x48", "--duration", "0.2", "--codec", "mp4v"]
+    assert runner.invoke(app, args).exit_code == 0
+    first = (out / "gt/trajectory.txt").read_text()
+    _one_error_line(runner.invoke(app, args + ["--seed", "9"]), "already exists", "--force")
+    assert (out / "gt/trajectory.txt").read_text() == first
+    assert runner.invoke(app, args + ["--seed", "9", "--force"]).exit_code == 0
+    assert (out / "gt/trajectory.txt").read_text() != first
+
+
+def test_synth_out_under_a_file(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = runner.invoke(app, ["synth", "--out", str(f / "d"), "--size", "64x48", "--duration", "0.2"])
+    _one_error_line(r, "cannot create")
