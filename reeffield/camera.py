@@ -170,3 +170,38 @@ def profile(name: str) -> Camera:
     except KeyError:
         raise InputError(f"unknown camera profile '{name}'",
                          f"use one of: {', '.join(sorted(PROFILES))}, or --camera FILE.json") from None
+
+
+class FrameAdapter:
+    """Turn video frames into a model's input: undistort (when the lens has distortion) and resize to
+    ``size`` = (W, H), anti-aliased. ``camera`` is the pinhole camera of the result.
+
+    Training (export/) and the runtime use this same class, so the network sees the same pixels.
+    A large downscale goes through an intermediate rectified image of about twice the output size,
+    so that the final INTER_AREA resize averages instead of skipping pixels.
+    """
+
+    def __init__(self, source: Camera, size: tuple[int, int]):
+        import cv2  # noqa: F401  (imported here: camera maths stays usable without OpenCV)
+
+        W, H = size
+        self.source = source
+        rect = source.rectified()
+        self.camera = rect.scaled(W, H)
+        self.maps = None
+        if not source.is_pinhole:
+            mid = rect.scaled(min(source.width, 2 * W), min(source.height, 2 * H))
+            self.maps = source.rectify_maps(mid)
+        self.size = (W, H)
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        import cv2
+
+        if rgb.shape[1] != self.source.width or rgb.shape[0] != self.source.height:
+            raise InputError(f"frame is {rgb.shape[1]}x{rgb.shape[0]}, the camera is "
+                             f"{self.source.width}x{self.source.height}", "check --camera against the video")
+        if self.maps is not None:
+            rgb = cv2.remap(rgb, self.maps[0], self.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if (rgb.shape[1], rgb.shape[0]) != self.size:
+            rgb = cv2.resize(rgb, self.size, interpolation=cv2.INTER_AREA)
+        return rgb

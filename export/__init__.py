@@ -1,0 +1,1 @@
+"""Training and conversion of reeffield's models (torch). Never imported by the runtime."""

@@ -1,0 +1,57 @@
+"""Render the synthetic dives the shipped models are trained and validated on.
+
+    python -m export.make_dataset --out data/synth            # 16 training + 4 validation dives
+
+Each dive is one `reeffield synth` call with parameters drawn from its seed (altitude, pitch,
+turbidity, speed, fish), pinhole lens (the runtime feeds the networks rectified frames), ground
+truth every 3rd frame (10 fps at 30 fps). Seeds: training 1000+, validation 2000+; evaluation and
+benchmarks use seeds below 1000 or from 3000 on, which no model has seen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+TRAIN_SEEDS = range(1000, 1016)
+VAL_SEEDS = range(2000, 2004)
+
+
+def dive_args(seed: int, duration: float, size: str) -> list[str]:
+    rng = np.random.default_rng([seed, 42])
+    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", "pinhole",
+            "--gt-every", "3", "--altitude", f"{rng.uniform(1.2, 4.0):.2f}", "--pitch", f"{rng.uniform(-40, -10):.1f}",
+            "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
+            "--fish", f"{rng.uniform(2, 8):.1f}"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("data/synth"))
+    ap.add_argument("--size", default="512x288")
+    ap.add_argument("--train-duration", type=float, default=40.0)
+    ap.add_argument("--val-duration", type=float, default=20.0)
+    ap.add_argument("--n-train", type=int, default=len(TRAIN_SEEDS))
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    plan = [("train", s, args.train_duration) for s in list(TRAIN_SEEDS)[:args.n_train]]
+    plan += [("val", s, args.val_duration) for s in VAL_SEEDS]
+    commands = []
+    for split, seed, duration in plan:
+        out = args.out / split / f"dive{seed}"
+        cmd = [sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out), *dive_args(seed, duration, args.size)]
+        commands.append(" ".join(["reeffield", *cmd[3:]]))
+        if (out / "scene.json").exists():
+            continue
+        print(commands[-1], flush=True)
+        subprocess.run(cmd, check=True)
+    (args.out / "commands.json").write_text(json.dumps(commands, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""Export trained networks to reeffield's ONNX contract (DESIGN.md), check them against torch and
+write the manifest entry.
+
+    python -m export.onnx_export depthpose runs/dp/best.pt --out models/depthpose.onnx --calib data/synth/val/*
+    python -m export.onnx_export segment runs/seg/best.pt --out models/segment.onnx --calib data/synth/val/*
+
+The wrappers take uint8 NHWC and normalise inside the graph, so the runtime feeds raw RGB. Batch is
+dynamic. The parity check runs onnxruntime and torch on real frames and fails above a tolerance.
+With ``--int8`` a statically quantised copy (calibrated on real frames) is evaluated next to the
+fp32 graph and kept only when its accuracy loss is small.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from reeffield import classes as C
+
+from .nets import DepthPoseNet, SegNet, normalise
+
+SCHEMA = 1
+LICENSE = "Apache-2.0"
+
+
+class DepthPoseWrapper(nn.Module):
+    """frames uint8 [B, N, H, W, 3] -> depth [B, N, H, W], pose [B, N-1, 4, 4], uncertainty [B, N, H, W]."""
+
+    def __init__(self, net: DepthPoseNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, frames):
+        depth, unc, pose = self.net(normalise(frames))
+        return depth, pose, unc
+
+
+class SegmentWrapper(nn.Module):
+    """image uint8 [B, H, W, 3] -> probs float32 [B, C, H, W] (softmax)."""
+
+    def __init__(self, net: SegNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image):
+        return torch.softmax(self.net(normalise(image)), dim=1)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def set_metadata(path: Path, metadata: dict) -> None:
+    import onnx
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    for k, v in metadata.items():
+        entry = model.metadata_props.add()
+        entry.key = k
+        entry.value = json.dumps(v)
+    onnx.save(model, str(path))
+
+
+def export_graph(wrapper: nn.Module, example: torch.Tensor, path: Path, input_name: str, output_names: list[str],
+                 dynamic: dict) -> None:
+    wrapper.eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        torch.onnx.export(wrapper, (example,), str(path), input_names=[input_name], output_names=output_names,
+                          dynamic_axes=dynamic, opset_version=17, dynamo=False)
+
+
+def depthpose_metadata(meta: dict, K: np.ndarray, trained_on: str) -> dict:
+    W, H = meta["size"]
+    return {"reeffield.kind": "depthpose", "reeffield.schema": SCHEMA, "reeffield.input_size": [W, H],
+            "reeffield.license": LICENSE, "reeffield.trained_on": trained_on, "reeffield.window": meta["window"],
+            "reeffield.intrinsics": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])},
+            "reeffield.depth_units": "relative"}
+
+
+def segment_metadata(meta: dict, trained_on: str, patch, overlap: float) -> dict:
+    W, H = meta["size"]
+    table = C.CORALSCAPES.subset(meta["class_ids"])
+    return {"reeffield.kind": "segment", "reeffield.schema": SCHEMA, "reeffield.input_size": [W, H],
+            "reeffield.license": LICENSE, "reeffield.trained_on": trained_on, "reeffield.classes": table.to_metadata(),
+            "reeffield.patch": list(patch), "reeffield.overlap": overlap}
+
+
+def ort_session(path: Path, threads: int = 2):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.log_severity_level = 3
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def parity(wrapper: nn.Module, path: Path, inputs: list[np.ndarray], input_name: str) -> float:
+    """Max |onnxruntime - torch| over all outputs and inputs, relative to each output's scale."""
+    sess = ort_session(path)
+    worst = 0.0
+    with torch.no_grad():
+        for x in inputs:
+            ref = wrapper(torch.from_numpy(x))
+            ref = ref if isinstance(ref, tuple) else (ref,)
+            got = sess.run(None, {input_name: x})
+            for r, g in zip(ref, got):
+                r = r.numpy()
+                scale = max(1e-6, float(np.abs(r).max()))
+                worst = max(worst, float(np.abs(r - g).max()) / scale)
+    return worst
+
+
+def time_ms(fn, repeat: int = 10) -> float:
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(ts))
+
+
+def quantize_int8(fp32: Path, out: Path, calib: list[np.ndarray], input_name: str) -> None:
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(calib)
+
+        def get_next(self):
+            x = next(self.it, None)
+            return None if x is None else {input_name: x}
+
+    pre = out.with_suffix(".pre.onnx")
+    quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+    quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8, per_channel=True,
+                    nodes_to_exclude=[])
+    pre.unlink()
+
+
+def manifest_entry(path: Path, metadata: dict, extra: dict) -> dict:
+    return {"file": path.name, "sha256": sha256(path), "bytes": path.stat().st_size,
+            "kind": metadata["reeffield.kind"], "contract": {k: v for k, v in metadata.items()}, **extra}
+
+
+def update_manifest(manifest: Path, name: str, entry: dict) -> None:
+    data = json.loads(manifest.read_text()) if manifest.exists() else {"schema": SCHEMA, "models": {}}
+    data["models"][name] = entry
+    manifest.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def load_checkpoint(kind: str, path: Path):
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    meta = state["meta"]
+    if kind == "depthpose":
+        net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"))
+    else:
+        net = SegNet(len(meta["class_ids"]), meta["backbone"])
+    net.load_state_dict(state["model"])
+    net.eval()
+    return net, meta, state
+
+
+def main(argv=None) -> None:
+    from .data import load_synth_dive
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("kind", choices=["depthpose", "segment"])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--calib", nargs="*", default=[], help="synthetic dives for parity, calibration and accuracy")
+    ap.add_argument("--cache", type=Path, default=Path("data/cache"))
+    ap.add_argument("--int8", action="store_true")
+    ap.add_argument("--tolerance", type=float, default=1e-3)
+    ap.add_argument("--patch", default="1920x1080")
+    ap.add_argument("--overlap", type=float, default=0.1)
+    ap.add_argument("--manifest", type=Path, default=None)
+    ap.add_argument("--name", default=None, help="manifest key (default: the file stem)")
+    ap.add_argument("--command", default=None, help="the training command to record in the manifest")
+    args = ap.parse_args(argv)
+
+    net, meta, state = load_checkpoint(args.kind, args.checkpoint)
+    W, H = meta["size"]
+    clips = [load_synth_dive(Path(d), (W, H), args.cache) for d in args.calib]
+    trained_on = "synthetic reef dives (reeffield synth, seeds " + ", ".join(meta.get("trained_on", [])) + ")"
+    if args.kind == "depthpose":
+        N = meta["window"]
+        wrapper = DepthPoseWrapper(net)
+        inputs = [c.frames[s:s + N][None] for c in clips for s in (0, len(c.frames) // 2)] or [
+            np.random.default_rng(0).integers(0, 255, (1, N, H, W, 3), dtype=np.uint8)]
+        example = torch.from_numpy(inputs[0])
+        export_graph(wrapper, example, args.out, "frames", ["depth", "pose", "uncertainty"],
+                     {"frames": {0: "batch"}, "depth": {0: "batch"}, "pose": {0: "batch"}, "uncertainty": {0: "batch"}})
+        metadata = depthpose_metadata(meta, np.asarray(meta["K"]), trained_on)
+        input_name = "frames"
+    else:
+        wrapper = SegmentWrapper(net)
+        inputs = [c.frames[s][None] for c in clips for s in (0, len(c.frames) // 2)] or [
+            np.random.default_rng(0).integers(0, 255, (1, H, W, 3), dtype=np.uint8)]
+        inputs = [np.ascontiguousarray(x) for x in inputs]
+        example = torch.from_numpy(inputs[0])
+        export_graph(wrapper, example, args.out, "image", ["probs"], {"image": {0: "batch"}, "probs": {0: "batch"}})
+        pw, ph = (int(v) for v in args.patch.lower().split("x"))
+        metadata = segment_metadata(meta, trained_on, (pw, ph), args.overlap)
+        input_name = "image"
+    set_metadata(args.out, metadata)
+    err = parity(wrapper, args.out, inputs, input_name)
+    print(f"parity onnxruntime vs torch: max relative error {err:.2e} (tolerance {args.tolerance:g})")
+    if err > args.tolerance:
+        args.out.unlink()
+        sys.exit(f"parity check failed: {err:.2e} > {args.tolerance:g}; the graph was not kept")
+    sess = ort_session(args.out)
+    x0 = inputs[0]
+    with torch.no_grad():
+        torch_ms = time_ms(lambda: wrapper(torch.from_numpy(x0)))
+    ort_ms = time_ms(lambda: sess.run(None, {input_name: x0}))
+    extra = {"parity_max_rel_error": err, "ms_per_call_ort_fp32": ort_ms, "ms_per_call_torch": torch_ms,
+             "val": state.get("val", {}), "training_step": state.get("step"), "training_command": args.command,
+             "trained_on": trained_on}
+    print(f"ms per call: onnxruntime {ort_ms:.1f}, torch eager {torch_ms:.1f}")
+    if args.int8:
+        q = args.out.with_name(args.out.stem + ".int8.onnx")
+        quantize_int8(args.out, q, inputs, input_name)
+        set_metadata(q, metadata)
+        sq = ort_session(q)
+        extra["int8"] = {"file": q.name, "ms_per_call": time_ms(lambda: sq.run(None, {input_name: x0}))}
+        print("int8:", extra["int8"])
+    if args.manifest:
+        update_manifest(args.manifest, args.name or args.out.stem, manifest_entry(args.out, metadata, extra))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Train the benthic segmentation U-Net: pixel-wise cross-entropy that ignores unlabeled pixels.
+
+    # Coralscapes (Cityscapes layout) or your own image + mask folders
+    python -m export.train_segment --cityscapes /data/coralscapes --out runs/seg --backbone resnext50_32x4d --size 416x416
+    # the shipped default: synthetic dives
+    python -m export.train_segment --dives data/synth/train/* --val data/synth/val/* --out runs/seg
+
+Resumable from ``last.pt``; ``best.pt`` keeps the best validation mean class accuracy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from reeffield import classes as C
+
+from .data import SegDataset, cityscapes_pairs, folder_pairs, load_synth_dive
+from .nets import SegNet, load_imagenet, normalise
+from .train_depthpose import parse_size
+
+# the classes a synthetic dive can show (reeffield.synth)
+SYNTH_CLASSES = sorted({C.SEAGRASS_ID, C.SAND, C.TRANSECT_TOOLS, C.FISH, C.ALGAE_SUBSTRATE, C.HARD_SUBSTRATE,
+                        C.BACKGROUND, C.TRANSECT_LINE, C.MASSIVE_BLEACHED, C.MASSIVE_ALIVE, C.RUBBLE,
+                        C.BRANCHING_BLEACHED, C.BRANCHING_DEAD, C.BRANCHING_ALIVE, C.MASSIVE_DEAD, C.TABLE_ALIVE,
+                        C.TABLE_DEAD})
+
+
+@torch.no_grad()
+def evaluate(net, loader, n_classes: int, max_batches: int = 100) -> dict:
+    """Pixel accuracy, mean class accuracy and the confusion matrix (rows = truth)."""
+    net.eval()
+    conf = np.zeros((n_classes, n_classes), np.int64)
+    for b, batch in enumerate(loader):
+        if b >= max_batches:
+            break
+        pred = net(normalise(batch["image"])).argmax(1).numpy().ravel()
+        tgt = batch["target"].numpy().ravel()
+        keep = tgt != 255
+        conf += np.bincount(tgt[keep] * n_classes + pred[keep], minlength=n_classes ** 2).reshape(n_classes, n_classes)
+    net.train()
+    per_class = conf.diagonal() / np.maximum(conf.sum(1), 1)
+    present = conf.sum(1) > 0
+    return {"pixel_acc": float(conf.diagonal().sum() / max(conf.sum(), 1)),
+            "mean_class_acc": float(per_class[present].mean()) if present.any() else 0.0,
+            "per_class": per_class.tolist(), "pixels": conf.sum(1).tolist(), "confusion": conf.tolist()}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dives", nargs="*", default=[])
+    ap.add_argument("--val", nargs="*", default=[])
+    ap.add_argument("--cityscapes", type=Path, default=None, help="root of a Coralscapes/Cityscapes layout")
+    ap.add_argument("--images", type=Path, default=None)
+    ap.add_argument("--masks", type=Path, default=None)
+    ap.add_argument("--classes", default=None, help="comma-separated class ids (default: synthetic classes, "
+                                                     "or all Coralscapes ids with --cityscapes)")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--cache", type=Path, default=Path("data/cache"))
+    ap.add_argument("--size", default="384x224", help="network input W x H")
+    ap.add_argument("--backbone", default="light")
+    ap.add_argument("--imagenet", type=Path, default=None)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--steps", type=int, default=10000)
+    ap.add_argument("--minutes", type=float, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--save-every", type=int, default=250)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    size = parse_size(args.size)
+    if args.classes:
+        class_ids = [int(c) for c in args.classes.split(",")]
+    elif args.cityscapes or args.images:
+        class_ids = [c.id for c in C.CORALSCAPES if c.id != 0]
+    else:
+        class_ids = SYNTH_CLASSES
+    # dives are cached at the depth net's size; segmentation crops from them at 512x288 if present
+    arrays = []
+    for d in args.dives:
+        clip = load_synth_dive(Path(d), (512, 288), args.cache)
+        arrays.append((clip.frames, clip.labels))
+    files = []
+    if args.cityscapes:
+        files += cityscapes_pairs(args.cityscapes)
+    if args.images and args.masks:
+        files += folder_pairs(args.images, args.masks)
+    train = SegDataset(size, class_ids, arrays, files, augment=True, seed=args.seed)
+    if not len(train):
+        ap.error("no training samples: give --dives, --cityscapes or --images/--masks")
+    loader = DataLoader(train, batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)
+    val_loader = None
+    if args.val:
+        val_arrays = []
+        for d in args.val:
+            clip = load_synth_dive(Path(d), (512, 288), args.cache)
+            val_arrays.append((clip.frames[::3], clip.labels[::3]))
+        val_loader = DataLoader(SegDataset(size, class_ids, val_arrays, augment=False), batch_size=args.batch)
+
+    net = SegNet(len(class_ids), args.backbone)
+    if args.imagenet:
+        load_imagenet(net.encoder, args.imagenet)
+    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    args.out.mkdir(parents=True, exist_ok=True)
+    step, best = 0, -1.0
+    if (args.out / "last.pt").exists():
+        state = torch.load(args.out / "last.pt", map_location="cpu", weights_only=False)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optim"])
+        step, best = state["step"], state["best"]
+        print(f"resumed at step {step}", flush=True)
+    meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+            "class_ids": class_ids, "size": list(size), "backbone": args.backbone,
+            "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])}
+    (args.out / "meta.json").write_text(json.dumps(meta, indent=2))
+    log = open(args.out / "log.jsonl", "a")
+    t0 = time.time()
+    net.train()
+    done = False
+    while not done:
+        for batch in loader:
+            for g in opt.param_groups:
+                g["lr"] = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step, args.steps) / args.steps)))
+            logits = net(normalise(batch["image"]))
+            loss = F.cross_entropy(logits, batch["target"], ignore_index=255)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+            if step % 20 == 0:
+                rec = {"step": step, "loss": float(loss), "min": round((time.time() - t0) / 60, 2)}
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                print(rec, flush=True)
+            out_of_time = args.minutes and (time.time() - t0) / 60 > args.minutes
+            if step % args.save_every == 0 or step >= args.steps or out_of_time:
+                if val_loader:
+                    m = evaluate(net, val_loader, len(class_ids))
+                    log.write(json.dumps({"step": step, "val": {k: m[k] for k in ("pixel_acc", "mean_class_acc")}}) + "\n")
+                    log.flush()
+                    print("val", {k: round(m[k], 4) for k in ("pixel_acc", "mean_class_acc")}, flush=True)
+                    if m["mean_class_acc"] > best:
+                        best = m["mean_class_acc"]
+                        torch.save({"model": net.state_dict(), "step": step, "val": m, "meta": meta}, args.out / "best.pt")
+                state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step, "best": best, "meta": meta}
+                torch.save(state, args.out / "last.pt.tmp")
+                (args.out / "last.pt.tmp").replace(args.out / "last.pt")
+            if step >= args.steps or out_of_time:
+                done = True
+                break
+    if not (args.out / "best.pt").exists():
+        torch.save({"model": net.state_dict(), "step": step, "val": {}, "meta": meta}, args.out / "best.pt")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,407 @@
+"""Sparse voxel-block TSDF with colour, class votes, confidence and uncertainty (numba).
+
+Three calls, as in Open3D's pipeline: ``TsdfVolume(voxel)`` / ``integrate(frame)`` /
+``extract()``; plus ``finalize(idle_frames)``, which turns blocks that left the view long ago into
+surface points and releases them, so memory follows what is in view, not the dive's length.
+
+Voxels live in blocks of B³ (B = 8); blocks are found through an open-addressing hash table of
+packed block coordinates. Integration is the classic projective TSDF (Curless & Levoy): each voxel
+of the blocks near the observed surface is projected into the frame, ``sdf = depth - z`` along the
+optical axis, truncated at ``trunc``, and averaged with weights. Class votes are a weighted
+Boyer–Moore majority per voxel (one label and one running margin: the majority label wins whenever
+one holds more than half the weight), with the mean softmax confidence of the votes for it.
+
+Frames: depth ``(H, W)`` float32 (0 = no measurement) in the units of the volume; ``K`` of that
+image; ``T_world_cam`` 4x4.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+B = 8  # voxels per block side
+B3 = B * B * B
+_EMPTY = np.int64(-1)
+_OFF = 1 << 20  # block coordinates are packed as 21-bit unsigned offsets
+
+
+@dataclass
+class Points:
+    """Surface points: xyz (N, 3) f4 world, rgb (N, 3) u1, label (N,) u1 (class id),
+    confidence (N,) f4 (mean softmax probability of the label), uncertainty (N,) f4."""
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    label: np.ndarray
+    confidence: np.ndarray
+    uncertainty: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @staticmethod
+    def empty() -> Points:
+        return Points(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8),
+                      np.zeros(0, np.float32), np.zeros(0, np.float32))
+
+    @staticmethod
+    def concat(parts: list[Points]) -> Points:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Points.empty()
+        return Points(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                        ("xyz", "rgb", "label", "confidence", "uncertainty")))
+
+    def select(self, mask: np.ndarray) -> Points:
+        return Points(self.xyz[mask], self.rgb[mask], self.label[mask], self.confidence[mask], self.uncertainty[mask])
+
+
+@njit(cache=True, inline="always")
+def _pack(bx, by, bz):
+    return ((bx + _OFF) << 42) | ((by + _OFF) << 21) | (bz + _OFF)
+
+
+@njit(cache=True, inline="always")
+def _hash(key, mask):
+    h = (key * 0x9E3779B97F4A7C15) & 0x7FFFFFFFFFFFFFFF
+    return (h >> 17) & mask
+
+
+@njit(cache=True)
+def _find(keys, vals, key):
+    mask = keys.shape[0] - 1
+    i = _hash(key, mask)
+    while True:
+        k = keys[i]
+        if k == key:
+            return vals[i]
+        if k == _EMPTY:
+            return -1
+        i = (i + 1) & mask
+
+
+@njit(cache=True)
+def _insert(keys, vals, key, val):
+    mask = keys.shape[0] - 1
+    i = _hash(key, mask)
+    while keys[i] != _EMPTY and keys[i] != key:
+        i = (i + 1) & mask
+    keys[i] = key
+    vals[i] = val
+
+
+@njit(cache=True)
+def _touched_blocks(depth, valid, K, R, t, voxel, trunc, stride):
+    """Block coordinates within ``trunc`` of the surface seen by every ``stride``-th pixel:
+    (M, 3) int64, with duplicates (the caller dedups)."""
+    H, W = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    bs = voxel * B
+    out = np.empty((((H + stride - 1) // stride) * ((W + stride - 1) // stride) * 8, 3), np.int64)
+    n = 0
+    for v in range(0, H, stride):
+        for u in range(0, W, stride):
+            d = depth[v, u]
+            if d <= 0 or not valid[v, u]:
+                continue
+            xn = (u - cx) / fx
+            yn = (v - cy) / fy
+            # samples along the ray over [d - trunc, d + trunc]
+            for k in range(3):
+                z = d + (k - 1) * trunc
+                if z <= 0:
+                    continue
+                px = xn * z
+                py = yn * z
+                wx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * z + t[0]
+                wy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * z + t[1]
+                wz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * z + t[2]
+                if n >= out.shape[0]:
+                    return out[:n]
+                out[n, 0] = int(math.floor(wx / bs))
+                out[n, 1] = int(math.floor(wy / bs))
+                out[n, 2] = int(math.floor(wz / bs))
+                n += 1
+    return out[:n]
+
+
+@njit(cache=True)
+def _allocate(coords, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt):
+    """Insert the blocks of ``coords[start:]`` that are missing (duplicates are fine) and list each
+    block seen at ``frame`` once in ``touched``. Stops early when the pool or the hash table is
+    full. Returns (next index, n_blocks, n_free, nt)."""
+    capacity = block_xyz.shape[0]
+    for i in range(start, coords.shape[0]):
+        key = _pack(coords[i, 0], coords[i, 1], coords[i, 2])
+        s = _find(keys, vals, key)
+        if s < 0:
+            if n_free > 0:
+                n_free -= 1
+                s = free[n_free]
+            elif n_blocks < capacity and 2 * (n_blocks + 1) <= keys.shape[0]:
+                s = n_blocks
+                n_blocks += 1
+            else:
+                return i, n_blocks, n_free, nt
+            _insert(keys, vals, key, s)
+            block_xyz[s, 0] = coords[i, 0]
+            block_xyz[s, 1] = coords[i, 1]
+            block_xyz[s, 2] = coords[i, 2]
+            last_seen[s] = -1
+        if last_seen[s] != frame:
+            last_seen[s] = frame
+            touched[nt] = s
+            nt += 1
+    return coords.shape[0], n_blocks, n_free, nt
+
+
+@njit(parallel=True, cache=True)
+def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, depth, valid, color, cls, prob,
+               pix_unc, K, R_cw, t_cw, voxel, trunc, max_weight):
+    """Projective TSDF update of every voxel of the given blocks. R_cw, t_cw map world -> camera."""
+    H, W = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    for bi in prange(slots.shape[0]):
+        s = slots[bi]
+        ox = block_xyz[s, 0] * B
+        oy = block_xyz[s, 1] * B
+        oz = block_xyz[s, 2] * B
+        for i in range(B3):
+            vx = (ox + (i % B) + 0.5) * voxel
+            vy = (oy + ((i // B) % B) + 0.5) * voxel
+            vz = (oz + i // (B * B) + 0.5) * voxel
+            cxw = R_cw[0, 0] * vx + R_cw[0, 1] * vy + R_cw[0, 2] * vz + t_cw[0]
+            cyw = R_cw[1, 0] * vx + R_cw[1, 1] * vy + R_cw[1, 2] * vz + t_cw[1]
+            czw = R_cw[2, 0] * vx + R_cw[2, 1] * vy + R_cw[2, 2] * vz + t_cw[2]
+            if czw <= 1e-6:
+                continue
+            u = int(math.floor(fx * cxw / czw + cx + 0.5))
+            v = int(math.floor(fy * cyw / czw + cy + 0.5))
+            if u < 0 or v < 0 or u >= W or v >= H:
+                continue
+            d = depth[v, u]
+            if d <= 0.0 or not valid[v, u]:
+                continue
+            sdf = d - czw
+            if sdf < -trunc:
+                continue
+            f = min(1.0, sdf / trunc)
+            w_old = weight[s, i]
+            w_new = w_old + 1.0
+            tsdf[s, i] = (tsdf[s, i] * w_old + f) / w_new
+            weight[s, i] = min(w_new, max_weight)
+            if sdf > trunc:
+                continue  # free space in front of the surface: carve, but no colour or vote
+            a = 1.0 / min(w_new, max_weight)
+            for c in range(3):
+                rgb[s, i, c] = np.uint8(min(255.0, max(0.0, rgb[s, i, c] + (color[v, u, c] - rgb[s, i, c]) * a + 0.5)))
+            # weighted Boyer-Moore vote
+            lab = cls[v, u]
+            p = prob[v, u]
+            if vote[s, i] <= 0.0:
+                label[s, i] = lab
+                vote[s, i] = p
+                conf[s, i] = p
+            elif label[s, i] == lab:
+                vote[s, i] += p
+                conf[s, i] += (p - conf[s, i]) * a
+            else:
+                vote[s, i] -= p
+            unc[s, i] += (pix_unc[v, u] - unc[s, i]) * a
+
+
+@njit(cache=True, inline="always")
+def _voxel(keys, vals, bx, by, bz, ix, iy, iz):
+    """(slot, index) of voxel (ix, iy, iz) relative to block (bx, by, bz), crossing into neighbours."""
+    nbx = bx + ix // B
+    nby = by + iy // B
+    nbz = bz + iz // B
+    s = _find(keys, vals, _pack(nbx, nby, nbz))
+    return s, (ix % B) + B * (iy % B) + B * B * (iz % B)
+
+
+@njit(cache=True)
+def _extract(slots, block_xyz, keys, vals, tsdf, weight, rgb, label, conf, unc, voxel, min_weight):
+    """Zero crossings of the TSDF along +x, +y, +z from each voxel of ``slots``.
+    Returns arrays xyz (N, 3) f4, rgb (N, 3) u1, label (N,) u1, conf (N,) f4, unc (N,) f4."""
+    cap = 1024
+    xyz = np.empty((cap, 3), np.float32)
+    col = np.empty((cap, 3), np.uint8)
+    lab = np.empty(cap, np.uint8)
+    cf = np.empty(cap, np.float32)
+    un = np.empty(cap, np.float32)
+    n = 0
+    for s in slots:
+        bx, by, bz = block_xyz[s, 0], block_xyz[s, 1], block_xyz[s, 2]
+        for i in range(B3):
+            w0 = weight[s, i]
+            if w0 < min_weight:
+                continue
+            f0 = tsdf[s, i]
+            if abs(f0) >= 1.0:
+                continue
+            ix = i % B
+            iy = (i // B) % B
+            iz = i // (B * B)
+            for axis in range(3):
+                jx = ix + (1 if axis == 0 else 0)
+                jy = iy + (1 if axis == 1 else 0)
+                jz = iz + (1 if axis == 2 else 0)
+                s2, j = _voxel(keys, vals, bx, by, bz, jx, jy, jz)
+                if s2 < 0 or weight[s2, j] < min_weight:
+                    continue
+                f1 = tsdf[s2, j]
+                if (f0 > 0) == (f1 > 0) or abs(f1) >= 1.0:
+                    continue
+                a = f0 / (f0 - f1)
+                if n == cap:
+                    cap *= 2
+                    xyz2 = np.empty((cap, 3), np.float32)
+                    col2 = np.empty((cap, 3), np.uint8)
+                    xyz2[:n] = xyz[:n]
+                    col2[:n] = col[:n]
+                    lab2 = np.empty(cap, np.uint8)
+                    cf2 = np.empty(cap, np.float32)
+                    un2 = np.empty(cap, np.float32)
+                    lab2[:n] = lab[:n]
+                    cf2[:n] = cf[:n]
+                    un2[:n] = un[:n]
+                    xyz, col, lab, cf, un = xyz2, col2, lab2, cf2, un2
+                xyz[n, 0] = ((bx * B + ix + 0.5) + a * (jx - ix)) * voxel
+                xyz[n, 1] = ((by * B + iy + 0.5) + a * (jy - iy)) * voxel
+                xyz[n, 2] = ((bz * B + iz + 0.5) + a * (jz - iz)) * voxel
+                # attributes from the voxel nearer the surface
+                src_s, src_i = (s, i) if a < 0.5 else (s2, j)
+                for c in range(3):
+                    col[n, c] = rgb[src_s, src_i, c]
+                lab[n] = label[src_s, src_i]
+                cf[n] = conf[src_s, src_i]
+                un[n] = unc[src_s, src_i] / math.sqrt(max(weight[src_s, src_i], 1.0))
+                n += 1
+    return xyz[:n], col[:n], lab[:n], cf[:n], un[:n]
+
+
+class TsdfVolume:
+    """A sparse TSDF that grows where the surface is seen and can release what is out of view.
+
+    voxel: edge length (volume units); trunc: truncation distance (default 4 voxels);
+    max_weight caps the running average so the map keeps adapting.
+    """
+
+    def __init__(self, voxel: float, trunc: float | None = None, max_weight: float = 64.0,
+                 min_weight: float = 2.0, capacity: int = 4096):
+        if voxel <= 0:
+            raise ValueError("voxel size must be positive")
+        self.voxel = float(voxel)
+        self.trunc = float(trunc if trunc is not None else 4.0 * voxel)
+        self.max_weight = float(max_weight)
+        self.min_weight = float(min_weight)
+        self.frame = 0
+        self.n_blocks = 0
+        self._free = np.zeros(0, np.int64)
+        self._alloc(capacity)
+
+    # --- storage ----------------------------------------------------------------------------------
+    def _alloc(self, capacity: int) -> None:
+        old = getattr(self, "tsdf", None)
+        n = self.n_blocks
+        fields = {"tsdf": ((B3,), np.float32, 1.0), "weight": ((B3,), np.float32, 0.0),
+                  "rgb": ((B3, 3), np.uint8, 0), "label": ((B3,), np.uint8, 0), "vote": ((B3,), np.float32, 0.0),
+                  "conf": ((B3,), np.float32, 0.0), "unc": ((B3,), np.float32, 0.0),
+                  "block_xyz": ((3,), np.int64, 0), "last_seen": ((), np.int64, -1)}
+        for name, (shape, dtype, fill) in fields.items():
+            arr = np.full((capacity, *shape), fill, dtype)
+            if old is not None:
+                arr[:n] = getattr(self, name)[:n]
+            setattr(self, name, arr)
+        self.capacity = capacity
+        self._rehash()
+
+    def _rehash(self) -> None:
+        """Rebuild the hash table from the live blocks (after growth or release)."""
+        size = 1 << max(10, int(math.ceil(math.log2(max(self.capacity, 1) * 2 + 1))))
+        self.keys = np.full(size, -1, np.int64)
+        self.vals = np.full(size, -1, np.int64)
+        live = self.live_slots()
+        _rebuild(self.keys, self.vals, self.block_xyz, live)
+
+    def live_slots(self) -> np.ndarray:
+        free = np.zeros(self.n_blocks, bool)
+        free[self._free[self._free < self.n_blocks]] = True
+        return np.flatnonzero(~free).astype(np.int64)
+
+    @property
+    def n_live(self) -> int:
+        return self.n_blocks - len(self._free)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "rgb", "label", "vote", "conf", "unc",
+                                                      "block_xyz", "last_seen", "keys", "vals"))
+
+    # --- the three calls ----------------------------------------------------------------------
+    def integrate(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid=None) -> None:
+        """Fuse one frame. depth (H, W) f4; rgb (H, W, 3) u1; labels (H, W) u1 class ids;
+        prob (H, W) f4 softmax probability of that label; uncertainty (H, W) f4; K 3x3;
+        valid (H, W) bool — pixels to fuse (masked classes and the most uncertain pixels off)."""
+        depth = np.ascontiguousarray(depth, np.float32)
+        valid = np.ones(depth.shape, np.bool_) if valid is None else np.ascontiguousarray(valid, np.bool_)
+        K = np.asarray(K, np.float64)
+        T = np.asarray(T_world_cam, np.float64)
+        R, t = T[:3, :3].copy(), T[:3, 3].copy()
+        coords = _touched_blocks(depth, valid, K, R, t, self.voxel, self.trunc, 1)
+        self.frame += 1
+        touched = np.empty(len(coords), np.int64)
+        i, nt, n_free = 0, 0, len(self._free)
+        while True:
+            i, self.n_blocks, n_free, nt = _allocate(coords, i, self.keys, self.vals, self.block_xyz,
+                                                     self.last_seen, self.frame, self.n_blocks, self._free,
+                                                     n_free, touched, nt)
+            if i == len(coords):
+                break
+            self._free = self._free[:n_free]
+            self._alloc(2 * self.capacity)  # grow the pool and the hash table, then go on
+        self._free = self._free[:n_free]
+        slots = touched[:nt]
+        R_cw = R.T.copy()
+        t_cw = -R_cw @ t
+        _integrate(slots, self.block_xyz, self.tsdf, self.weight, self.rgb, self.label, self.vote, self.conf,
+                   self.unc, depth, valid, np.ascontiguousarray(rgb, np.uint8), np.ascontiguousarray(labels, np.uint8),
+                   np.ascontiguousarray(prob, np.float32), np.ascontiguousarray(uncertainty, np.float32), K, R_cw,
+                   t_cw, self.voxel, self.trunc, self.max_weight)
+
+    def extract(self, slots: np.ndarray | None = None) -> Points:
+        """Surface points of the given blocks (default: all live blocks)."""
+        slots = self.live_slots() if slots is None else np.asarray(slots, np.int64)
+        out = _extract(slots, self.block_xyz, self.keys, self.vals, self.tsdf, self.weight, self.rgb, self.label,
+                       self.conf, self.unc, self.voxel, self.min_weight)
+        return Points(*out)
+
+    def finalize(self, idle_frames: int) -> Points:
+        """Extract and release the blocks not seen in the last ``idle_frames`` frames."""
+        live = self.live_slots()
+        old = live[self.last_seen[live] < self.frame - idle_frames]
+        if not len(old):
+            return Points.empty()
+        pts = self.extract(old)
+        self.tsdf[old] = 1.0
+        self.weight[old] = 0.0
+        self.rgb[old] = 0
+        self.label[old] = 0
+        self.vote[old] = 0.0
+        self.conf[old] = 0.0
+        self.unc[old] = 0.0
+        self.last_seen[old] = -1
+        self._free = np.concatenate([self._free, old])
+        self._rehash()
+        return pts
+
+
+@njit(cache=True)
+def _rebuild(keys, vals, block_xyz, live):
+    for s in live:
+        _insert(keys, vals, _pack(block_xyz[s, 0], block_xyz[s, 1], block_xyz[s, 2]), s)

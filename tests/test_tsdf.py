@@ -1,0 +1,146 @@
+"""The numba TSDF against a pure-numpy reference of the same maths, and its surface extraction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reeffield.tsdf import B, TsdfVolume
+
+
+def plane_frame(H=48, W=64, f=50.0, depth=2.0, tilt=0.0):
+    """A camera looking at a plane: z = depth + tilt * x_cam (camera frame)."""
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    xn = (u - K[0, 2]) / f
+    d = depth / (1 - tilt * xn)
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[..., 0] = (u * 4) % 256
+    rgb[..., 1] = 100
+    rgb[..., 2] = (v * 5) % 256
+    return d.astype(np.float32), rgb, K
+
+
+def reference_blocks(depth, K, T, voxel, trunc):
+    """Blocks within trunc of the surface each pixel sees (the same rule, in numpy)."""
+    H, W = depth.shape
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    out = set()
+    for dz in (-trunc, 0.0, trunc):
+        z = depth + dz
+        ok = (depth > 0) & (z > 0)
+        pts = (rays[ok] * z[ok, None]) @ T[:3, :3].T + T[:3, 3]
+        out |= set(map(tuple, np.floor(pts / (voxel * B)).astype(int).tolist()))
+    return out
+
+
+def reference_tsdf(vol: TsdfVolume, frames):
+    """Dense numpy TSDF over the same voxels, same allocation and update rules."""
+    blocks = {}
+    idx = np.arange(B ** 3)
+    local = np.stack([idx % B, (idx // B) % B, idx // (B * B)], 1)
+    for depth, K, T in frames:
+        touched = reference_blocks(depth, K, T, vol.voxel, vol.trunc)
+        for b in touched:
+            blocks.setdefault(b, [np.ones(B ** 3), np.zeros(B ** 3)])
+        R, t = T[:3, :3], T[:3, 3]
+        for b in touched:
+            tsdf, weight = blocks[b]
+            centres = (np.array(b)[None] * B + local + 0.5) * vol.voxel
+            cam = (centres - t) @ R
+            z = cam[:, 2]
+            u = np.floor(K[0, 0] * cam[:, 0] / z + K[0, 2] + 0.5).astype(int)
+            v = np.floor(K[1, 1] * cam[:, 1] / z + K[1, 2] + 0.5).astype(int)
+            ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < depth.shape[1]) & (v < depth.shape[0])
+            d = np.zeros_like(z)
+            d[ok] = depth[v[ok], u[ok]]
+            sdf = d - z
+            upd = ok & (d > 0) & (sdf >= -vol.trunc)
+            f = np.minimum(1.0, sdf / vol.trunc)
+            w_new = weight + 1
+            blocks[b] = [np.where(upd, (tsdf * weight + f) / w_new, tsdf),
+                         np.where(upd, np.minimum(w_new, vol.max_weight), weight)]
+    return blocks
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.3])
+def test_matches_numpy_reference(tilt):
+    vol = TsdfVolume(voxel=0.05)
+    frames = []
+    for k in range(3):
+        depth, rgb, K = plane_frame(tilt=tilt)
+        T = np.eye(4)
+        T[:3, 3] = (0.05 * k, 0.02 * k, 0.0)
+        lab = np.full(depth.shape, 5, np.uint8)
+        vol.integrate(depth, rgb, lab, np.full(depth.shape, 0.9, np.float32), np.zeros_like(depth), K, T)
+        frames.append((depth, K, T))
+    ref = reference_tsdf(vol, frames)
+    slots = vol.live_slots()
+    assert len(slots) == len(ref) > 10
+    for s in slots:
+        tsdf, weight = ref[tuple(vol.block_xyz[s])]
+        assert np.allclose(vol.weight[s], weight, atol=1e-6)
+        assert np.allclose(vol.tsdf[s], tsdf, atol=1e-5)
+
+
+def test_plane_is_extracted_where_it_is():
+    depth, rgb, K = plane_frame(H=96, W=128, f=100.0, depth=2.0)
+    vol = TsdfVolume(voxel=0.02)
+    for k in range(4):
+        T = np.eye(4)
+        T[0, 3] = 0.03 * k
+        vol.integrate(depth, rgb, np.full(depth.shape, 17, np.uint8), np.full(depth.shape, 0.8, np.float32),
+                      np.full(depth.shape, 0.1, np.float32), K, T)
+    pts = vol.extract()
+    assert len(pts) > 1000
+    assert np.abs(pts.xyz[:, 2] - 2.0).max() < 0.2 * vol.voxel
+    # the extent seen by the first camera (x in camera coordinates at depth 2)
+    half_w = 2.0 * (128 - 1) / 2 / 100.0
+    assert pts.xyz[:, 0].min() > -half_w - 2 * vol.voxel
+    assert pts.xyz[:, 0].max() < half_w + 0.09 + 2 * vol.voxel
+    assert set(np.unique(pts.label)) == {17}
+    assert np.allclose(pts.confidence, 0.8, atol=1e-5)
+
+
+def test_votes_follow_the_majority():
+    depth, rgb, K = plane_frame()
+    vol = TsdfVolume(voxel=0.05)
+    ones = np.ones(depth.shape, np.float32)
+    for lab in (9, 5, 5, 9, 5):
+        vol.integrate(depth, rgb, np.full(depth.shape, lab, np.uint8), ones, 0 * ones, K, np.eye(4))
+    pts = vol.extract()
+    assert (pts.label == 5).mean() > 0.99
+
+
+def test_masked_pixels_are_not_fused():
+    depth, rgb, K = plane_frame()
+    valid = np.zeros(depth.shape, bool)
+    valid[:, : depth.shape[1] // 2] = True
+    vol = TsdfVolume(voxel=0.05)
+    for _ in range(3):
+        vol.integrate(depth, rgb, np.zeros(depth.shape, np.uint8), np.ones_like(depth), 0 * depth, K, np.eye(4), valid)
+    pts = vol.extract()
+    assert len(pts) and pts.xyz[:, 0].max() < 0.1
+
+
+def test_finalize_releases_blocks_and_keeps_points():
+    depth, rgb, K = plane_frame()
+    vol = TsdfVolume(voxel=0.05, capacity=16)  # small pool: forces growth
+    args = (np.zeros(depth.shape, np.uint8), np.ones_like(depth), 0 * depth, K)
+    for k in range(3):
+        vol.integrate(depth, rgb, *args[:3], K, np.eye(4))
+    before = len(vol.extract())
+    T = np.eye(4)
+    T[0, 3] = 50.0  # far away: the first blocks are no longer seen
+    for _ in range(3):
+        vol.integrate(depth, rgb, *args[:3], K, T)
+    live_before = vol.n_live
+    released = vol.finalize(idle_frames=2)
+    assert abs(len(released) - before) <= before * 0.05
+    assert vol.n_live < live_before
+    # released slots are reused, not grown
+    cap = vol.capacity
+    T[0, 3] = -50.0
+    vol.integrate(depth, rgb, *args[:3], K, T)
+    assert vol.capacity == cap
