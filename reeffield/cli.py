@@ -100,5 +100,78 @@ def synth(
         console.print(f"wrote {out}/dive.mp4 and its ground truth in {out}/gt", highlight=False)
 
 
+@app.command("map")
+def map_(
+    videos: Annotated[list[Path], typer.Argument(help="The dive video; several chapter files play as one dive.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Point cloud to write (reef.ply); the other outputs go next to it.")],
+    preset: Annotated[str, typer.Option(help="fast, balanced or paper (the paper's settings).")] = "balanced",
+    start: Annotated[Optional[str], typer.Option(help="Start of the survey (seconds or m:ss).")] = None,
+    end: Annotated[Optional[str], typer.Option(help="End of the survey (seconds or m:ss).")] = None,
+    rate: Annotated[Optional[float], typer.Option(help="Frames per second fed to depth/pose (overrides the preset).")] = None,
+    camera: Annotated[Optional[str], typer.Option(help="Camera profile name or FILE.json (default: HERO10 Linear in housing).")] = None,
+    voxel: Annotated[Optional[float], typer.Option(help="Voxel size in the map's units (default: from scene depth).")] = None,
+    depth_model: Annotated[Optional[str], typer.Option(help="Depth/pose model: manifest name or .onnx path.")] = None,
+    segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads for inference (default: all cores).")] = None,
+    force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
+) -> None:
+    """Turn a dive video into a semantic 3D point cloud (PLY), a trajectory and a run record."""
+    with user_errors():
+        from .config import preset as get_preset
+        from .config import with_overrides
+        from .pipeline import run
+
+        cfg = with_overrides(get_preset(preset), **{
+            "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
+            "fusion.voxel": voxel, "depth.model": depth_model, "segment.model": segment_model,
+            "device": device, "threads": threads})
+        with progress_bar("mapping") as bar:
+            task = bar.add_task("frames", total=None)
+            result = run(cfg, videos, out, force=force,
+                         progress=lambda stage, k, n: bar.update(task, completed=k, total=n))
+        r = result.record
+        console.print(f"wrote {result.paths['ply']} ({r['points']:,} points, {r['units']}), "
+                      f"{r['frames']['with_pose']} poses, {r['realtime_factor']:.2f}x real time", highlight=False)
+        for w in r["warnings"]:
+            console.print(f"[yellow]warning:[/] {w}", highlight=False)
+
+
+@app.command()
+def models() -> None:
+    """List installed models: kind, classes, size, sha256 check, and the available providers."""
+    with user_errors():
+        from rich.table import Table
+
+        from .models import available_providers, models_dir, read_manifest, resolve
+
+        manifest = read_manifest()
+        table = Table(title=f"models in {models_dir()}")
+        for col in ("name", "kind", "input", "classes / window", "MB", "sha256"):
+            table.add_column(col)
+        for name, entry in sorted(manifest["models"].items()):
+            try:
+                info = resolve(name)
+                detail = (f"{len(info.classes)} classes" if info.kind == "segment" else f"window {info.window}, "
+                          f"{info.depth_units}")
+                table.add_row(name, info.kind, "x".join(map(str, info.input_size)), detail,
+                              f"{info.path.stat().st_size / 1e6:.1f}", "[green]ok[/]")
+            except ReeffieldError as e:
+                table.add_row(name, entry.get("kind", "?"), "", "", "", f"[red]{e.message}[/]")
+        Console().print(table)
+        typer.echo("providers: " + ", ".join(available_providers()))
+
+
+@app.command()
+def info(video: Annotated[Path, typer.Argument(help="A video file.")]) -> None:
+    """Duration, frame rate, size, codec and telemetry streams of a video."""
+    with user_errors():
+        from .video import probe
+
+        v = probe(video)
+        typer.echo(f"{v.path.name}: {v.width}x{v.height}, {v.fps:.3f} fps, {v.frames} frames, "
+                   f"{v.duration_s:.1f} s, codec {v.codec}")
+
+
 if __name__ == "__main__":
     app()

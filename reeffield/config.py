@@ -1,0 +1,90 @@
+"""Options of each stage as frozen dataclasses, and the presets (fast / balanced / paper).
+
+Every field has a default from the paper or from measurement (bench/); ``reef.run.json`` echoes the
+whole configuration back, so a map always says how it was made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    start: str | None = None  # seconds or m:ss into the dive
+    end: str | None = None
+    camera: str = "hero10-linear-housing"  # a camera profile name or a JSON file
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    model: str = "depthpose"  # manifest name or .onnx path
+    rate_fps: float = 7.5  # frames per second of video fed to the depth-pose network
+    stride: int | None = None  # window step in frames (None: N-1, windows share one frame)
+    drop_uncertain: float = 0.35  # per frame, this fraction of the most uncertain pixels is not fused
+    max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    model: str = "segment"
+    every: int = 2  # every k-th depth frame is a keyframe: segmented, then fused
+    patch: tuple[int, int] | None = None  # source patch (W, H) in video pixels; None: the model's
+    overlap: float | None = None
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    voxel: float | None = None  # voxel edge in the map's units; None: scene depth x voxel_per_depth
+    voxel_per_depth: float = 1.0 / 200.0
+    trunc_voxels: float = 4.0
+    idle_frames: int = 40  # fused frames after which a block out of view is finalised and released
+    drop_uncertain_points: float = 0.2  # fraction of the most uncertain points dropped at the end
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    video: VideoConfig = field(default_factory=VideoConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    device: str = "auto"
+    threads: int | None = None
+    preset: str = "balanced"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    # tracking at 5 fps, one full-frame segmentation tile every second depth frame
+    "fast": MapConfig(depth=DepthConfig(rate_fps=5.0), segment=SegmentConfig(every=2, patch=(100000, 100000)),
+                      preset="fast"),
+    # the default: 7.5 fps tracking, fusing (and segmenting) every second depth frame
+    "balanced": MapConfig(preset="balanced"),
+    # the paper's settings: SfM frames at 20 fps, 800x500 segmentation patches
+    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0), segment=SegmentConfig(every=4, patch=(800, 500)),
+                       preset="paper"),
+}
+
+
+def preset(name: str) -> MapConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise InputError(f"unknown preset '{name}'", f"use one of: {', '.join(PRESETS)}") from None
+
+
+def with_overrides(cfg: MapConfig, **kw) -> MapConfig:
+    """Apply CLI overrides given as dotted names, e.g. ``depth.rate_fps=10``; None means keep."""
+    for key, value in kw.items():
+        if value is None:
+            continue
+        if "." not in key:
+            cfg = replace(cfg, **{key: value})
+            continue
+        section, name = key.split(".")
+        cfg = replace(cfg, **{section: replace(getattr(cfg, section), **{name: value})})
+    return cfg

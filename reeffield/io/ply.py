@@ -1,0 +1,147 @@
+"""Semantic point clouds as binary little-endian PLY, streamed to disk.
+
+Vertex layout (DESIGN.md): ``x y z`` float32, ``red green blue`` uchar, ``scalar_class`` uchar,
+``scalar_confidence`` float32 — CloudCompare loads ``scalar_*`` as scalar fields. Header comments
+carry the units, the reeffield version and the class table (``class <id> <name> #rrggbb``).
+
+:class:`PlyStreamWriter` appends points to a temporary file as they are finalised (memory does not
+grow with the dive), keeps a histogram of their uncertainty, and on ``close`` writes the final file
+without the most uncertain fraction, atomically.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..classes import ClassTable
+from ..errors import InputError, OutputError
+from ..tsdf import Points
+
+VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+                   ("scalar_class", "u1"), ("scalar_confidence", "<f4")])
+_RECORD = np.dtype(VERTEX.descr + [("uncertainty", "<f4")])
+
+
+def _records(points: Points, dtype=_RECORD) -> np.ndarray:
+    rec = np.empty(len(points), dtype)
+    rec["x"], rec["y"], rec["z"] = points.xyz[:, 0], points.xyz[:, 1], points.xyz[:, 2]
+    rec["red"], rec["green"], rec["blue"] = points.rgb[:, 0], points.rgb[:, 1], points.rgb[:, 2]
+    rec["scalar_class"] = points.label
+    rec["scalar_confidence"] = points.confidence
+    if "uncertainty" in dtype.names:
+        rec["uncertainty"] = points.uncertainty
+    return rec
+
+
+def header(n: int, units: str, version: str, classes: ClassTable, comments=()) -> bytes:
+    lines = ["ply", "format binary_little_endian 1.0", f"comment reeffield {version}", f"comment units {units}"]
+    lines += [f"comment {c}" for c in comments]
+    lines += [f"comment class {c.id} {c.name.replace(' ', '_')} {c.hex}" for c in classes]
+    lines += [f"element vertex {n}", "property float x", "property float y", "property float z",
+              "property uchar red", "property uchar green", "property uchar blue", "property uchar scalar_class",
+              "property float scalar_confidence", "end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+class PlyStreamWriter:
+    """Append point batches; ``close()`` drops the ``drop_fraction`` most uncertain points and
+    renames the finished file onto ``path``. ``abort()`` leaves nothing behind."""
+
+    def __init__(self, path: str | Path, units: str, version: str, classes: ClassTable, drop_fraction: float = 0.2):
+        self.path = Path(path)
+        self.units, self.version, self.classes = units, version, classes
+        self.drop_fraction = drop_fraction
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".points", dir=self.path.parent)
+        except OSError as e:
+            raise OutputError(f"cannot write next to {self.path} ({e.strerror})", "choose a writable --out") from None
+        self._tmp = Path(tmp)
+        self._f = os.fdopen(fd, "wb")
+        self.count = 0
+        self._unc = []  # a sample of uncertainties for the drop threshold (bounded)
+        self._rng = np.random.default_rng(0)
+
+    def append(self, points: Points) -> None:
+        if not len(points):
+            return
+        self._f.write(_records(points).tobytes())
+        self.count += len(points)
+        u = points.uncertainty
+        if len(u) > 2000:
+            u = self._rng.choice(u, 2000, replace=False)
+        self._unc.append(u.astype(np.float32))
+        if sum(len(x) for x in self._unc) > 400_000:  # keep the sample bounded
+            allu = np.concatenate(self._unc)
+            self._unc = [self._rng.choice(allu, 200_000, replace=False)]
+
+    def threshold(self) -> float:
+        if not self._unc or self.drop_fraction <= 0:
+            return np.inf
+        return float(np.quantile(np.concatenate(self._unc), 1.0 - self.drop_fraction))
+
+    def close(self, comments=()) -> int:
+        """Write the final PLY; returns the number of points kept."""
+        self._f.close()
+        thr = self.threshold()
+        kept = 0
+        chunk = 1 << 20
+        with open(self._tmp, "rb") as src:
+            for _ in range(0, self.count, chunk):
+                rec = np.frombuffer(src.read(chunk * _RECORD.itemsize), _RECORD)
+                kept += int((rec["uncertainty"] <= thr).sum())
+        fd, final_tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
+        try:
+            with os.fdopen(fd, "wb") as out, open(self._tmp, "rb") as src:
+                out.write(header(kept, self.units, self.version, self.classes,
+                                 [*comments, f"dropped the {100 * self.drop_fraction:.0f}% most uncertain points"]))
+                for _ in range(0, self.count, chunk):
+                    rec = np.frombuffer(src.read(chunk * _RECORD.itemsize), _RECORD)
+                    keep = rec[rec["uncertainty"] <= thr]
+                    out.write(np.ascontiguousarray(keep[list(VERTEX.names)]).astype(VERTEX).tobytes())
+            os.chmod(final_tmp, 0o644)
+            os.replace(final_tmp, self.path)
+        finally:
+            if os.path.exists(final_tmp):
+                os.unlink(final_tmp)
+            self._tmp.unlink(missing_ok=True)
+        return kept
+
+    def abort(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+        self._tmp.unlink(missing_ok=True)
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, dict]:
+    """Read a reeffield PLY -> (vertex records with VERTEX fields, header info: units, classes)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"point cloud not found: {path}", "check the path") from None
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply") or end < 0:
+        raise InputError(f"{path} is not a PLY file", "give a cloud written by reeffield map")
+    head = data[:end].decode("ascii", "replace").splitlines()
+    info = {"units": "model units", "classes": []}
+    n = 0
+    for line in head:
+        parts = line.split()
+        if line.startswith("comment units "):
+            info["units"] = line[len("comment units "):]
+        elif line.startswith("comment class "):
+            cid, name, hexcol = parts[2], parts[3], parts[4]
+            info["classes"].append({"id": int(cid), "name": name.replace("_", " "),
+                                    "color": [int(hexcol[i:i + 2], 16) for i in (1, 3, 5)]})
+        elif line.startswith("element vertex"):
+            n = int(parts[2])
+    if "format binary_little_endian" not in "\n".join(head):
+        raise InputError(f"{path} is not a binary little-endian PLY", "give a cloud written by reeffield map")
+    body = data[end + len(b"end_header\n"):]
+    if len(body) < n * VERTEX.itemsize:
+        raise InputError(f"{path} is truncated ({len(body)} bytes for {n} points)", "write the cloud again")
+    return np.frombuffer(body, VERTEX, count=n), info

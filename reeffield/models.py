@@ -1,0 +1,234 @@
+"""Models: the manifest, sha256 checks, one ONNX session factory, and the contract check.
+
+A model is found by name in a manifest (``models/manifest.json`` shipped inside the package, or
+the folder in ``$REEFFIELD_MODELS``) or given as a path to an ``.onnx`` file. Before a session is
+made, the file's sha256 must match its manifest entry and the graph must honour the contract in
+DESIGN.md (names, ranks, dtypes, metadata); otherwise it is refused with one clear message.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .classes import ClassTable
+from .errors import ModelError
+
+log = logging.getLogger("reeffield")
+
+REQUIRED_KEYS = ("reeffield.kind", "reeffield.schema", "reeffield.input_size", "reeffield.license",
+                 "reeffield.trained_on")
+KIND_KEYS = {
+    "depthpose": ("reeffield.window", "reeffield.intrinsics", "reeffield.depth_units"),
+    "segment": ("reeffield.classes", "reeffield.patch", "reeffield.overlap"),
+}
+
+
+def models_dir() -> Path:
+    env = os.environ.get("REEFFIELD_MODELS")
+    if env:
+        return Path(env)
+    from importlib.resources import files
+
+    return Path(str(files("reeffield") / "models"))
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_manifest(folder: Path | None = None) -> dict:
+    folder = folder or models_dir()
+    path = folder / "manifest.json"
+    if not path.exists():
+        return {"schema": 1, "models": {}}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ModelError(f"model manifest {path} is not valid JSON ({e})", "reinstall reeffield") from None
+    data.setdefault("models", {})
+    return data
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a model is, read from its graph: kind, input/output names and shapes, metadata."""
+
+    path: Path
+    kind: str
+    metadata: dict
+    inputs: dict  # name -> (dtype, shape)
+    outputs: dict
+    sha256: str
+    manifest: dict = field(default_factory=dict)
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        w, h = self.metadata["reeffield.input_size"]
+        return int(w), int(h)
+
+    @property
+    def window(self) -> int:
+        return int(self.metadata["reeffield.window"])
+
+    @property
+    def classes(self) -> ClassTable:
+        return ClassTable.from_metadata(self.metadata["reeffield.classes"])
+
+    @property
+    def depth_units(self) -> str:
+        return self.metadata.get("reeffield.depth_units", "relative")
+
+
+def _graph_io(path: Path):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own Fail / InvalidProtobuf types
+        raise ModelError(f"{path.name} is not a loadable ONNX model ({str(e).splitlines()[0][:160]})",
+                         "re-export it with export/onnx_export.py or reinstall reeffield") from None
+    meta = {}
+    for k, v in sess.get_modelmeta().custom_metadata_map.items():
+        try:
+            meta[k] = json.loads(v)
+        except json.JSONDecodeError:
+            meta[k] = v
+    inputs = {i.name: (i.type, list(i.shape)) for i in sess.get_inputs()}
+    outputs = {o.name: (o.type, list(o.shape)) for o in sess.get_outputs()}
+    return meta, inputs, outputs
+
+
+def _refuse(path: Path, what: str) -> ModelError:
+    return ModelError(f"{path.name} breaks the reeffield model contract: {what}",
+                      "export it with export/onnx_export.py (see DESIGN.md, 'ONNX model contract')")
+
+
+def _fits(shape: list, expected: list) -> bool:
+    """Fixed dims must equal the expected ones; symbolic (named) dims fit anything."""
+    return all(not isinstance(s, int) or s == e for s, e in zip(shape, expected))
+
+
+def check_contract(path: Path, meta: dict, inputs: dict, outputs: dict, expect_kind: str | None) -> str:
+    missing = [k for k in REQUIRED_KEYS if k not in meta]
+    if missing:
+        raise _refuse(path, f"metadata lacks {', '.join(missing)}")
+    kind = meta["reeffield.kind"]
+    if kind not in KIND_KEYS:
+        raise _refuse(path, f"unknown kind '{kind}'")
+    if expect_kind and kind != expect_kind:
+        raise ModelError(f"{path.name} is a {kind} model, not a {expect_kind} model",
+                         f"give a {expect_kind} model for this option")
+    if meta["reeffield.schema"] != 1:
+        raise _refuse(path, f"schema {meta['reeffield.schema']} (this reeffield reads schema 1)")
+    missing = [k for k in KIND_KEYS[kind] if k not in meta]
+    if missing:
+        raise _refuse(path, f"metadata lacks {', '.join(missing)}")
+    W, H = meta["reeffield.input_size"]
+
+    def need(table, name, dtype, rank, side):
+        if name not in table:
+            raise _refuse(path, f"no {side} named '{name}' (has {', '.join(table) or 'none'})")
+        t, shape = table[name]
+        if t != dtype:
+            raise _refuse(path, f"{side} '{name}' is {t}, expected {dtype}")
+        if len(shape) != rank:
+            raise _refuse(path, f"{side} '{name}' has rank {len(shape)}, expected {rank}")
+        return shape
+
+    if kind == "depthpose":
+        N = int(meta["reeffield.window"])
+        if N < 2:
+            raise _refuse(path, f"window {N} < 2")
+        shape = need(inputs, "frames", "tensor(uint8)", 5, "input")
+        if not _fits(shape[1:], [N, H, W, 3]):
+            raise _refuse(path, f"input 'frames' is {shape}, expected [B, {N}, {H}, {W}, 3]")
+        need(outputs, "depth", "tensor(float)", 4, "output")
+        need(outputs, "pose", "tensor(float)", 4, "output")
+        if "uncertainty" in outputs:
+            need(outputs, "uncertainty", "tensor(float)", 4, "output")
+        if meta["reeffield.depth_units"] not in ("relative", "metres"):
+            raise _refuse(path, f"depth_units '{meta['reeffield.depth_units']}'")
+    else:
+        shape = need(inputs, "image", "tensor(uint8)", 4, "input")
+        if not _fits(shape[1:], [H, W, 3]):
+            raise _refuse(path, f"input 'image' is {shape}, expected [B, {H}, {W}, 3]")
+        out = need(outputs, "probs", "tensor(float)", 4, "output")
+        C = len(meta["reeffield.classes"])
+        if isinstance(out[1], int) and out[1] != C:
+            raise _refuse(path, f"'probs' has {out[1]} channels but the class table has {C}")
+        try:
+            ClassTable.from_metadata(meta["reeffield.classes"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise _refuse(path, f"class table is malformed ({e})") from None
+    return kind
+
+
+def resolve(name_or_path: str, kind: str | None = None) -> ModelInfo:
+    """A model by manifest name (``depthpose``, ``segment``, ...) or by path, checked."""
+    manifest = read_manifest()
+    entry = {}
+    p = Path(name_or_path)
+    if p.suffix == ".onnx" or p.exists():
+        path = p
+        if not path.exists():
+            raise ModelError(f"model file not found: {path}", "check the path")
+        # a file that sits in the models folder is checked against its manifest entry too
+        for e in manifest["models"].values():
+            if e.get("file") == path.name and path.parent.resolve() == models_dir().resolve():
+                entry = e
+    else:
+        entry = manifest["models"].get(name_or_path)
+        if entry is None:
+            known = ", ".join(sorted(manifest["models"])) or "none installed"
+            raise ModelError(f"no model named '{name_or_path}'", f"installed models: {known}; or give a .onnx path")
+        path = models_dir() / entry["file"]
+        if not path.exists():
+            raise ModelError(f"model file {path} is missing", "reinstall reeffield")
+    digest = sha256(path)
+    if entry and entry.get("sha256") != digest:
+        raise ModelError(f"{path.name} fails its sha256 check (the file differs from the one shipped)",
+                         "reinstall reeffield, or pass the file by path if you changed it on purpose")
+    meta, inputs, outputs = _graph_io(path)
+    found = check_contract(path, meta, inputs, outputs, kind)
+    return ModelInfo(path, found, meta, inputs, outputs, digest, entry)
+
+
+def available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+def create_session(info: ModelInfo, device: str = "auto", threads: int | None = None):
+    """The one place sessions are made. device: auto (CUDA when onnxruntime has it), cpu, cuda.
+    Warns when CUDA was asked for but the session runs on the CPU."""
+    import onnxruntime as ort
+
+    if device not in ("auto", "cpu", "cuda"):
+        raise ModelError(f"unknown device '{device}'", "use auto, cpu or cuda")
+    have = available_providers()
+    providers = ["CPUExecutionProvider"]
+    if device in ("auto", "cuda") and "CUDAExecutionProvider" in have:
+        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.intra_op_num_threads = threads or os.cpu_count() or 1
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    sess = ort.InferenceSession(str(info.path), so, providers=providers)
+    if device == "cuda" and "CUDAExecutionProvider" not in sess.get_providers():
+        warnings.warn(f"CUDA was asked for but {info.path.name} runs on the CPU "
+                      f"(onnxruntime providers: {', '.join(have)}); install onnxruntime-gpu instead of onnxruntime",
+                      RuntimeWarning, stacklevel=2)
+    return sess

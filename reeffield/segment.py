@@ -1,0 +1,101 @@
+"""Tiled benthic segmentation with probability averaging (DESIGN.md contract).
+
+The frame (already undistorted) is cut into overlapping patches of the model's source patch size
+(``reeffield.patch``, in pixels of the full frame), each patch is resized to the network input,
+and the softmax probabilities are resized back and averaged where patches overlap. Work happens on
+a canvas scaled so that a patch is about the network's input size, so a full-HD frame is never
+processed at full resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .models import ModelInfo
+
+
+def tile_starts(length: int, patch: int, overlap: float) -> list[int]:
+    """Start offsets of patches of size ``patch`` covering [0, length) with at least ``overlap``
+    (fraction) overlap; the last patch ends exactly at ``length``."""
+    if patch >= length:
+        return [0]
+    step = max(1, int(patch * (1.0 - overlap)))
+    n = int(math.ceil((length - patch) / step)) + 1
+    if n == 1:
+        return [0]
+    return [int(round(i * (length - patch) / (n - 1))) for i in range(n)]
+
+
+@dataclass
+class Segmentation:
+    """labels (H, W) u1 class ids; prob (H, W) f4 the probability of that class."""
+
+    labels: np.ndarray
+    prob: np.ndarray
+
+
+class Segmenter:
+    """Segments undistorted frames of one size (``frame_size`` = video W, H).
+
+    ``canvas_size`` is the size frames should be handed in at: the full frame scaled so that one
+    source patch is at most the network's input. ``__call__`` tiles that canvas.
+    """
+
+    def __init__(self, info: ModelInfo, session, frame_size: tuple[int, int], patch: tuple[int, int] | None = None,
+                 overlap: float | None = None, batch: int = 4):
+        self.info = info
+        self.session = session
+        self.input_size = info.input_size
+        W, H = frame_size
+        pw, ph = patch or info.metadata["reeffield.patch"]
+        pw, ph = min(int(pw), W), min(int(ph), H)
+        self.overlap = float(info.metadata["reeffield.overlap"] if overlap is None else overlap)
+        iw, ih = self.input_size
+        scale = min(1.0, iw / pw, ih / ph)
+        self.canvas_size = (max(1, int(round(W * scale))), max(1, int(round(H * scale))))
+        self.patch = (min(self.canvas_size[0], int(round(pw * scale))), min(self.canvas_size[1], int(round(ph * scale))))
+        self.ids = info.classes.ids
+        self.batch = batch
+        self.calls = 0
+
+    def tiles(self) -> list[tuple[int, int]]:
+        cw, ch = self.canvas_size
+        return [(x, y) for y in tile_starts(ch, self.patch[1], self.overlap)
+                for x in tile_starts(cw, self.patch[0], self.overlap)]
+
+    def probabilities(self, canvas: np.ndarray) -> np.ndarray:
+        """Canvas RGB (ch, cw, 3) u1 -> probabilities (C, ch, cw), averaged where tiles overlap."""
+        ch, cw = canvas.shape[:2]
+        if (cw, ch) != self.canvas_size:
+            raise ValueError(f"canvas is {cw}x{ch}, expected {self.canvas_size}")
+        pw, ph = self.patch
+        iw, ih = self.input_size
+        C = len(self.ids)
+        acc = np.zeros((C, ch, cw), np.float32)
+        cnt = np.zeros((ch, cw), np.float32)
+        boxes = self.tiles()
+        for b0 in range(0, len(boxes), self.batch):
+            chunk = boxes[b0:b0 + self.batch]
+            x = np.stack([cv2.resize(canvas[y:y + ph, x0:x0 + pw], (iw, ih), interpolation=cv2.INTER_LINEAR)
+                          for x0, y in chunk])
+            probs = self.session.run(["probs"], {"image": x})[0]
+            self.calls += 1
+            for (x0, y), p in zip(chunk, probs):
+                back = cv2.resize(p.transpose(1, 2, 0), (pw, ph), interpolation=cv2.INTER_LINEAR)
+                acc[:, y:y + ph, x0:x0 + pw] += back.reshape(ph, pw, C).transpose(2, 0, 1)
+                cnt[y:y + ph, x0:x0 + pw] += 1.0
+        return acc / cnt[None]
+
+    def __call__(self, canvas: np.ndarray, out_size: tuple[int, int]) -> Segmentation:
+        """Labels and probabilities at ``out_size`` (W, H), e.g. the depth map's size."""
+        probs = self.probabilities(canvas)
+        W, H = out_size
+        if probs.shape[1:] != (H, W):
+            probs = cv2.resize(probs.transpose(1, 2, 0), (W, H), interpolation=cv2.INTER_LINEAR)
+            probs = probs.reshape(H, W, -1).transpose(2, 0, 1)
+        best = probs.argmax(0)
+        return Segmentation(self.ids[best], np.take_along_axis(probs, best[None], 0)[0].astype(np.float32))

@@ -1,0 +1,183 @@
+"""Video input: probing, time windows, processing rate, several chapter files as one dive.
+
+Frames are streamed, never all in memory, and never subsampled by seeking (a seek costs
+0.3–1 s): unwanted frames are skipped with ``grab()``. OpenCV decodes BGR; frames leave this
+module as RGB uint8 ``(H, W, 3)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+log = logging.getLogger("reeffield")
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    path: Path
+    width: int
+    height: int
+    fps: float
+    frames: int
+    codec: str
+
+    @property
+    def duration_s(self) -> float:
+        return self.frames / self.fps if self.fps > 0 else 0.0
+
+
+def probe(path: str | Path) -> VideoInfo:
+    """Size, rate, frame count and codec of a video; one clear error for anything unusable."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"video not found: {path}", "check the path")
+    if path.is_dir():
+        raise InputError(f"{path} is a folder, not a video", "give the video file (e.g. GX010001.MP4)")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path} is empty (0 bytes)", "copy the video from the camera again")
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise InputError(f"{path} is not a readable video", "give an MP4/MOV file as written by the camera")
+        width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        fourcc = int(cap.get(cv2.CAP_PROP_FOURCC) or 0)
+        codec = "".join(chr((fourcc >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00 ") or "unknown"
+        ok = cap.grab()
+    finally:
+        cap.release()
+    if not ok or width <= 0 or height <= 0:
+        raise InputError(f"{path} has no decodable video frames", "is it a video? try playing it")
+    if fps <= 0 or not math.isfinite(fps):
+        raise InputError(f"{path} does not say its frame rate", "re-export it with a constant frame rate")
+    return VideoInfo(path, width, height, fps, frames, codec)
+
+
+def parse_time(text: str | float | None) -> float | None:
+    """'90', '90.5', '1:30', '1:02:03' -> seconds."""
+    if text is None or text == "":
+        return None
+    if isinstance(text, (int, float)):
+        return float(text)
+    m = re.fullmatch(r"\s*(?:(\d+):)?(?:(\d+):)?(\d+(?:\.\d*)?)\s*", str(text))
+    if not m:
+        raise InputError(f"cannot read the time '{text}'", "give seconds (95) or m:ss (1:35)")
+    parts = [p for p in m.groups() if p is not None]
+    seconds = 0.0
+    for p in parts:
+        seconds = seconds * 60 + float(p)
+    return seconds
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame: index in the whole dive, time in seconds from the dive's start, RGB."""
+
+    index: int
+    t: float
+    rgb: np.ndarray
+
+
+@dataclass
+class Dive:
+    """One or more chapter files of the same recording, played back to back."""
+
+    chapters: list[VideoInfo]
+    start_s: float = 0.0
+    end_s: float | None = None
+    stats: dict = field(default_factory=dict)
+
+    @classmethod
+    def open(cls, paths, start=None, end=None) -> Dive:
+        paths = [Path(p) for p in paths]
+        if not paths:
+            raise InputError("no video given", "reeffield map GX010001.MP4 --out reef.ply")
+        chapters = [probe(p) for p in paths]
+        first = chapters[0]
+        for c in chapters[1:]:
+            if (c.width, c.height) != (first.width, first.height) or abs(c.fps - first.fps) > 0.01:
+                raise InputError(f"{c.path.name} is {c.width}x{c.height} at {c.fps:g} fps but {first.path.name} is "
+                                 f"{first.width}x{first.height} at {first.fps:g} fps",
+                                 "chapters of one dive must come from the same recording")
+        dive = cls(chapters)
+        total = dive.duration_s
+        s = parse_time(start) or 0.0
+        e = parse_time(end)
+        if s < 0 or s >= total:
+            raise InputError(f"--start {s:g} s is outside the video ({total:.1f} s long)", "choose a start inside it")
+        if e is not None and (e <= s or e > total + 1e-6):
+            raise InputError(f"--end {e:g} s is outside the window [{s:g}, {total:.1f}] s",
+                             "choose an end after the start and inside the video")
+        dive.start_s, dive.end_s = s, e
+        return dive
+
+    @property
+    def fps(self) -> float:
+        return self.chapters[0].fps
+
+    @property
+    def width(self) -> int:
+        return self.chapters[0].width
+
+    @property
+    def height(self) -> int:
+        return self.chapters[0].height
+
+    @property
+    def duration_s(self) -> float:
+        return sum(c.duration_s for c in self.chapters)
+
+    @property
+    def window_s(self) -> float:
+        return (self.end_s if self.end_s is not None else self.duration_s) - self.start_s
+
+    def expected_frames(self, step: int) -> int:
+        return int(math.ceil(self.window_s * self.fps / step))
+
+    def frames(self, step: int = 1) -> Iterator[Frame]:
+        """Every ``step``-th frame inside [start, end), across chapters; skipped frames are grabbed,
+        not decoded into RGB, and never reached by seeking."""
+        first = int(round(self.start_s * self.fps))
+        last = int(round(self.end_s * self.fps)) if self.end_s is not None else None
+        k = 0  # frame index in the whole dive
+        decoded = grabbed = 0
+        for chapter in self.chapters:
+            if k + chapter.frames <= first:
+                k += chapter.frames  # the window starts in a later chapter
+                continue
+            cap = cv2.VideoCapture(str(chapter.path))
+            if first - k > 150:
+                # one seek to the start of the window (skipping by seeking is what we never do)
+                cap.set(cv2.CAP_PROP_POS_FRAMES, first - k)
+                k += int(cap.get(cv2.CAP_PROP_POS_FRAMES))
+            try:
+                while True:
+                    if last is not None and k >= last:
+                        return
+                    want = k >= first and (k - first) % step == 0
+                    if not cap.grab():
+                        break
+                    if want:
+                        ok, bgr = cap.retrieve()
+                        if not ok:
+                            break
+                        decoded += 1
+                        yield Frame(k, k / self.fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                    else:
+                        grabbed += 1
+                    k += 1
+            finally:
+                cap.release()
+                self.stats.update(decoded=decoded, grabbed=grabbed)

@@ -1,0 +1,127 @@
+"""`reeffield map` end to end on tiny graphs with known outputs (no torch, no network)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from plyfile import PlyData
+from typer.testing import CliRunner
+
+from reeffield.cli import app
+from reeffield.io.ply import read_ply
+from reeffield.io.trajectory import read_tum
+
+from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
+
+runner = CliRunner()
+D = 2.0  # depth of the plane
+STEP = 0.1  # sideways step of the camera per depth frame
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("map")
+    W, H = 32, 24
+    lm = np.zeros((H, W), np.int64)
+    lm[:, :4] = 1  # the leftmost columns are "fish": masked out of the cloud
+    return {
+        "dir": d,
+        "video": write_clip(d / "clip.mp4", frames=60),  # 2 s at 30 fps
+        "camera": pinhole_json(d / "cam.json"),
+        "dp": depthpose_graph(d / "dp.onnx", N=3, W=W, H=H, depth=D, step=(STEP, 0.0, 0.0), uncertainty=False),
+        "dp_unc": depthpose_graph(d / "dp_unc.onnx", N=3, W=W, H=H, depth=D, step=(STEP, 0.0, 0.0)),
+        "seg": segment_graph(d / "seg.onnx", W=W, H=H, class_ids=(5, 9), label_map=lm),
+    }
+
+
+def _map(s, out, *extra):
+    return runner.invoke(app, ["map", str(s["video"]), "--out", str(out), "--camera", str(s["camera"]),
+                               "--depth-model", str(s["dp"]), "--segment-model", str(s["seg"]), "--rate", "10",
+                               *extra])
+
+
+def test_plane_and_straight_line(setup):
+    out = setup["dir"] / "reef.ply"
+    r = _map(setup, out)
+    assert r.exit_code == 0, r.output
+    # trajectory: 20 frames at 10 fps, each a STEP further along the camera's x axis
+    times, poses = read_tum(out.with_suffix(".trajectory.txt"))
+    assert len(times) == 20
+    assert np.allclose(np.diff(times), 0.1, atol=1e-6)
+    assert np.allclose(poses[:, :3, 3], np.stack([STEP * np.arange(20), 0 * times, 0 * times], 1), atol=1e-5)
+    assert np.allclose(poses[:, :3, :3], np.eye(3), atol=1e-6)
+    # the cloud is the plane z = D, spanning what the cameras saw (less the masked and dropped columns)
+    v, info = read_ply(out)
+    xyz = np.stack([v["x"], v["y"], v["z"]], 1)
+    assert len(xyz) > 500
+    assert np.abs(xyz[:, 2] - D).max() < 0.01
+    assert set(np.unique(v["scalar_class"])) == {5}  # sand only: fish masked out
+    run = json.loads(out.with_suffix(".run.json").read_text())
+    fx = run["model_camera"]["fx"]
+    cx = run["model_camera"]["cx"]
+    # every 2nd depth frame is fused (x = 0, 0.2, ..., 1.8) and a surface needs two observations, so
+    # the cloud starts where the 2nd fused view's first kept column (4 fish columns masked) looks,
+    # and ends where the last-but-one fused view's last column looks
+    x_left_masked = 2 * STEP + (4 - 0.5 - cx) / fx * D
+    x_right = 16 * STEP + (32 - 0.5 - cx) / fx * D
+    voxel = run["voxel"]
+    assert xyz[:, 0].min() > x_left_masked - 2 * voxel and xyz[:, 0].min() < x_left_masked + 3 * voxel
+    assert xyz[:, 0].max() < x_right + 2 * voxel and xyz[:, 0].max() > x_right - 4 * voxel
+    assert run["frames"]["with_pose"] == 20 and run["frames"]["fused"] == 10
+    assert info["units"] == "model units"
+
+
+def test_most_uncertain_pixels_are_not_fused(setup):
+    """The graph's uncertainty grows with the column: the right 35% of every frame stay out."""
+    out = setup["dir"] / "unc.ply"
+    r = runner.invoke(app, ["map", str(setup["video"]), "--out", str(out), "--camera", str(setup["camera"]),
+                            "--depth-model", str(setup["dp_unc"]), "--segment-model", str(setup["seg"]),
+                            "--rate", "10"])
+    assert r.exit_code == 0, r.output
+    v, _ = read_ply(out)
+    run = json.loads(out.with_suffix(".run.json").read_text())
+    fx, cx = run["model_camera"]["fx"], run["model_camera"]["cx"]
+    last_kept = 18 * STEP + (0.65 * 32 - 0.5 - cx) / fx * D
+    assert v["x"].max() < last_kept + 2 * run["voxel"]
+    assert np.abs(v["z"] - D).max() < 0.01
+
+
+def test_ply_reads_in_plyfile(setup):
+    out = setup["dir"] / "reef2.ply"
+    assert _map(setup, out).exit_code == 0
+    ply = PlyData.read(str(out))
+    names = [p.name for p in ply["vertex"].properties]
+    assert names == ["x", "y", "z", "red", "green", "blue", "scalar_class", "scalar_confidence"]
+    assert any("class 5 sand" in c for c in ply.comments)
+    assert any(c.startswith("units") for c in ply.comments)
+    conf = np.asarray(ply["vertex"]["scalar_confidence"])
+    assert np.all((conf > 0.5) & (conf <= 1.0))
+
+
+def test_ply_reads_in_open3d_when_installed(setup):
+    o3d = pytest.importorskip("open3d")
+    out = setup["dir"] / "reef3.ply"
+    assert _map(setup, out).exit_code == 0
+    pcd = o3d.t.io.read_point_cloud(str(out))
+    assert pcd.point.positions.shape[0] == len(read_ply(out)[0])
+
+
+def test_refuses_to_overwrite(setup):
+    out = setup["dir"] / "again.ply"
+    assert _map(setup, out).exit_code == 0
+    before = out.read_bytes()
+    r = _map(setup, out)
+    assert r.exit_code == 1 and "already exists" in r.output and "--force" in r.output
+    assert out.read_bytes() == before
+    assert _map(setup, out, "--force").exit_code == 0
+
+
+def test_no_partial_outputs_after_a_failure(setup, tmp_path):
+    bad = depthpose_graph(tmp_path / "bad.onnx", frames_dtype=__import__("onnx").TensorProto.FLOAT)
+    out = tmp_path / "reef.ply"
+    r = runner.invoke(app, ["map", str(setup["video"]), "--out", str(out), "--camera", str(setup["camera"]),
+                            "--depth-model", str(bad), "--segment-model", str(setup["seg"])])
+    assert r.exit_code == 1 and "contract" in r.output
+    assert list(tmp_path.iterdir()) == [bad]
