@@ -166,11 +166,20 @@ def models() -> None:
 def info(video: Annotated[Path, typer.Argument(help="A video file.")]) -> None:
     """Duration, frame rate, size, codec and telemetry streams of a video."""
     with user_errors():
+        from .telemetry import read_telemetry
         from .video import probe
 
         v = probe(video)
         typer.echo(f"{v.path.name}: {v.width}x{v.height}, {v.fps:.3f} fps, {v.frames} frames, "
                    f"{v.duration_s:.1f} s, codec {v.codec}")
+        tel = read_telemetry([video], [v.duration_s])
+        cam = ", ".join(x for x in (tel.camera, tel.firmware and f"firmware {tel.firmware}",
+                                    tel.lens and f"lens {tel.lens}",
+                                    tel.stabilization and f"stabilisation {tel.stabilization}") if x)
+        typer.echo(f"camera: {cam or 'unknown'}")
+        typer.echo(f"telemetry: {tel.summary()}")
+        for w in tel.warnings:
+            console.print(f"[yellow]warning:[/] {w}", highlight=False)
 
 
 if __name__ == "__main__":

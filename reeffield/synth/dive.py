@@ -34,6 +34,7 @@ from ..errors import InputError, OutputError
 from ..io.atomic import atomic_dir
 from ..io.cover_csv import cover_rows, format_cover
 from ..io.trajectory import tum_line
+from . import gpmf
 from .fish import FishSchool, screen_boxes
 from .path import CameraPath, PathParams, gravity_in_camera
 from .render import Optics, render_frame
@@ -62,6 +63,7 @@ class DiveSpec:
     marker_side_m: float = 0.15
     codec: str = "h264"  # h264 (ffmpeg libx264) or mp4v (OpenCV)
     crf: int = 18
+    telemetry: bool = True  # embed a GoPro-style gpmd track (GRAV, ACCL) and udta camera info
     scene: SceneParams = field(default_factory=SceneParams)
     path: PathParams = field(default_factory=PathParams)
     optics: Optics = field(default_factory=Optics)
@@ -371,7 +373,7 @@ class VideoSink:
             cmd = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
                    "-s", f"{width}x{height}", "-r", f"{fps}", "-i", "-", "-c:v", "libx264", "-preset", "veryfast",
                    "-crf", str(crf), "-pix_fmt", "yuv420p", "-threads", "2", "-fflags", "+bitexact",
-                   "-flags:v", "+bitexact", "-map_metadata", "-1", "-movflags", "+faststart", str(path)]
+                   "-flags:v", "+bitexact", "-map_metadata", "-1", str(path)]
             self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
         else:
             self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
@@ -407,6 +409,21 @@ class VideoSink:
             self.writer.release()
 
 
+def _embed_telemetry(video: Path, dive: Dive, gravity: list[np.ndarray]) -> None:
+    """GRAV (one sample per frame) and ACCL in one-second payloads, as a HERO10 in Linear mode."""
+    fps = dive.spec.fps
+    per = max(1, int(round(fps)))
+    g = np.asarray(gravity)
+    payloads, durations = [], []
+    for k in range(0, len(g), per):
+        chunk = g[k:k + per]
+        payloads.append(gpmf.gravity_payload(chunk))
+        durations.append(len(chunk) / fps)
+    rect = dive.camera.rectified()
+    hfov = float(np.degrees(2 * np.arctan(rect.width / 2 / rect.fx)))
+    gpmf.add_gpmf_track(video, payloads, durations, gpmf.udta_gpmf("HERO10 Black (reeffield synth)", "L", hfov, "N"))
+
+
 def write_dive(spec: DiveSpec, out_dir: str | Path, force: bool = False, progress: Progress | None = None) -> Path:
     """Render ``spec`` into ``out_dir`` (see the module docstring). Returns the folder."""
     dive = Dive(spec)
@@ -416,7 +433,7 @@ def write_dive(spec: DiveSpec, out_dir: str | Path, force: bool = False, progres
         (gt / "depth").mkdir(parents=True)
         (gt / "labels").mkdir()
         sink = VideoSink(tmp / "dive.mp4", dive.camera.width, dive.camera.height, spec.fps, spec.codec, spec.crf)
-        traj, grav = [], ["frame,t,gx,gy,gz\n"]
+        traj, grav, grav_vectors = [], ["frame,t,gx,gy,gz\n"], []
         try:
             for k in range(dive.n_frames):
                 rgb, depth, labels, T = dive.render(k)
@@ -424,6 +441,7 @@ def write_dive(spec: DiveSpec, out_dir: str | Path, force: bool = False, progres
                 t = dive.time(k)
                 traj.append(tum_line(t, T))
                 g = gravity_in_camera(T)
+                grav_vectors.append(g)
                 grav.append(f"{k},{t:.6f},{g[0]:.9f},{g[1]:.9f},{g[2]:.9f}\n")
                 if k % spec.gt_every == 0:
                     cv2.imwrite(str(gt / "depth" / f"{k:06d}.tiff"), depth,
@@ -435,6 +453,8 @@ def write_dive(spec: DiveSpec, out_dir: str | Path, force: bool = False, progres
         except BaseException:
             sink.abort()
             raise
+        if spec.telemetry:
+            _embed_telemetry(tmp / "dive.mp4", dive, grav_vectors)
         (gt / "trajectory.txt").write_text("".join(traj))
         (gt / "gravity.csv").write_text("".join(grav))
         (gt / "intrinsics.json").write_text(json.dumps({**dive.camera.to_dict(), "fps": spec.fps}, indent=2))
