@@ -110,6 +110,9 @@ def map_(
     rate: Annotated[Optional[float], typer.Option(help="Frames per second fed to depth/pose (overrides the preset).")] = None,
     camera: Annotated[Optional[str], typer.Option(help="Camera profile name or FILE.json (default: HERO10 Linear in housing).")] = None,
     voxel: Annotated[Optional[float], typer.Option(help="Voxel size in the map's units (default: from scene depth).")] = None,
+    scale: Annotated[Optional[float], typer.Option(help="Multiply the map by this factor (model units to metres).")] = None,
+    transect_length: Annotated[Optional[float], typer.Option(help="Metres of transect tape in view: scales the map.")] = None,
+    markers: Annotated[Optional[float], typer.Option(help="Side (m) of the ArUco DICT_4X4_50 markers on the reef: scales the map.")] = None,
     depth_model: Annotated[Optional[str], typer.Option(help="Depth/pose model: manifest name or .onnx path.")] = None,
     segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
@@ -124,7 +127,8 @@ def map_(
 
         cfg = with_overrides(get_preset(preset), **{
             "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
-            "fusion.voxel": voxel, "depth.model": depth_model, "segment.model": segment_model,
+            "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
+            "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
             "device": device, "threads": threads})
         with progress_bar("mapping") as bar:
             task = bar.add_task("frames", total=None)

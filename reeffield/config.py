@@ -45,11 +45,27 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class ScaleConfig:
+    factor: float | None = None  # multiply the map by this (model units -> metres)
+    transect_length_m: float | None = None  # the tape's visible extent, metres
+    marker_size_m: float | None = None  # side of the black square of the ArUco markers, metres
+
+
+@dataclass(frozen=True)
+class OrthoConfig:
+    cell_m: float = 0.05  # grid cell when the map is metric
+    cell_per_depth: float = 1.0 / 40.0  # otherwise: this fraction of the median scene depth
+    top_fraction: float = 0.3  # the highest fraction of each cell's points vote
+
+
+@dataclass(frozen=True)
 class MapConfig:
     video: VideoConfig = field(default_factory=VideoConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    scale: ScaleConfig = field(default_factory=ScaleConfig)
+    ortho: OrthoConfig = field(default_factory=OrthoConfig)
     device: str = "auto"
     threads: int | None = None
     preset: str = "balanced"

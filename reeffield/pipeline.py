@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from . import __version__
@@ -33,6 +34,14 @@ from .io.ply import PlyStreamWriter
 from .io.trajectory import format_tum
 from .models import create_session, resolve
 from .segment import Segmenter
+from .classes import TRANSECT_LINE
+from .gravity import Levelling, from_gravity, from_plane, heading
+from .io.cover_csv import write_cover
+from .io.ply import read_ply
+from .io.report import ortho_panels, report_html, write_png
+from .ortho import cover, enclosed_holes, group_cover, ortho_grid
+from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
+from .telemetry import read_telemetry
 from .tsdf import TsdfVolume
 from .video import Dive
 
@@ -46,13 +55,16 @@ def output_paths(out: Path) -> dict[str, Path]:
     """Every artifact of a run, keyed by role (one table, as Open3D's pipeline keeps)."""
     out = Path(out)
     stem = out.with_suffix("")
-    return {"ply": out, "trajectory": Path(f"{stem}.trajectory.txt"), "run": Path(f"{stem}.run.json")}
+    return {"ply": out, "trajectory": Path(f"{stem}.trajectory.txt"), "cover": Path(f"{stem}.cover.csv"),
+            "ortho": Path(f"{stem}.ortho.png"), "report": Path(f"{stem}.report.html"),
+            "markers": Path(f"{stem}.markers.json"), "run": Path(f"{stem}.run.json")}
 
 
 @dataclass
 class StageTimer:
     seconds: dict = field(default_factory=lambda: {k: 0.0 for k in
-                                                   ("decode", "depth_pose", "segmentation", "fusion", "writing")})
+                                                   ("decode", "depth_pose", "segmentation", "fusion", "scale", "levelling",
+                                                    "writing", "ortho")})
 
     @contextmanager
     def __call__(self, stage: str):
@@ -71,6 +83,41 @@ def load_camera(spec: str, width: int, height: int) -> Camera:
                              "(another aspect ratio)", "give --camera FILE.json for this video mode")
         cam = cam.scaled(width, height)
     return cam
+
+
+class Fuser:
+    """Masked frames into a TSDF; finalised points stream to ``sink`` (a callable taking Points).
+
+    The voxel size is fixed at the first frame: given, or the frame's median depth times
+    ``voxel_per_depth`` (relative units carry no metric voxel size).
+    """
+
+    def __init__(self, cfg, sink, timer: StageTimer | None = None):
+        self.cfg = cfg
+        self.sink = sink
+        self.timer = timer or StageTimer()
+        self.volume: TsdfVolume | None = None
+        self.fused = 0
+
+    def add(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid) -> None:
+        with self.timer("fusion"):
+            if self.volume is None:
+                voxel = self.cfg.voxel or float(np.median(depth[valid])) * self.cfg.voxel_per_depth
+                self.volume = TsdfVolume(voxel, self.cfg.trunc_voxels * voxel)
+            self.volume.integrate(depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid)
+            self.fused += 1
+            pts = self.volume.finalize(self.cfg.idle_frames) if self.fused % 10 == 0 else None
+        if pts is not None:
+            with self.timer("writing"):
+                self.sink(pts)
+
+    def close(self) -> None:
+        if self.volume is None:
+            return
+        with self.timer("fusion"):
+            rest = self.volume.extract()
+        with self.timer("writing"):
+            self.sink(rest)
 
 
 @dataclass
@@ -104,6 +151,10 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     step = max(1, int(round(dive.fps / cfg.depth.rate_fps)))
     n_expected = dive.expected_frames(step)
     warnings_: list[str] = []
+    telemetry = read_telemetry([c.path for c in dive.chapters], [c.duration_s for c in dive.chapters])
+    warnings_ += telemetry.warnings
+    markers = MarkerDetector(camera, depth_adapter.camera) if cfg.scale.marker_size_m else None
+    observations = MarkerObservations()
 
     def frames():
         it = dive.frames(step)
@@ -115,15 +166,17 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
                     return
                 rgb = depth_adapter(f.rgb)
                 keyframe = n % cfg.segment.every == 0
-                canvas = seg_adapter(f.rgb) if keyframe else None
+                payload = (seg_adapter(f.rgb), f.rgb if markers is not None else None) if keyframe else None
             n += 1
             progress("frames", n, n_expected)
-            yield f.index, f.t, rgb, canvas
+            yield f.index, f.t, rgb, payload
 
     writer = PlyStreamWriter(paths["ply"], units, __version__, classes, cfg.fusion.drop_uncertain_points)
-    volume: TsdfVolume | None = None
+    writer.keep_classes = {TRANSECT_LINE}
+    fuser = Fuser(cfg.fusion, writer.append, timer)
+    depths_seen: list[float] = []
     trajectory: list[DepthFrame] = []
-    fused = skipped_empty = 0
+    skipped_empty = 0
     try:
         stream = estimator.run(frames())
         while True:
@@ -134,37 +187,59 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             trajectory.append(df)
             if df.payload is None:
                 continue
+            canvas, full = df.payload
             with timer("segmentation"):
-                seg = segmenter(df.payload, dp_info.input_size)
-            pts = None
-            with timer("fusion"):
-                valid = fusion_mask(df, seg.labels, in_cloud, cfg)
-                if not valid.any():
-                    skipped_empty += 1
-                    continue
-                if volume is None:
-                    voxel = cfg.fusion.voxel or float(np.median(df.depth[valid])) * cfg.fusion.voxel_per_depth
-                    volume = TsdfVolume(voxel, cfg.fusion.trunc_voxels * voxel)
-                volume.integrate(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, K, df.T_world_cam, valid)
-                fused += 1
-                if fused % 10 == 0:
-                    pts = volume.finalize(cfg.fusion.idle_frames)
-            if pts is not None:
-                with timer("writing"):
-                    writer.append(pts)
-        if volume is None:
+                seg = segmenter(canvas, dp_info.input_size)
+            if markers is not None:
+                with timer("scale"):
+                    markers(full, df.depth, df.T_world_cam, observations)
+            valid = fusion_mask(df, seg.labels, in_cloud, cfg)
+            if not valid.any():
+                skipped_empty += 1
+                continue
+            fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, K, df.T_world_cam, valid)
+            depths_seen.append(float(np.median(df.depth[valid])))
+        if fuser.volume is None:
             raise InputError("no frame could be fused (every pixel was masked or had no depth)",
                              "check that the video shows the reef; try --start/--end on the survey part")
-        with timer("fusion"):
-            rest = volume.extract()
+        fuser.close()
+        volume = fuser.volume
+        fused = fuser.fused
+        poses = np.stack([d.T_world_cam for d in trajectory])
+        times = np.array([d.t for d in trajectory])
+        with timer("levelling"):
+            level = level_map(poses, times, telemetry, writer.sample_xyz)
+            R = level.R
+            scale, scale_source = find_scale(cfg, writer.class_points(TRANSECT_LINE) @ R.T, observations)
+            metric = metric or scale_source is not None
+            units = "metres" if metric else "model units"
+            writer.units = units
         with timer("writing"):
-            writer.append(rest)
-            kept = writer.close([f"voxel {volume.voxel:.6g} {units}"])
-            times = [d.t for d in trajectory]
-            write_text_atomic(paths["trajectory"], format_tum(times, [d.T_world_cam for d in trajectory]))
+            kept = writer.close([f"voxel {volume.voxel * scale:.6g} {units}", f"up +z ({level.source})",
+                                 f"scale {scale:.6g} ({scale_source or 'none: relative units'})"],
+                                transform=(scale * R, np.zeros(3)))
+            poses_out = poses.copy()
+            poses_out[:, :3, :3] = R @ poses[:, :3, :3]
+            poses_out[:, :3, 3] = scale * poses[:, :3, 3] @ R.T
+            write_text_atomic(paths["trajectory"], format_tum(times, poses_out))
     except BaseException:
         writer.abort()
         raise
+    with timer("ortho"):
+        cell = cfg.ortho.cell_m if metric else float(np.median(depths_seen)) * cfg.ortho.cell_per_depth
+        vertices, _ = read_ply(paths["ply"])
+        xyz = np.stack([vertices["x"], vertices["y"], vertices["z"]], 1)
+        rgb = np.stack([vertices["red"], vertices["green"], vertices["blue"]], 1)
+        grid = ortho_grid(xyz, rgb, np.asarray(vertices["scalar_class"]), cell, cfg.ortho.top_fraction)
+        holes = enclosed_holes(grid.occupied)
+        rows = cover(grid, classes)
+        write_cover(paths["cover"], rows, metric)
+        panels = ortho_panels(grid, classes, units)
+        write_png(paths["ortho"], panels)
+    if markers is not None:
+        centres = {int(i): (scale * R @ c).tolist() for i, c in observations.centres().items()}
+        write_text_atomic(paths["markers"], json.dumps({"units": units, "markers": centres,
+                                                        "detections": len(observations)}, indent=2))
     if skipped_empty:
         warnings_.append(f"{skipped_empty} keyframes had nothing to fuse (all masked)")
     if len(trajectory) < n_expected - 1:
@@ -177,7 +252,14 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         "config": cfg.to_dict(), "camera": camera.to_dict(), "model_camera": depth_adapter.camera.to_dict(),
         "models": {"depthpose": {"path": str(dp_info.path), "sha256": dp_info.sha256},
                    "segment": {"path": str(seg_info.path), "sha256": seg_info.sha256}},
-        "units": units, "voxel": volume.voxel, "frame_step": step,
+        "units": units, "voxel": volume.voxel * scale, "frame_step": step,
+        "levelling": {"source": level.source, "spread_deg": level.spread_deg, "R": R.tolist()},
+        "scale": {"factor": scale, "source": scale_source},
+        "telemetry": {"camera": telemetry.camera, "firmware": telemetry.firmware, "lens": telemetry.lens,
+                      "stabilization": telemetry.stabilization, "streams": telemetry.summary()},
+        "ortho": {"cell": cell, "shape": list(grid.shape), "origin": list(grid.origin),
+                  "occupied_cells": int(grid.occupied.sum()), "hole_cells": int(holes.sum())},
+        "cover": [r.__dict__ for r in rows], "cover_groups": group_cover(rows),
         "frames": {"expected": n_expected, "with_pose": len(trajectory), "fused": fused,
                    "depth_windows": estimator.windows_run, "segmentation_calls": segmenter.calls},
         "points": kept, "timings_s": timer.seconds, "wall_s": wall,
@@ -185,7 +267,37 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         "warnings": warnings_, "machine": f"{platform.machine()} {platform.system()}",
     }
     write_text_atomic(paths["run"], json.dumps(record, indent=2) + "\n")
+    facts = {"video": ", ".join(c.path.name for c in dive.chapters), "window": f"{dive.start_s:.1f}–{dive.start_s + dive.window_s:.1f} s",
+             "preset": cfg.preset, "frames with a pose": len(trajectory), "frames fused": fused,
+             "points": kept, "units": units, "levelled by": level.source,
+             "scale": f"{scale:.4g} ({scale_source or 'none'})", "ortho cell": f"{cell:.3g} {units}",
+             "holes (cells)": int(holes.sum()), "wall time": f"{wall:.1f} s ({record['realtime_factor']:.2f}x real time)",
+             "reeffield": __version__}
+    area_units = "m²" if metric else "model units²"
+    ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))
+    write_text_atomic(paths["report"], report_html(png.tobytes(), rows, classes, facts, warnings_, area_units))
     return RunResult(paths, record)
+
+
+def level_map(poses: np.ndarray, times: np.ndarray, telemetry, sample_xyz: np.ndarray) -> Levelling:
+    """+z up: GoPro gravity through the poses, else the dominant plane; then the path along +x."""
+    if telemetry.has_gravity:
+        lev = from_gravity(poses, telemetry.gravity_at(times), times)
+    else:
+        lev = from_plane(sample_xyz.astype(np.float64), poses[:, :3, 3])
+    return Levelling(heading(lev.R, poses[:, :3, 3]) @ lev.R, lev.source, lev.spread_deg)
+
+
+def find_scale(cfg: MapConfig, transect_points: np.ndarray, observations: MarkerObservations):
+    """(factor, source) — markers beat a transect length beats a given factor; (1, None) if none."""
+    sc = cfg.scale
+    if sc.marker_size_m:
+        return scale_from_markers(observations, sc.marker_size_m), f"ArUco markers ({sc.marker_size_m} m)"
+    if sc.transect_length_m:
+        return scale_from_transect(transect_points, sc.transect_length_m), f"transect length ({sc.transect_length_m} m)"
+    if sc.factor:
+        return float(sc.factor), "given factor (--scale)"
+    return 1.0, None
 
 
 def fusion_mask(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray, cfg: MapConfig) -> np.ndarray:

@@ -51,12 +51,14 @@ def test_plane_and_straight_line(setup):
     assert len(times) == 20
     assert np.allclose(np.diff(times), 0.1, atol=1e-6)
     assert np.allclose(poses[:, :3, 3], np.stack([STEP * np.arange(20), 0 * times, 0 * times], 1), atol=1e-5)
-    assert np.allclose(poses[:, :3, :3], np.eye(3), atol=1e-6)
-    # the cloud is the plane z = D, spanning what the cameras saw (less the masked and dropped columns)
+    # levelled by the cloud's plane (no telemetry): the cameras look straight down, +z up
+    assert np.allclose(poses[:, :3, :3], poses[0, :3, :3], atol=1e-6)
+    assert np.allclose(poses[0, :3, 2], [0, 0, -1], atol=1e-6)
+    # the cloud is the plane D below the cameras, spanning what they saw (less masked columns)
     v, info = read_ply(out)
     xyz = np.stack([v["x"], v["y"], v["z"]], 1)
     assert len(xyz) > 500
-    assert np.abs(xyz[:, 2] - D).max() < 0.01
+    assert np.abs(xyz[:, 2] + D).max() < 0.01
     assert set(np.unique(v["scalar_class"])) == {5}  # sand only: fish masked out
     run = json.loads(out.with_suffix(".run.json").read_text())
     fx = run["model_camera"]["fx"]
@@ -71,6 +73,11 @@ def test_plane_and_straight_line(setup):
     assert xyz[:, 0].max() < x_right + 2 * voxel and xyz[:, 0].max() > x_right - 4 * voxel
     assert run["frames"]["with_pose"] == 20 and run["frames"]["fused"] == 10
     assert info["units"] == "model units"
+    assert run["levelling"]["source"] == "dominant plane of the cloud"
+    # the ortho map and cover: all sand
+    assert run["cover"][0]["name"] == "sand" and abs(run["cover"][0]["percent"] - 100) < 1e-6
+    for key in ("cover.csv", "ortho.png", "report.html"):
+        assert out.with_suffix("." + key).exists()
 
 
 def test_most_uncertain_pixels_are_not_fused(setup):
@@ -85,7 +92,7 @@ def test_most_uncertain_pixels_are_not_fused(setup):
     fx, cx = run["model_camera"]["fx"], run["model_camera"]["cx"]
     last_kept = 18 * STEP + (0.65 * 32 - 0.5 - cx) / fx * D
     assert v["x"].max() < last_kept + 2 * run["voxel"]
-    assert np.abs(v["z"] - D).max() < 0.01
+    assert np.abs(v["z"] + D).max() < 0.01
 
 
 def test_ply_reads_in_plyfile(setup):

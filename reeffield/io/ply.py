@@ -64,6 +64,9 @@ class PlyStreamWriter:
         self.count = 0
         self._unc = []  # a sample of uncertainties for the drop threshold (bounded)
         self._rng = np.random.default_rng(0)
+        self.sample_xyz = np.zeros((0, 3), np.float32)  # a bounded sample of positions (levelling)
+        self.kept_by_class: dict[int, list] = {}  # all positions of these classes (bounded)
+        self.keep_classes: set[int] = set()
 
     def append(self, points: Points) -> None:
         if not len(points):
@@ -77,14 +80,29 @@ class PlyStreamWriter:
         if sum(len(x) for x in self._unc) > 400_000:  # keep the sample bounded
             allu = np.concatenate(self._unc)
             self._unc = [self._rng.choice(allu, 200_000, replace=False)]
+        xyz = points.xyz if len(points) <= 5000 else points.xyz[self._rng.choice(len(points), 5000, replace=False)]
+        self.sample_xyz = np.concatenate([self.sample_xyz, xyz])
+        if len(self.sample_xyz) > 400_000:
+            self.sample_xyz = self.sample_xyz[self._rng.choice(len(self.sample_xyz), 200_000, replace=False)]
+        for cid in self.keep_classes:
+            sel = points.xyz[points.label == cid]
+            if len(sel):
+                bucket = self.kept_by_class.setdefault(cid, [])
+                if sum(len(b) for b in bucket) < 2_000_000:
+                    bucket.append(sel.copy())
 
     def threshold(self) -> float:
         if not self._unc or self.drop_fraction <= 0:
             return np.inf
         return float(np.quantile(np.concatenate(self._unc), 1.0 - self.drop_fraction))
 
-    def close(self, comments=()) -> int:
-        """Write the final PLY; returns the number of points kept."""
+    def class_points(self, cid: int) -> np.ndarray:
+        parts = self.kept_by_class.get(cid, [])
+        return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+
+    def close(self, comments=(), transform: tuple[np.ndarray, np.ndarray] | None = None) -> int:
+        """Write the final PLY, positions mapped by ``transform`` = (A 3x3, b) as A p + b;
+        returns the number of points kept."""
         self._f.close()
         thr = self.threshold()
         kept = 0
@@ -100,8 +118,12 @@ class PlyStreamWriter:
                                  [*comments, f"dropped the {100 * self.drop_fraction:.0f}% most uncertain points"]))
                 for _ in range(0, self.count, chunk):
                     rec = np.frombuffer(src.read(chunk * _RECORD.itemsize), _RECORD)
-                    keep = rec[rec["uncertainty"] <= thr]
-                    out.write(np.ascontiguousarray(keep[list(VERTEX.names)]).astype(VERTEX).tobytes())
+                    keep = np.ascontiguousarray(rec[rec["uncertainty"] <= thr][list(VERTEX.names)]).astype(VERTEX)
+                    if transform is not None:
+                        A, b = transform
+                        p = np.stack([keep["x"], keep["y"], keep["z"]], 1).astype(np.float64) @ np.asarray(A).T + b
+                        keep["x"], keep["y"], keep["z"] = p[:, 0], p[:, 1], p[:, 2]
+                    out.write(keep.tobytes())
             os.chmod(final_tmp, 0o644)
             os.replace(final_tmp, self.path)
         finally:

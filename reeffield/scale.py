@@ -1,0 +1,110 @@
+"""Metric scale for maps in model units: a given factor, a transect of known length, or ArUco
+markers of known size that divers drop on the reef.
+
+ArUco corners are found in the full-resolution video frame (before undistortion), undistorted with
+the camera model into the network's pinhole image, lifted with the depth there and moved into the
+world with the frame's pose; a marker's side in model units against its printed size gives the
+scale. Marker centres are kept too: they are the paper's ground markers for spatial accuracy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+from .errors import InputError
+
+
+@dataclass
+class MarkerObservations:
+    """3-D corners (model units, world frame) of every detection, by marker id."""
+
+    corners: dict = field(default_factory=dict)  # id -> list of (4, 3) arrays
+
+    def add(self, marker_id: int, corners_world: np.ndarray) -> None:
+        self.corners.setdefault(int(marker_id), []).append(np.asarray(corners_world, np.float64))
+
+    def side_lengths(self) -> np.ndarray:
+        sides = []
+        for obs in self.corners.values():
+            for c in obs:
+                sides.extend(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1))
+        return np.asarray(sides)
+
+    def centres(self) -> dict[int, np.ndarray]:
+        """Median centre of each marker over its detections."""
+        return {i: np.median([c.mean(axis=0) for c in obs], axis=0) for i, obs in self.corners.items()}
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self.corners.values())
+
+
+class MarkerDetector:
+    """Detect DICT_4X4_50 markers in a distorted full frame and lift their corners to 3-D."""
+
+    def __init__(self, camera: Camera, model_camera: Camera, dictionary: int = cv2.aruco.DICT_4X4_50):
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self.detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(dictionary), params)
+        self.camera = camera
+        self.model_camera = model_camera
+
+    def __call__(self, rgb_full: np.ndarray, depth: np.ndarray, T_world_cam: np.ndarray, obs: MarkerObservations) -> int:
+        gray = cv2.cvtColor(rgb_full, cv2.COLOR_RGB2GRAY)
+        corners, ids, _ = self.detector.detectMarkers(gray)
+        if ids is None:
+            return 0
+        n = 0
+        mc = self.model_camera
+        for c, i in zip(corners, ids.ravel()):
+            uv = c[0].astype(np.float64)
+            xd = (uv[:, 0] - self.camera.cx) / self.camera.fx
+            yd = (uv[:, 1] - self.camera.cy) / self.camera.fy
+            x, y = self.camera.undistort_normalized(xd, yd)
+            u = mc.fx * x + mc.cx
+            v = mc.fy * y + mc.cy
+            d = _bilinear(depth, u, v)
+            if d is None:
+                continue
+            cam = np.stack([x * d, y * d, d], 1)
+            obs.add(i, cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3])
+            n += 1
+        return n
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray):
+    H, W = img.shape
+    if np.any(u < 0) or np.any(v < 0) or np.any(u > W - 1) or np.any(v > H - 1):
+        return None
+    u0 = np.floor(u).astype(int).clip(0, W - 2)
+    v0 = np.floor(v).astype(int).clip(0, H - 2)
+    a = u - u0
+    b = v - v0
+    vals = (img[v0, u0] * (1 - a) * (1 - b) + img[v0, u0 + 1] * a * (1 - b) + img[v0 + 1, u0] * (1 - a) * b
+            + img[v0 + 1, u0 + 1] * a * b)
+    if np.any(vals <= 0):
+        return None
+    return vals
+
+
+def scale_from_markers(obs: MarkerObservations, side_m: float) -> float:
+    sides = obs.side_lengths()
+    if len(sides) < 4:
+        raise InputError(f"--markers {side_m}: no ArUco marker (DICT_4X4_50) was seen well enough to measure",
+                         "check the marker size and dictionary, or scale with --transect-length / --scale")
+    return side_m / float(np.median(sides))
+
+
+def scale_from_transect(points: np.ndarray, length_m: float) -> float:
+    """points (N, 3) of the transect-line class: the robust extent of their principal line."""
+    if len(points) < 20:
+        raise InputError(f"--transect-length {length_m}: the cloud has too few transect-line points ({len(points)})",
+                         "is the tape in view and labelled? otherwise scale with --markers or --scale")
+    c = np.median(points, axis=0)
+    _, _, vt = np.linalg.svd(points - c, full_matrices=False)
+    t = (points - c) @ vt[0]
+    lo, hi = np.quantile(t, [0.005, 0.995])
+    return length_m / float(hi - lo)
