@@ -1,0 +1,150 @@
+"""export/ (torch, CPU, small): training steps reduce the loss, the losses' warping agrees with the
+runtime's geometry, ONNX export passes the contract and matches torch."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from export.geometry import backproject, project, transform, warp  # noqa: E402
+from export.losses import LossWeights, window_loss  # noqa: E402
+from export.nets import DepthPoseNet, Encoder, SegNet, axis_angle_to_matrix, load_imagenet, normalise  # noqa: E402
+from export.onnx_export import (DepthPoseWrapper, SegmentWrapper, depthpose_metadata, export_graph,  # noqa: E402
+                                parity, segment_metadata, set_metadata)
+from reeffield.camera import Camera  # noqa: E402
+from reeffield.models import check_contract, resolve  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+def _K(W=32, H=24, f=30.0):
+    return np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+
+
+def test_warp_agrees_with_runtime_geometry():
+    """Project the target's pixels into the source with export.geometry and with reeffield's
+    numpy camera maths: same pixel coordinates."""
+    H, W = 24, 32
+    K = _K(W, H)
+    rng = np.random.default_rng(0)
+    depth = 2 + rng.random((H, W))
+    T = axis_angle_to_matrix(torch.tensor([[0.02, -0.01, 0.03, 0.1, -0.05, 0.2]], dtype=torch.float64))[0].numpy()
+    # export side: points of the target seen from the source (T maps source -> target)
+    pts = backproject(torch.from_numpy(depth)[None], torch.from_numpy(K)[None])
+    src_pts = transform(torch.from_numpy(np.linalg.inv(T))[None], pts)
+    uv_t, z_t = project(src_pts, torch.from_numpy(K)[None])
+    # runtime side
+    cam = Camera(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    rays = cam.pixel_rays().astype(np.float64).reshape(-1, 3)
+    p = rays * depth.reshape(-1, 1)
+    Ti = np.linalg.inv(T)
+    q = p @ Ti[:3, :3].T + Ti[:3, 3]
+    uv_r = cam.project(q)
+    assert np.allclose(uv_t[0].numpy().T, uv_r, atol=1e-6)
+    assert np.allclose(z_t[0].numpy(), q[:, 2], atol=1e-9)
+
+
+def test_warp_of_a_consistent_pair_is_the_identity_image():
+    """A textured plane seen from two poses: warping the source with true depth and pose gives back
+    the target image (where valid)."""
+    H, W = 48, 64
+    K = _K(W, H, 50.0)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    T = np.eye(4)
+    T[0, 3] = 0.1  # source camera 10 cm to the right of the target... in the target's frame
+    depth = np.full((H, W), 2.0)
+    tex = lambda x, y: 0.5 + 0.25 * np.sin(7 * x) + 0.25 * np.cos(5 * y)  # noqa: E731
+    xt = (u - K[0, 2]) / K[0, 0] * 2.0
+    yt = (v - K[1, 2]) / K[1, 1] * 2.0
+    img_t = tex(xt, yt)
+    img_s = tex(xt + 0.1, yt)  # the source sees the plane shifted by its offset
+    warped, z, d, valid = warp(torch.tensor(img_s)[None, None].float(), torch.tensor(depth)[None].float(),
+                               torch.tensor(depth)[None].float(), torch.tensor(T)[None].float(),
+                               torch.tensor(K)[None].float())
+    m = valid[0].bool().numpy()
+    m[:, -3:] = False
+    assert m.mean() > 0.8
+    assert np.abs(warped[0, 0].numpy()[m] - img_t[m]).max() < 0.02
+
+
+def test_a_few_steps_reduce_the_loss():
+    torch.manual_seed(0)
+    net = DepthPoseNet(3, "light")
+    B, N, H, W = 2, 3, 64, 96
+    rng = np.random.default_rng(0)
+    frames = torch.from_numpy(rng.integers(0, 255, (B, N, H, W, 3), dtype=np.uint8))
+    gt = torch.full((B, N, H, W), 2.5)
+    gt_pose = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 0.0, 0.05, 0.0, 0.0]).expand(B, N - 1, 6))
+    K = torch.tensor(_K(W, H, 60.0), dtype=torch.float32).expand(B, 3, 3)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    w = LossWeights(sup_depth=1.0, sup_pose=10.0)
+    losses = []
+    for _ in range(12):
+        depth, unc, pose = net(normalise(frames))
+        loss, _ = window_loss(frames.float().permute(0, 1, 4, 2, 3) / 255, depth, unc, pose, K, w, gt, gt_pose)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.7 * losses[0]
+
+
+def test_segnet_few_steps_reduce_cross_entropy():
+    torch.manual_seed(0)
+    net = SegNet(3, "light")
+    x = torch.from_numpy(np.random.default_rng(1).integers(0, 255, (4, 64, 96, 3), dtype=np.uint8))
+    y = (x[..., 0] > 127).long() + (x[..., 1] > 127).long()
+    opt = torch.optim.Adam(net.parameters(), 3e-3)
+    first = last = None
+    for _ in range(15):
+        loss = torch.nn.functional.cross_entropy(net(normalise(x)), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first if first is not None else float(loss)
+        last = float(loss)
+    assert last < 0.8 * first
+
+
+def test_export_contract_and_parity(tmp_path):
+    torch.manual_seed(0)
+    N, W, H = 3, 96, 64  # the U-Nets need sides divisible by 32
+    net = DepthPoseNet(N, "light").eval()
+    wrapper = DepthPoseWrapper(net)
+    x = np.random.default_rng(2).integers(0, 255, (2, N, H, W, 3), dtype=np.uint8)
+    path = tmp_path / "dp.onnx"
+    export_graph(wrapper, torch.from_numpy(x), path, "frames", ["depth", "pose", "uncertainty"],
+                 {"frames": {0: "batch"}, "depth": {0: "batch"}, "pose": {0: "batch"}, "uncertainty": {0: "batch"}})
+    set_metadata(path, depthpose_metadata({"size": [W, H], "window": N}, _K(W, H), "test"))
+    assert parity(wrapper, path, [x[:1], x], "frames") < 1e-3
+    info = resolve(str(path), "depthpose")
+    assert info.window == N and info.input_size == (W, H) and "uncertainty" in info.outputs
+
+    seg = SegmentWrapper(SegNet(4, "light").eval())
+    img = np.random.default_rng(3).integers(0, 255, (1, H, W, 3), dtype=np.uint8)
+    spath = tmp_path / "seg.onnx"
+    export_graph(seg, torch.from_numpy(img), spath, "image", ["probs"], {"image": {0: "batch"}, "probs": {0: "batch"}})
+    set_metadata(spath, segment_metadata({"size": [W, H], "class_ids": [5, 9, 13, 17]}, "test", (800, 500), 0.1))
+    assert parity(seg, spath, [img], "image") < 1e-3
+    sinfo = resolve(str(spath), "segment")
+    assert list(sinfo.classes.ids) == [5, 9, 13, 17]
+    import onnxruntime as ort
+
+    probs = ort.InferenceSession(str(spath)).run(None, {"image": img})[0]
+    assert np.allclose(probs.sum(1), 1.0, atol=1e-5)
+
+
+def test_imagenet_weights_load_into_wider_first_conv(tmp_path):
+    enc = Encoder("resnet18", 3)
+    ckpt = tmp_path / "r18.pth"
+    torch.save({k: v for k, v in enc.state_dict().items()}, ckpt)
+    seq = Encoder("resnet18", 9)
+    missing = load_imagenet(seq, ckpt)
+    assert missing == []
+    w = seq.conv1.weight.detach()
+    assert torch.allclose(w[:, :3] * 3, enc.conv1.weight.detach())
