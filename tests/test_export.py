@@ -148,3 +148,58 @@ def test_imagenet_weights_load_into_wider_first_conv(tmp_path):
     assert missing == []
     w = seq.conv1.weight.detach()
     assert torch.allclose(w[:, :3] * 3, enc.conv1.weight.detach())
+
+
+def test_scsfm_converter(tmp_path):
+    from export.convert import ScDispResNet, ScPoseResNet, ScSfmWrapper, convert_scsfm, euler_pose_to_matrix
+
+    torch.manual_seed(0)
+    disp, pose = ScDispResNet(18), ScPoseResNet(18)
+    # their checkpoints carry torchvision's fc layers; a state dict with them must load
+    state = {f"encoder.encoder.fc.{k}": v for k, v in {"weight": torch.zeros(1000, 512), "bias": torch.zeros(1000)}.items()}
+    state.update(disp.state_dict())
+    ckpt = tmp_path / "dispnet_checkpoint.pth.tar"
+    torch.save({"state_dict": state}, ckpt)
+    pckpt = tmp_path / "exp_pose_checkpoint.pth.tar"
+    torch.save({"state_dict": pose.state_dict()}, pckpt)
+    out = tmp_path / "scsfm.onnx"
+    err = convert_scsfm(ckpt, pckpt, out, window=3, size=(128, 64))
+    assert err < 1e-3
+    info = resolve(str(out), "depthpose")
+    assert info.window == 3 and info.depth_units == "relative"
+    # the contract pose is the inverse of what SC-SfMLearner's pose net predicts for (k, k+1)
+    x = torch.randn(1, 3, 3, 64, 128)
+    w = ScSfmWrapper(disp.eval(), pose.eval())
+    frames = torch.from_numpy(np.random.default_rng(4).integers(0, 255, (1, 3, 64, 128, 3), dtype=np.uint8))
+    with torch.no_grad():
+        _, contract_pose = w(frames)
+        xn = ((frames.float() / 255 - 0.45) / 0.225).permute(0, 1, 4, 2, 3)
+        predicted = euler_pose_to_matrix(pose(xn[:, 0], xn[:, 1]))
+    assert torch.allclose(contract_pose[:, 0] @ predicted, torch.eye(4).expand(1, 4, 4), atol=1e-5)
+
+
+def test_euler_pose_matches_the_release_convention():
+    from export.convert import euler_pose_to_matrix
+
+    v = torch.tensor([[0.1, 0.2, 0.3, 0.05, -0.02, 0.07]], dtype=torch.float64)
+    T = euler_pose_to_matrix(v)[0].numpy()
+    x, y, z = 0.05, -0.02, 0.07
+    Rx = np.array([[1, 0, 0], [0, np.cos(x), -np.sin(x)], [0, np.sin(x), np.cos(x)]])
+    Ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
+    Rz = np.array([[np.cos(z), -np.sin(z), 0], [np.sin(z), np.cos(z), 0], [0, 0, 1]])
+    assert np.allclose(T[:3, :3], Rx @ Ry @ Rz) and np.allclose(T[:3, 3], [0.1, 0.2, 0.3])
+
+
+def test_segformer_converter(tmp_path):
+    transformers = pytest.importorskip("transformers")
+    from export.convert import convert_segformer
+
+    cfg = transformers.SegformerConfig(num_labels=40, hidden_sizes=[8, 16, 24, 32], num_attention_heads=[1, 1, 1, 1],
+                                       depths=[1, 1, 1, 1], decoder_hidden_size=16)
+    torch.manual_seed(0)
+    model = transformers.SegformerForSemanticSegmentation(cfg)
+    out = tmp_path / "segformer.onnx"
+    assert convert_segformer(model, out, size=(64, 64)) < 1e-3
+    info = resolve(str(out), "segment")
+    assert len(info.classes) == 40 and info.classes.classes[17].name == "massive/meandering alive"
+    assert info.metadata["reeffield.patch"] == [1024, 1024]
