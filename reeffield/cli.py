@@ -141,6 +141,105 @@ def map_(
             console.print(f"[yellow]warning:[/] {w}", highlight=False)
 
 
+@app.command("cover")
+def cover_cmd(
+    cloud: Annotated[Path, typer.Argument(help="A levelled cloud written by reeffield map (reef.ply).")],
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Cover table to write (default: next to the cloud).")] = None,
+    cell: Annotated[Optional[float], typer.Option(help="Grid cell in the cloud's units x --scale (default 0.05 m when metric).")] = None,
+    ignore: Annotated[Optional[str], typer.Option(help="Comma-separated class ids to leave out of cover.")] = None,
+    scale: Annotated[float, typer.Option(help="Multiply the cloud by this first (model units to metres).")] = 1.0,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing table.")] = False,
+) -> None:
+    """Recompute the benthic cover of a cloud with another cell size, ignore list or scale."""
+    with user_errors():
+        import numpy as np
+
+        from .classes import CORALSCAPES, ClassTable
+        from .errors import InputError
+        from .io.atomic import check_writable
+        from .io.cover_csv import write_cover
+        from .io.ply import read_ply
+        from .ortho import cover, group_cover, ortho_grid
+
+        v, info = read_ply(cloud)
+        if not len(v):
+            raise InputError(f"{cloud} has no points", "map the dive again")
+        metric = info["units"] == "metres" or scale != 1.0
+        if cell is None:
+            if not metric:
+                raise InputError("the cloud is in model units", "give --cell (model units) or --scale to metres")
+            cell = 0.05
+        try:
+            ignored = tuple(int(x) for x in ignore.split(",")) if ignore else ()
+        except ValueError:
+            raise InputError(f"cannot read --ignore '{ignore}'", "give class ids like 8,15") from None
+        target = out or cloud.with_suffix(".cover.csv")
+        check_writable(target, force)
+        xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64) * scale
+        rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
+        table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
+        grid = ortho_grid(xyz, rgb, np.asarray(v["scalar_class"]), cell)
+        rows = cover(grid, table, ignored)
+        write_cover(target, rows, metric)
+        for r in sorted(rows, key=lambda r: -r.percent):
+            typer.echo(f"{r.percent:6.2f}%  {r.name}")
+        typer.echo("groups: " + ", ".join(f"{g} {p:.1f}%" for g, p in group_cover(rows).items() if p > 0))
+        console.print(f"wrote {target}", highlight=False)
+
+
+@app.command("eval")
+def eval_cmd(
+    gt: Annotated[Path, typer.Option("--gt", help="A synthetic dive folder (reeffield synth) with gt/.")],
+    cloud: Annotated[Optional[Path], typer.Option("--map", help="A map of that dive (reef.ply) to judge.")] = None,
+    depth_model: Annotated[Optional[str], typer.Option(help="Also judge a depth/pose model on the GT frames.")] = None,
+    segment_model: Annotated[Optional[str], typer.Option(help="Also judge a segmentation model on the GT frames.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write all numbers as JSON.")] = None,
+    confusion: Annotated[Optional[Path], typer.Option(help="Write the confusion matrix as a PNG.")] = None,
+) -> None:
+    """Measure a map and/or models against ground truth: trajectory ATE/RPE, cloud-to-seabed
+    distance, corridor cover, marker distances (paper Table 1), segmentation (paper Table 2), depth."""
+    with user_errors():
+        import json
+
+        from .errors import InputError
+        from .evaluate import confusion_png, evaluate_depthpose, evaluate_map, evaluate_segmentation
+
+        if not (cloud or depth_model or segment_model):
+            raise InputError("nothing to evaluate", "give --map, --depth-model and/or --segment-model")
+        results = {}
+        if cloud:
+            r = results["map"] = evaluate_map(cloud, gt)
+            t = r["trajectory"]
+            typer.echo(f"trajectory: ATE {t['ate_rmse']:.3f} m = {t['ate_percent']:.2f}% of {t['path_length']:.1f} m, "
+                       f"RPE {t['rpe_trans']:.4f} m / {t['rpe_rot_deg']:.3f} deg per frame, Sim(3) scale {t['scale']:.4f}")
+            c = r["cloud"]
+            typer.echo(f"cloud: {c['points']:,} points, distance to the true seabed median {100 * c['median_m']:.1f} cm, "
+                       f"90th percentile {100 * c['p90_m']:.1f} cm")
+            typer.echo(f"cover (corridor): max error {r['cover']['max_pp']:.2f} pp")
+            for name, e in sorted(r["cover"]["per_class_pp"].items(), key=lambda kv: -kv[1]):
+                typer.echo(f"  {name:32s} est {r['cover']['estimate'].get(name, 0):6.2f}%  "
+                           f"true {r['cover']['truth'].get(name, 0):6.2f}%  |err| {e:5.2f} pp")
+            if "markers" in r:
+                m = r["markers"]
+                typer.echo(f"markers: {m['pairs']} of {m.get('of_pairs', m['pairs'])} distances, "
+                           f"MARE {m['mare_percent']:.2f}% (paper: 7.84%)")
+        if segment_model:
+            s = results["segmentation"] = evaluate_segmentation(segment_model, [gt])
+            typer.echo(f"segmentation: pixel accuracy {100 * s['pixel_accuracy']:.1f}%, "
+                       f"mean class accuracy {100 * s['mean_class_accuracy']:.1f}%")
+            for name, acc in s["per_class"].items():
+                if acc is not None:
+                    typer.echo(f"  {name:32s} {100 * acc:5.1f}%  ({s['pixels'][name]:,} px)")
+            if confusion:
+                confusion_png(s["confusion"], s["classes"], confusion)
+        if depth_model:
+            d = results["depthpose"] = evaluate_depthpose(depth_model, [gt])
+            typer.echo(f"depth: AbsRel {d['absrel']:.3f}, RMSE {d['rmse_m']:.3f} m, delta<1.25 {100 * d['delta1']:.1f}% "
+                       f"(median-scaled); model trajectory ATE {d['ate_percent_mean']:.2f}% of path")
+        if json_out:
+            json_out.write_text(json.dumps(results, indent=2, default=float))
+
+
 @app.command()
 def models() -> None:
     """List installed models: kind, classes, size, sha256 check, and the available providers."""

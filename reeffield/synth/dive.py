@@ -37,7 +37,7 @@ from ..io.trajectory import tum_line
 from . import gpmf
 from .fish import FishSchool, screen_boxes
 from .path import CameraPath, PathParams, gravity_in_camera
-from .render import Optics, render_frame
+from .render import Optics, heights_at, render_frame
 from .world import Layout, SceneParams, TilePool, colony_free, ground, tape_y
 
 Progress = Callable[[int, int], None]
@@ -163,7 +163,8 @@ class Dive:
         spec = self.spec
         rng = np.random.default_rng([spec.seed, 5])
         c = self.corridor
-        tape = (self.path.x(0.0) - 1.0, c["x1"] + 3.0)
+        # the tape runs the length of the surveyed corridor, so the whole transect is in view
+        tape = (c["x0"], c["x1"])
         plate_half = spec.marker_side_m * 4.0 / 6.0
         rows = []
         length = max(c["x1"] - c["x0"], 0.1)
@@ -307,6 +308,31 @@ class Dive:
                     counts[i] = counts.get(i, 0) + k
         return counts
 
+    def heights(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """True seabed height (m, world frame) under points (x, y) — the GT surface."""
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        size = self.scene.tile_nodes * self.scene.cell_m
+        tx = np.floor(x / size).astype(np.int64)
+        ty = np.floor(y / size).astype(np.int64)
+        keys = sorted(set(zip(tx.tolist(), ty.tolist())))
+        out = np.full(len(x), np.nan)
+        step = self.pool.capacity // 2
+        for b in range(0, len(keys), step):
+            batch = keys[b:b + step]
+            lut, tx0, ty0 = self.pool.ensure(batch)
+            sel = np.isin(tx * (1 << 32) + (ty & 0xFFFFFFFF), [k[0] * (1 << 32) + (k[1] & 0xFFFFFFFF) for k in batch])
+            out[sel] = heights_at(x[sel], y[sel], lut, tx0, ty0, self.pool.heights, self.scene.tile_nodes,
+                                  self.scene.cell_m)
+        self._last_view = None  # the pool changed under the cached view
+        return out
+
+    def transect_length(self) -> float:
+        """End-to-end length of the tape (what a diver reports as the transect's length), m."""
+        x0, x1 = self.layout.tape_x
+        s = self.scene.seed
+        return float(math.hypot(x1 - x0, tape_y(x1, s) - tape_y(x0, s)))
+
     def markers_truth(self) -> dict:
         mk = self.layout.marker_array()
         s = self.layout.marker_side_m
@@ -333,9 +359,20 @@ class Dive:
             "reeffield_version": __version__, "seed": self.spec.seed, "spec": _jsonable(asdict(self.spec)),
             "camera": self.camera.to_dict(), "frames": self.n_frames, "duration_s": self.duration_s,
             "corridor": self.corridor, "layout": {"tape_x": list(self.layout.tape_x),
-                                                 "tape_half_width_m": self.layout.tape_half_width_m},
+                                                 "tape_half_width_m": self.layout.tape_half_width_m,
+                                                 "transect_length_m": self.transect_length()},
             "world_frame": "metres; x along the transect, y left, z up (against gravity); seabed near z=0",
         }
+
+
+def spec_from_record(scene: dict) -> DiveSpec:
+    """The DiveSpec a scene.json was written from (so a dive's world can be rebuilt exactly)."""
+    d = dict(scene["spec"])
+    tup = lambda x: tuple(x) if isinstance(x, list) else x  # noqa: E731
+    d["scene"] = SceneParams(**{k: tup(v) for k, v in d["scene"].items()})
+    d["path"] = PathParams(**d["path"])
+    d["optics"] = Optics(**{k: tup(v) for k, v in d["optics"].items()})
+    return DiveSpec(**d)
 
 
 def _jsonable(d):

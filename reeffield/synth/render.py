@@ -103,6 +103,16 @@ def height_at(x, y, lut, tx0, ty0, heights, T, cell):
     return (h00 + (h01 - h00) * fx) * (1.0 - fy) + (h10 + (h11 - h10) * fx) * fy
 
 
+@njit(cache=True)
+def heights_at(xs, ys, lut, tx0, ty0, heights, T, cell):
+    """height_at for arrays of points (NaN where no tile is resident)."""
+    out = np.empty(xs.shape[0], np.float64)
+    for i in range(xs.shape[0]):
+        h = height_at(xs[i], ys[i], lut, tx0, ty0, heights, T, cell)
+        out[i] = h if h > -1e8 else np.nan
+    return out
+
+
 @njit(cache=True, inline="always")
 def _cell_hit(ox, oy, oz, dx, dy, dz, ta, tb, x0, y0, cell, h00, h01, h10, h11):
     """Smallest t in [ta, tb] where the ray meets the bilinear patch of one cell, or -1.

@@ -1,0 +1,232 @@
+"""``reeffield eval``: a map (and optionally the models) against a dive's ground truth.
+
+Everything that compares a map to the truth first aligns the map's trajectory to the true one by
+Sim(3) (Umeyama on the camera centres, frames matched by time), then moves the cloud with the same
+similarity — so the cloud is judged in the truth's metric, gravity-aligned frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Camera, FrameAdapter
+from .classes import CORALSCAPES, ClassTable
+from .errors import InputError
+from .io.cover_csv import read_cover
+from .io.ply import read_ply
+from .io.trajectory import read_tum
+from . import metrics as M
+from .ortho import cover, ortho_grid
+
+
+def _require(path: Path, what: str) -> Path:
+    if not path.exists():
+        raise InputError(f"{what} not found: {path}", "give the folder written by reeffield synth (with gt/)")
+    return path
+
+
+def load_truth(dive: Path) -> dict:
+    dive = Path(dive)
+    scene = json.loads(_require(dive / "scene.json", "scene.json").read_text())
+    t, poses = read_tum(_require(dive / "gt/trajectory.txt", "ground-truth trajectory"))
+    return {"scene": scene, "times": t, "poses": poses, "dir": dive,
+            "camera": Camera.from_dict(json.loads((dive / "gt/intrinsics.json").read_text()))}
+
+
+def align(est_times, est_poses, truth) -> tuple[M.TrajectoryError, tuple[float, np.ndarray, np.ndarray]]:
+    ig, ie = M.associate(truth["times"], est_times, max_dt=0.5 / max(truth["scene"]["spec"]["fps"], 1))
+    if len(ig) < 3:
+        raise InputError("fewer than 3 frames of the map match the truth in time",
+                         "was the map made from this dive's video?")
+    err = M.trajectory_error(truth["poses"][ig], est_poses[ie])
+    sim = M.umeyama(est_poses[ie][:, :3, 3], truth["poses"][ig][:, :3, 3])
+    return err, sim
+
+
+def apply_sim3(xyz: np.ndarray, sim) -> np.ndarray:
+    s, R, t = sim
+    return s * xyz @ R.T + t
+
+
+def surface_distance(xyz: np.ndarray, truth, sample: int = 200_000) -> dict:
+    """Vertical distance of points (truth frame) to the true seabed (an upper bound on the distance
+    to the surface), over a sample of the points."""
+    from .synth import Dive, DiveSpec
+    from .synth.dive import spec_from_record
+
+    dive = Dive(spec_from_record(truth["scene"]))
+    rng = np.random.default_rng(0)
+    pts = xyz if len(xyz) <= sample else xyz[rng.choice(len(xyz), sample, replace=False)]
+    h = dive.heights(pts[:, 0], pts[:, 1])
+    d = np.abs(pts[:, 2] - h)
+    return {"median_m": float(np.median(d)), "p90_m": float(np.quantile(d, 0.9)), "points": int(len(pts))}
+
+
+def corridor_cover(xyz, rgb, label, truth, cell: float, table: ClassTable) -> dict[int, float]:
+    c = truth["scene"]["corridor"]
+    inside = (xyz[:, 0] >= c["x0"]) & (xyz[:, 0] < c["x1"]) & (xyz[:, 1] >= c["y0"]) & (xyz[:, 1] < c["y1"])
+    if inside.sum() == 0:
+        return {}
+    grid = ortho_grid(xyz[inside], rgb[inside], label[inside], cell, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    return {r.id: r.percent for r in cover(grid, table)}
+
+
+def evaluate_map(ply: Path, dive: Path, cell: float = 0.05) -> dict:
+    """Trajectory, cloud-to-seabed distance, corridor cover and markers of a map against a dive."""
+    ply = Path(ply)
+    truth = load_truth(dive)
+    stem = ply.with_suffix("")
+    t, poses = read_tum(_require(Path(f"{stem}.trajectory.txt"), "map trajectory"))
+    err, sim = align(t, poses, truth)
+    out = {"trajectory": asdict(err)}
+    v, info = read_ply(ply)
+    xyz = apply_sim3(np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64), sim)
+    rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
+    label = np.asarray(v["scalar_class"])
+    out["cloud"] = {"points": int(len(xyz)), **surface_distance(xyz, truth)}
+    table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
+    est_cover = corridor_cover(xyz, rgb, label, truth, cell, table)
+    gt_rows, _ = read_cover(truth["dir"] / "gt/cover.csv")
+    true_cover = {r.id: r.percent for r in gt_rows}
+    errs = M.cover_error(est_cover, true_cover)
+    out["cover"] = {"per_class_pp": {CORALSCAPES.by_id(c).name: e for c, e in errs.items()},
+                    "max_pp": max(errs.values()) if errs else float("nan"),
+                    "estimate": {CORALSCAPES.by_id(c).name: p for c, p in est_cover.items()},
+                    "truth": {CORALSCAPES.by_id(c).name: p for c, p in true_cover.items()}}
+    mk = Path(f"{stem}.markers.json")
+    gt_mk = truth["dir"] / "gt/markers.json"
+    if mk.exists() and gt_mk.exists():
+        est = {int(k): np.asarray(p) for k, p in json.loads(mk.read_text())["markers"].items()}
+        g = json.loads(gt_mk.read_text())
+        pairs = [(d["a"], d["b"], d["distance_m"]) for d in g["distances"]]
+        out["markers"] = M.marker_mare(est, pairs)
+    return out
+
+
+def gt_frames(dive: Path, size: tuple[int, int], every: int = 1):
+    """(rgb, depth, labels, T_world_cam, t) at the GT frames of a synthetic dive, rectified and
+    resized to ``size`` like the runtime does (RGB anti-aliased, GT maps nearest)."""
+    truth = load_truth(dive)
+    cam = truth["camera"]
+    adapter = FrameAdapter(cam, size)
+    target = adapter.camera
+    mx, my = cam.rectify_maps(target)
+    cap = cv2.VideoCapture(str(Path(dive) / "dive.mp4"))
+    k = 0
+    gt_every = truth["scene"]["spec"]["gt_every"]
+    n_gt = 0
+    while True:
+        ok = cap.grab()
+        if not ok:
+            break
+        if k % gt_every == 0:
+            if n_gt % every == 0:
+                _, bgr = cap.retrieve()
+                rgb = adapter(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                d = cv2.imread(str(Path(dive) / f"gt/depth/{k:06d}.tiff"), cv2.IMREAD_UNCHANGED)
+                lab = cv2.imread(str(Path(dive) / f"gt/labels/{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+                d = cv2.remap(d, mx, my, cv2.INTER_NEAREST)
+                lab = cv2.remap(lab, mx, my, cv2.INTER_NEAREST)
+                yield rgb, d, lab, truth["poses"][k], truth["times"][k], target
+            n_gt += 1
+        k += 1
+    cap.release()
+
+
+def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device: str = "cpu") -> dict:
+    """Pixel accuracy, mean class accuracy, per-class accuracy and the confusion matrix of a
+    segment model on GT frames, over the model's classes (truth pixels of other classes ignored)."""
+    from .models import create_session, resolve
+    from .segment import Segmenter
+
+    info = resolve(model, "segment")
+    sess = create_session(info, device)
+    ids = info.classes.ids
+    lut = np.full(256, 255, np.uint8)
+    lut[ids] = np.arange(len(ids))
+    lut[0] = 255
+    conf = np.zeros((len(ids), len(ids)), np.int64)
+    seg = None
+    for dive in dives:
+        truth_cam = load_truth(dive)["camera"]
+        for rgb_full, _, lab, _, _, target in gt_frames(dive, (truth_cam.width, truth_cam.height), every):
+            if seg is None or seg.canvas_size != _canvas(info, target):
+                seg = Segmenter(info, sess, (target.width, target.height))
+            canvas = cv2.resize(rgb_full, seg.canvas_size, interpolation=cv2.INTER_AREA)
+            s = seg(canvas, (target.width, target.height))
+            pred_idx = lut[s.labels]
+            conf += M.confusion(lut[lab], pred_idx, len(ids))
+    scores = M.segmentation_scores(conf)
+    names = [c.name for c in info.classes]
+    return {"pixel_accuracy": scores.pixel_accuracy, "mean_class_accuracy": scores.mean_class_accuracy,
+            "per_class": {n: (None if np.isnan(a) else float(a)) for n, a in zip(names, scores.per_class)},
+            "pixels": {n: int(p) for n, p in zip(names, scores.pixels)}, "confusion": conf.tolist(), "classes": names}
+
+
+def _canvas(info, target):
+    from .segment import Segmenter
+
+    return Segmenter(info, None, (target.width, target.height)).canvas_size
+
+
+def evaluate_depthpose(model: str, dives: list[Path], device: str = "cpu") -> dict:
+    """Depth AbsRel/RMSE/δ1 (median-scaled per frame, as for relative depth) and the trajectory of
+    the model's own chained poses (ATE % after Sim(3)) on GT frames."""
+    from .depthpose import DepthPoseEstimator
+    from .models import create_session, resolve
+
+    info = resolve(model, "depthpose")
+    sess = create_session(info, device)
+    per_dive, absrel, rmse, delta = [], [], [], []
+    for dive in dives:
+        frames = list(gt_frames(dive, info.input_size))
+        est = DepthPoseEstimator(info, sess)
+        gt_by_index = {i: f for i, f in enumerate(frames)}
+        out = list(est.run((i, f[4], f[0], None) for i, f in enumerate(frames)))
+        for df in out:
+            e = M.depth_error(gt_by_index[df.index][1], df.depth, median_scale=True)
+            absrel.append(e.absrel)
+            rmse.append(e.rmse)
+            delta.append(e.delta1)
+        gt_poses = np.stack([gt_by_index[df.index][3] for df in out])
+        traj = M.trajectory_error(gt_poses, np.stack([df.T_world_cam for df in out]))
+        per_dive.append({"dive": Path(dive).name, "ate_percent": traj.ate_percent, "ate_m": traj.ate_rmse,
+                         "path_m": traj.path_length, "scale": traj.scale})
+    return {"absrel": float(np.mean(absrel)), "rmse_m": float(np.mean(rmse)), "delta1": float(np.mean(delta)),
+            "ate_percent_mean": float(np.mean([d["ate_percent"] for d in per_dive])), "dives": per_dive}
+
+
+def confusion_png(conf: np.ndarray, names: list[str], path: Path) -> None:
+    """Row-normalised confusion matrix as a picture (the paper's Table 2 in colour)."""
+    conf = np.asarray(conf, np.float64)
+    keep = conf.sum(1) > 0
+    conf, names = conf[keep][:, keep], [n for n, k in zip(names, keep) if k]
+    norm = conf / np.maximum(conf.sum(1, keepdims=True), 1)
+    n = len(names)
+    cell, left, top = 34, 230, 230
+    img = np.full((top + n * cell + 10, left + n * cell + 10, 3), 255, np.uint8)
+    for i in range(n):
+        for j in range(n):
+            v = norm[i, j]
+            color = tuple(int(c) for c in cv2.applyColorMap(np.uint8([[255 * v]]), cv2.COLORMAP_BLUES if hasattr(
+                cv2, "COLORMAP_BLUES") else cv2.COLORMAP_VIRIDIS)[0, 0][::-1])
+            cv2.rectangle(img, (left + j * cell, top + i * cell), (left + (j + 1) * cell - 1, top + (i + 1) * cell - 1),
+                          color, -1)
+            cv2.putText(img, f"{100 * v:.0f}", (left + j * cell + 5, top + i * cell + 22), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.38, (255, 255, 255) if v > 0.5 else (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, names[i][:30], (5, top + i * cell + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    col = np.full((left, n * cell, 3), 255, np.uint8)
+    for j in range(n):
+        cv2.putText(col, names[j][:30], (5, j * cell + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    col = cv2.rotate(col, cv2.ROTATE_90_COUNTERCLOCKWISE)
+    img[:left, left:left + n * cell] = col[:left, : n * cell]
+    cv2.putText(img, "truth (rows) x prediction (columns), % of each row", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
