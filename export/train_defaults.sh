@@ -4,7 +4,7 @@
 set -euo pipefail
 python -m export.make_dataset --out data/synth --n-train 12
 python -m export.train_depthpose --dives data/synth/train/* --val data/synth/val/* --out runs/depthpose \
-    --window 5 --size 320x192 --backbone light --batch 4 --lr 5e-4 --steps 2500 --sup-depth 1 --sup-pose 10 \
+    --window 5 --size 320x192 --backbone light --batch 4 --lr 5e-4 --steps 1500 --sup-depth 1 --sup-pose 10 \
     --threads 1 --save-every 250 &
 python -m export.train_segment --dives data/synth/train/* --val data/synth/val/* --out runs/segment \
     --size 384x224 --backbone light --batch 8 --lr 1e-3 --steps 4000 --threads 1 --save-every 500 &

@@ -67,8 +67,15 @@ def _pack(bx, by, bz):
 
 @njit(cache=True, inline="always")
 def _hash(key, mask):
-    h = (key * 0x9E3779B97F4A7C15) & 0x7FFFFFFFFFFFFFFF
-    return (h >> 17) & mask
+    # murmur3's 64-bit finaliser, in explicit uint64 arithmetic (mixing a 64-bit constant with
+    # int64 would silently go through float64 and lose the low bits)
+    h = np.uint64(key)
+    h ^= h >> np.uint64(33)
+    h *= np.uint64(0xFF51AFD7ED558CCD)
+    h ^= h >> np.uint64(33)
+    h *= np.uint64(0xC4CEB9FE1A85EC53)
+    h ^= h >> np.uint64(33)
+    return np.int64(h & np.uint64(mask))
 
 
 @njit(cache=True)
@@ -101,8 +108,11 @@ def _touched_blocks(depth, valid, K, R, t, voxel, trunc, stride):
     H, W = depth.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     bs = voxel * B
-    out = np.empty((((H + stride - 1) // stride) * ((W + stride - 1) // stride) * 8, 3), np.int64)
+    out = np.empty((((H + stride - 1) // stride) * ((W + stride - 1) // stride) * 3, 3), np.int64)
     n = 0
+    # neighbouring pixels mostly fall in the same blocks: a small direct-mapped cache of recent
+    # blocks drops most duplicates before they reach the hash table
+    recent = np.full(1024, -1, np.int64)
     for v in range(0, H, stride):
         for u in range(0, W, stride):
             d = depth[v, u]
@@ -120,17 +130,24 @@ def _touched_blocks(depth, valid, K, R, t, voxel, trunc, stride):
                 wx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * z + t[0]
                 wy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * z + t[1]
                 wz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * z + t[2]
-                if n >= out.shape[0]:
-                    return out[:n]
-                out[n, 0] = int(math.floor(wx / bs))
-                out[n, 1] = int(math.floor(wy / bs))
-                out[n, 2] = int(math.floor(wz / bs))
+                bx = int(math.floor(wx / bs))
+                by = int(math.floor(wy / bs))
+                bz = int(math.floor(wz / bs))
+                key = _pack(bx, by, bz)
+                h = _hash(key, 1023)
+                if recent[h] == key:
+                    continue
+                recent[h] = key
+                out[n, 0] = bx
+                out[n, 1] = by
+                out[n, 2] = bz
                 n += 1
     return out[:n]
 
 
 @njit(cache=True)
-def _allocate(coords, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt):
+def _allocate(coords, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt,
+              tsdf, weight, rgb, label, vote, conf, unc):
     """Insert the blocks of ``coords[start:]`` that are missing (duplicates are fine) and list each
     block seen at ``frame`` once in ``touched``. Stops early when the pool or the hash table is
     full. Returns (next index, n_blocks, n_free, nt)."""
@@ -148,6 +165,13 @@ def _allocate(coords, start, keys, vals, block_xyz, last_seen, frame, n_blocks, 
             else:
                 return i, n_blocks, n_free, nt
             _insert(keys, vals, key, s)
+            tsdf[s, :] = _TSDF_ONE
+            weight[s, :] = 0
+            rgb[s, :, :] = 0
+            label[s, :] = 0
+            vote[s, :] = 0
+            conf[s, :] = 0
+            unc[s, :] = 0
             block_xyz[s, 0] = coords[i, 0]
             block_xyz[s, 1] = coords[i, 1]
             block_xyz[s, 2] = coords[i, 2]
@@ -165,24 +189,35 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
     """Projective TSDF update of every voxel of the given blocks. R_cw, t_cw map world -> camera."""
     H, W = depth.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    # camera-frame steps of one voxel along world x, y, z (the columns of R_cw, scaled)
+    ex0, ex1, ex2 = R_cw[0, 0] * voxel, R_cw[1, 0] * voxel, R_cw[2, 0] * voxel
+    ey0, ey1, ey2 = R_cw[0, 1] * voxel, R_cw[1, 1] * voxel, R_cw[2, 1] * voxel
+    ez0, ez1, ez2 = R_cw[0, 2] * voxel, R_cw[1, 2] * voxel, R_cw[2, 2] * voxel
     for bi in prange(slots.shape[0]):
         s = slots[bi]
-        ox = block_xyz[s, 0] * B
-        oy = block_xyz[s, 1] * B
-        oz = block_xyz[s, 2] * B
+        # camera coordinates of the block's first voxel centre; the rest by increments
+        vx = (block_xyz[s, 0] * B + 0.5) * voxel
+        vy = (block_xyz[s, 1] * B + 0.5) * voxel
+        vz = (block_xyz[s, 2] * B + 0.5) * voxel
+        b0 = R_cw[0, 0] * vx + R_cw[0, 1] * vy + R_cw[0, 2] * vz + t_cw[0]
+        b1 = R_cw[1, 0] * vx + R_cw[1, 1] * vy + R_cw[1, 2] * vz + t_cw[1]
+        b2 = R_cw[2, 0] * vx + R_cw[2, 1] * vy + R_cw[2, 2] * vz + t_cw[2]
         for i in range(B3):
-            vx = (ox + (i % B) + 0.5) * voxel
-            vy = (oy + ((i // B) % B) + 0.5) * voxel
-            vz = (oz + i // (B * B) + 0.5) * voxel
-            cxw = R_cw[0, 0] * vx + R_cw[0, 1] * vy + R_cw[0, 2] * vz + t_cw[0]
-            cyw = R_cw[1, 0] * vx + R_cw[1, 1] * vy + R_cw[1, 2] * vz + t_cw[1]
-            czw = R_cw[2, 0] * vx + R_cw[2, 1] * vy + R_cw[2, 2] * vz + t_cw[2]
+            ix = i & (B - 1)
+            iy = (i >> 3) & (B - 1)
+            iz = i >> 6
+            cxw = b0 + ix * ex0 + iy * ey0 + iz * ez0
+            cyw = b1 + ix * ex1 + iy * ey1 + iz * ez1
+            czw = b2 + ix * ex2 + iy * ey2 + iz * ez2
             if czw <= 1e-6:
                 continue
-            u = int(math.floor(fx * cxw / czw + cx + 0.5))
-            v = int(math.floor(fy * cyw / czw + cy + 0.5))
-            if u < 0 or v < 0 or u >= W or v >= H:
+            inv_z = 1.0 / czw
+            fu = fx * cxw * inv_z + cx + 0.5
+            fv = fy * cyw * inv_z + cy + 0.5
+            if fu < 0.0 or fv < 0.0 or fu >= W or fv >= H:
                 continue
+            u = int(fu)
+            v = int(fv)
             d = depth[v, u]
             if d <= 0.0 or not valid[v, u]:
                 continue
@@ -190,28 +225,62 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
             if sdf < -trunc:
                 continue
             f = min(1.0, sdf / trunc)
-            w_old = weight[s, i]
-            w_new = w_old + 1.0
-            tsdf[s, i] = (tsdf[s, i] * w_old + f) / w_new
-            weight[s, i] = min(w_new, max_weight)
+            w_old = np.float32(weight[s, i])
+            w_new = min(w_old + 1.0, max_weight)
+            t_old = tsdf[s, i] * _TSDF_INV
+            tsdf[s, i] = _q16((t_old * w_old + f) / (w_old + 1.0) * _TSDF_SCALE)
+            weight[s, i] = np.uint8(w_new)
             if sdf > trunc:
                 continue  # free space in front of the surface: carve, but no colour or vote
-            a = 1.0 / min(w_new, max_weight)
+            a = 1.0 / w_new
             for c in range(3):
                 rgb[s, i, c] = np.uint8(min(255.0, max(0.0, rgb[s, i, c] + (color[v, u, c] - rgb[s, i, c]) * a + 0.5)))
-            # weighted Boyer-Moore vote
+            # weighted Boyer-Moore vote (the margin in 1/64ths, capped so it cannot overflow)
             lab = cls[v, u]
             p = prob[v, u]
-            if vote[s, i] <= 0.0:
+            margin = vote[s, i] * _VOTE_INV
+            if margin <= 0.0:
                 label[s, i] = lab
-                vote[s, i] = p
-                conf[s, i] = p
+                margin = p
+                conf[s, i] = np.uint8(p * 255.0 + 0.5)
             elif label[s, i] == lab:
-                vote[s, i] += p
-                conf[s, i] += (p - conf[s, i]) * a
+                margin = min(margin + p, _VOTE_MAX)
+                c0 = conf[s, i] / 255.0
+                conf[s, i] = np.uint8((c0 + (p - c0) * a) * 255.0 + 0.5)
             else:
-                vote[s, i] -= p
-            unc[s, i] += (pix_unc[v, u] - unc[s, i]) * a
+                margin -= p
+            vote[s, i] = _q16(margin * _VOTE_SCALE)
+            u_old = _unc_decode(unc[s, i])
+            unc[s, i] = _unc_encode(u_old + (pix_unc[v, u] - u_old) * a)
+
+
+# quantised voxel storage: 12 bytes a voxel (tsdf i2, weight u1, rgb 3xu1, label u1, vote i2,
+# confidence u1, uncertainty u2: linear over [0, 4) — uncertainties are relative errors)
+_TSDF_SCALE = 32767.0
+_TSDF_INV = 1.0 / 32767.0
+_TSDF_ONE = np.int16(32767)
+_VOTE_SCALE = 64.0
+_VOTE_INV = 1.0 / 64.0
+_VOTE_MAX = 511.0
+
+
+_UNC_SCALE = 16384.0
+
+
+@njit(cache=True, inline="always")
+def _q16(x):
+    """Round to the nearest int16 (x is within range by construction)."""
+    return np.int16(math.floor(x + 0.5))
+
+
+@njit(cache=True, inline="always")
+def _unc_encode(x):
+    return np.uint16(min(65535.0, max(0.0, x * _UNC_SCALE + 0.5)))
+
+
+@njit(cache=True, inline="always")
+def _unc_decode(q):
+    return q * (1.0 / _UNC_SCALE)
 
 
 @njit(cache=True, inline="always")
@@ -241,7 +310,7 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, rgb, label, conf, unc, 
             w0 = weight[s, i]
             if w0 < min_weight:
                 continue
-            f0 = tsdf[s, i]
+            f0 = tsdf[s, i] * _TSDF_INV
             if abs(f0) >= 1.0:
                 continue
             ix = i % B
@@ -254,7 +323,7 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, rgb, label, conf, unc, 
                 s2, j = _voxel(keys, vals, bx, by, bz, jx, jy, jz)
                 if s2 < 0 or weight[s2, j] < min_weight:
                     continue
-                f1 = tsdf[s2, j]
+                f1 = tsdf[s2, j] * _TSDF_INV
                 if (f0 > 0) == (f1 > 0) or abs(f1) >= 1.0:
                     continue
                 a = f0 / (f0 - f1)
@@ -279,8 +348,8 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, rgb, label, conf, unc, 
                 for c in range(3):
                     col[n, c] = rgb[src_s, src_i, c]
                 lab[n] = label[src_s, src_i]
-                cf[n] = conf[src_s, src_i]
-                un[n] = unc[src_s, src_i] / math.sqrt(max(weight[src_s, src_i], 1.0))
+                cf[n] = conf[src_s, src_i] / 255.0
+                un[n] = _unc_decode(unc[src_s, src_i]) / math.sqrt(max(np.float64(weight[src_s, src_i]), 1.0))
                 n += 1
     return xyz[:n], col[:n], lab[:n], cf[:n], un[:n]
 
@@ -309,12 +378,12 @@ class TsdfVolume:
     def _alloc(self, capacity: int) -> None:
         old = getattr(self, "tsdf", None)
         n = self.n_blocks
-        fields = {"tsdf": ((B3,), np.float32, 1.0), "weight": ((B3,), np.float32, 0.0),
-                  "rgb": ((B3, 3), np.uint8, 0), "label": ((B3,), np.uint8, 0), "vote": ((B3,), np.float32, 0.0),
-                  "conf": ((B3,), np.float32, 0.0), "unc": ((B3,), np.float32, 0.0),
-                  "block_xyz": ((3,), np.int64, 0), "last_seen": ((), np.int64, -1)}
-        for name, (shape, dtype, fill) in fields.items():
-            arr = np.full((capacity, *shape), fill, dtype)
+        fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint8), "rgb": ((B3, 3), np.uint8),
+                  "label": ((B3,), np.uint8), "vote": ((B3,), np.int16), "conf": ((B3,), np.uint8),
+                  "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64), "last_seen": ((), np.int64)}
+        for name, (shape, dtype) in fields.items():
+            # np.empty: pages of slots never used are never touched, so they cost no memory
+            arr = np.empty((capacity, *shape), dtype)
             if old is not None:
                 arr[:n] = getattr(self, name)[:n]
             setattr(self, name, arr)
@@ -333,6 +402,10 @@ class TsdfVolume:
         free = np.zeros(self.n_blocks, bool)
         free[self._free[self._free < self.n_blocks]] = True
         return np.flatnonzero(~free).astype(np.int64)
+
+    def voxels(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """Decoded (tsdf, weight) of one block's B³ voxels, float64 (for inspection and tests)."""
+        return self.tsdf[slot] * _TSDF_INV, self.weight[slot].astype(np.float64)
 
     @property
     def n_live(self) -> int:
@@ -360,11 +433,12 @@ class TsdfVolume:
         while True:
             i, self.n_blocks, n_free, nt = _allocate(coords, i, self.keys, self.vals, self.block_xyz,
                                                      self.last_seen, self.frame, self.n_blocks, self._free,
-                                                     n_free, touched, nt)
+                                                     n_free, touched, nt, self.tsdf, self.weight, self.rgb,
+                                                     self.label, self.vote, self.conf, self.unc)
             if i == len(coords):
                 break
             self._free = self._free[:n_free]
-            self._alloc(2 * self.capacity)  # grow the pool and the hash table, then go on
+            self._alloc(int(1.5 * self.capacity) + 256)  # grow the pool and the hash table, then go on
         self._free = self._free[:n_free]
         slots = touched[:nt]
         R_cw = R.T.copy()
@@ -388,14 +462,7 @@ class TsdfVolume:
         if not len(old):
             return Points.empty()
         pts = self.extract(old)
-        self.tsdf[old] = 1.0
-        self.weight[old] = 0.0
-        self.rgb[old] = 0
-        self.label[old] = 0
-        self.vote[old] = 0.0
-        self.conf[old] = 0.0
-        self.unc[old] = 0.0
-        self.last_seen[old] = -1
+        self.last_seen[old] = -1  # the voxels are reset when the slot is handed out again
         self._free = np.concatenate([self._free, old])
         self._rehash()
         return pts

@@ -78,10 +78,16 @@ def test_matches_numpy_reference(tilt):
     ref = reference_tsdf(vol, frames)
     slots = vol.live_slots()
     assert len(slots) == len(ref) > 10
+    mismatched = total = 0
     for s in slots:
         tsdf, weight = ref[tuple(vol.block_xyz[s])]
-        assert np.allclose(vol.weight[s], weight, atol=1e-6)
-        assert np.allclose(vol.tsdf[s], tsdf, atol=1e-5)
+        got_tsdf, got_weight = vol.voxels(s)
+        # int16 storage rounds at every update; a voxel whose centre projects exactly onto a pixel
+        # boundary may pick the neighbour pixel (float rounding), so allow a rare mismatch
+        same = (got_weight == weight) & (np.abs(got_tsdf - tsdf) < 2e-4)
+        mismatched += int((~same).sum())
+        total += same.size
+    assert mismatched <= 1e-2 * total
 
 
 def test_plane_is_extracted_where_it_is():
@@ -100,7 +106,7 @@ def test_plane_is_extracted_where_it_is():
     assert pts.xyz[:, 0].min() > -half_w - 2 * vol.voxel
     assert pts.xyz[:, 0].max() < half_w + 0.09 + 2 * vol.voxel
     assert set(np.unique(pts.label)) == {17}
-    assert np.allclose(pts.confidence, 0.8, atol=1e-5)
+    assert np.allclose(pts.confidence, 0.8, atol=1 / 255)
 
 
 def test_votes_follow_the_majority():
