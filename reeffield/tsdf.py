@@ -224,14 +224,17 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
             sdf = d - czw
             if sdf < -trunc:
                 continue
-            f = min(1.0, sdf / trunc)
             w_old = np.float32(weight[s, i])
             w_new = min(w_old + 1.0, max_weight)
-            t_old = tsdf[s, i] * _TSDF_INV
-            tsdf[s, i] = _q16((t_old * w_old + f) / (w_old + 1.0) * _TSDF_SCALE)
             weight[s, i] = np.uint8(w_new)
             if sdf > trunc:
-                continue  # free space in front of the surface: carve, but no colour or vote
+                # free space in front of the surface: carve, but no colour or vote; a voxel that
+                # is already free stays exactly 1 (the common case: skip the arithmetic)
+                if tsdf[s, i] != _TSDF_ONE:
+                    tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + 1.0) / (w_old + 1.0) * _TSDF_SCALE)
+                continue
+            f = sdf / trunc
+            tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + f) / (w_old + 1.0) * _TSDF_SCALE)
             a = 1.0 / w_new
             for c in range(3):
                 rgb[s, i, c] = np.uint8(min(255.0, max(0.0, rgb[s, i, c] + (color[v, u, c] - rgb[s, i, c]) * a + 0.5)))
