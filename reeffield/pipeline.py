@@ -156,9 +156,12 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     markers = MarkerDetector(camera, depth_adapter.camera) if cfg.scale.marker_size_m else None
     observations = MarkerObservations()
 
+    memory: list[tuple[float, float]] = []  # (video seconds, resident MiB) every 10 s of video
+
     def frames():
         it = dive.frames(step)
         n = 0
+        next_sample = 0.0
         while True:
             with timer("decode"):
                 f = next(it, None)
@@ -169,6 +172,9 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
                 payload = (seg_adapter(f.rgb), f.rgb if markers is not None else None) if keyframe else None
             n += 1
             progress("frames", n, n_expected)
+            if f.t - dive.start_s >= next_sample:
+                memory.append((round(f.t - dive.start_s, 2), _rss_mb()))
+                next_sample += 10.0
             yield f.index, f.t, rgb, payload
 
     writer = PlyStreamWriter(paths["ply"], units, __version__, classes, cfg.fusion.drop_uncertain_points)
@@ -265,6 +271,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         "points": kept, "timings_s": timer.seconds, "wall_s": wall,
         "realtime_factor": dive.window_s / wall if wall > 0 else None,
         "warnings": warnings_, "machine": f"{platform.machine()} {platform.system()}",
+        "memory_mb": {"timeline": memory, "peak": _peak_rss_mb()},
     }
     write_text_atomic(paths["run"], json.dumps(record, indent=2) + "\n")
     facts = {"video": ", ".join(c.path.name for c in dive.chapters), "window": f"{dive.start_s:.1f}–{dive.start_s + dive.window_s:.1f} s",
@@ -277,6 +284,25 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))
     write_text_atomic(paths["report"], report_html(png.tobytes(), rows, classes, facts, warnings_, area_units))
     return RunResult(paths, record)
+
+
+def _rss_mb() -> float:
+    return _status_mb("VmRSS")
+
+
+def _peak_rss_mb() -> float:
+    return _status_mb("VmHWM")
+
+
+def _status_mb(key: str) -> float:
+    """A /proc/self/status memory line in MiB (0 where /proc does not exist, e.g. macOS)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
 
 
 def level_map(poses: np.ndarray, times: np.ndarray, telemetry, sample_xyz: np.ndarray) -> Levelling:

@@ -1,0 +1,98 @@
+"""`reeffield map` end to end: video-seconds per wall-second, per stage and per preset, on a 60 s
+synthetic 1080p30 dive with the shipped models; and the scale run (a 20-minute dive, memory over
+time).
+
+    python -m bench.map_bench                 # writes bench/results/map.md
+    python -m bench.map_bench --scale         # writes bench/results/scale.md
+
+Goal (issue 4): the default preset at >= 1.0x real time on 2 CPU cores; the 20-minute dive fuses
+with peak RSS under 2 GB and RSS flat after the first minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .common import median, write_section
+
+STAGES = ("decode", "depth_pose", "segmentation", "fusion", "levelling", "writing", "ortho")
+
+
+def make_dive(cache: Path, name: str, args: list[str]) -> Path:
+    out = cache / name
+    if not (out / "scene.json").exists():
+        subprocess.run([sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out), *args], check=True,
+                       capture_output=True)
+    return out
+
+
+def map_once(video: Path, preset: str, threads: int = 2) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "reef.ply"
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str(video), "--out", str(out), "--preset",
+                        preset, "--threads", str(threads)], check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        run = json.loads(out.with_suffix(".run.json").read_text())
+    run["command_wall_s"] = wall
+    return run
+
+
+def realtime(args) -> None:
+    dive = make_dive(args.cache, "map60", ["--seed", "3201", "--size", "1920x1080", "--duration", "60",
+                                            "--gt-every", "300"])
+    video = dive / "dive.mp4"
+    rows = []
+    for preset in ("fast", "balanced", "paper"):
+        runs = [map_once(video, preset) for _ in range(args.repeat)]
+        window = runs[0]["video"]["window_s"]
+        walls = [r["command_wall_s"] for r in runs]
+        stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs]) for s in STAGES}
+        rows.append((preset, window, median(walls), stage, runs[0]))
+    lines = ["| preset | depth fps | wall s (command) | real-time factor | " + " | ".join(STAGES) + " |",
+             "|---|---|---|---|" + "---|" * len(STAGES)]
+    for preset, window, wall, stage, run in rows:
+        per_stage = " | ".join(f"{window / v:.1f}x" if v > 0 else "—" for v in stage.values())
+        lines.append(f"| {preset} | {run['video']['fps'] / run['frame_step']:.1f} | {wall:.1f} | **{window / wall:.2f}x** | "
+                     f"{per_stage} |")
+    body = (f"A {rows[0][1]:.0f} s synthetic dive at 1920x1080, 30 fps (H.264), mapped by `reeffield map --preset P "
+            "--threads 2` with the shipped models; real-time factor = video seconds / wall seconds of the whole "
+            "command (start-up included), median of "
+            f"{args.repeat}. Per stage: video seconds per second spent in that stage (higher is faster).\n\n"
+            + "\n".join(lines))
+    write_section("map", "`reeffield map` real-time factor per preset and stage", "python -m bench.map_bench", body)
+
+
+def scale(args) -> None:
+    dive = make_dive(args.cache, "scale20", ["--seed", "3301", "--size", "320x180", "--duration", "1200",
+                                              "--gt-every", "100000", "--markers", "0"])
+    run = map_once(dive / "dive.mp4", "balanced")
+    tl = run["memory_mb"]["timeline"]
+    after = [m for t, m in tl if t >= 180]
+    body = (f"A 20-minute synthetic dive (320x180, 30 fps) through `reeffield map --preset balanced`: "
+            f"peak RSS **{run['memory_mb']['peak']:.0f} MiB** (goal < 2048), RSS from minute 3 to the end "
+            f"{min(after):.0f}–{max(after):.0f} MiB; {run['frames']['with_pose']} poses, {run['points']:,} points, "
+            f"{run['realtime_factor']:.2f}x real time.\n\n| minute | " +
+            " | ".join(f"{t / 60:.0f}" for t, _ in tl[::12]) + " |\n|---|" + "---|" * len(tl[::12]) +
+            "\n| RSS MiB | " + " | ".join(f"{m:.0f}" for _, m in tl[::12]) + " |")
+    write_section("scale", "A 20-minute dive: bounded memory", "python -m bench.map_bench --scale", body)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--cache", type=Path, default=Path("bench/.cache"))
+    ap.add_argument("--scale", action="store_true")
+    args = ap.parse_args()
+    args.cache.mkdir(parents=True, exist_ok=True)
+    scale(args) if args.scale else realtime(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,50 @@
+"""Run every benchmark and assemble bench/RESULTS.md (date, machine and command of each section).
+
+    python -m bench.run                # all sections
+    python -m bench.run --only tsdf    # one section, then reassemble
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+SECTIONS = {
+    "synth": ["-m", "bench.synth_bench"],
+    "tsdf": ["-m", "bench.tsdf_bench"],
+    "models": ["-m", "bench.models_bench"],
+    "map": ["-m", "bench.map_bench"],
+    "scale": ["-m", "bench.map_bench", "--scale"],
+    "colmap": ["-m", "bench.colmap_bench"],
+}
+ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "accuracy"]
+
+
+def assemble() -> Path:
+    parts = ["# Benchmarks\n", "Every table is written by the command under its heading, with the peer (where there "
+             "is one) measured side by side in the same run. Reproduce all of them with `python -m bench.run` in an "
+             "environment that has the bench extras (`pip install -e '.[test,export]' -r bench/requirements.txt`).\n"]
+    for name in ORDER:
+        f = HERE / "results" / f"{name}.md"
+        if f.exists():
+            parts.append(f.read_text())
+    out = HERE / "RESULTS.md"
+    out.write_text("\n".join(parts))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--only", nargs="*", choices=list(SECTIONS))
+    args = ap.parse_args()
+    for name in args.only or list(SECTIONS):
+        print(f"== {name}", flush=True)
+        subprocess.run([sys.executable, *SECTIONS[name]], check=True)
+    print(f"wrote {assemble()}")
+
+
+if __name__ == "__main__":
+    main()
