@@ -17,8 +17,9 @@ def check_writable(path: Path, force: bool) -> None:
     if path.exists() and not force:
         raise OutputError(f"{path} already exists", "pass --force to overwrite it, or choose another --out")
     parent = path.parent if str(path.parent) else Path(".")
-    if not parent.exists():
-        raise OutputError(f"output folder {parent} does not exist", "create it first or choose another --out")
+    if not parent.is_dir():
+        what = "is a file, not a folder" if parent.exists() else "does not exist"
+        raise OutputError(f"output folder {parent} {what}", "create the folder first or choose another --out")
     if not os.access(parent, os.W_OK):
         raise OutputError(f"cannot write into {parent}", "choose a writable --out location")
 

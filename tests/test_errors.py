@@ -1,0 +1,167 @@
+"""Every bad input to `reeffield map` is one clear error line, a non-zero exit and nothing written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from reeffield.cli import app
+from reeffield.config import preset, with_overrides
+from reeffield.models import sha256
+
+from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def kit(tmp_path_factory):
+    d = tmp_path_factory.mktemp("errors")
+    return {"dir": d, "video": write_clip(d / "clip.mp4", frames=45), "camera": pinhole_json(d / "cam.json"),
+            "dp": depthpose_graph(d / "dp.onnx"), "seg": segment_graph(d / "seg.onnx")}
+
+
+def _map(kit, video, out, *extra, dp=None, seg=None):
+    return runner.invoke(app, ["map", str(video), "--out", str(out), "--camera", str(kit["camera"]),
+                               "--depth-model", str(dp or kit["dp"]), "--segment-model", str(seg or kit["seg"]),
+                               *extra])
+
+
+def _one_error(r, *needles):
+    assert r.exit_code == 1, r.output
+    errs = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(errs) == 1 and "Traceback" not in r.output, r.output
+    for n in needles:
+        assert n in r.output, r.output
+
+
+def _nothing_written(folder, allowed):
+    left = {p.name for p in folder.iterdir()} - set(allowed)
+    assert not left, left
+
+
+def test_missing_video(kit, tmp_path):
+    _one_error(_map(kit, tmp_path / "nope.mp4", tmp_path / "reef.ply"), "video not found")
+    _nothing_written(tmp_path, [])
+
+
+def test_zero_length_video(kit, tmp_path):
+    v = tmp_path / "empty.mp4"
+    v.write_bytes(b"")
+    _one_error(_map(kit, v, tmp_path / "reef.ply"), "is empty")
+    _nothing_written(tmp_path, ["empty.mp4"])
+
+
+def test_not_a_video(kit, tmp_path):
+    v = tmp_path / "notes.mp4"
+    v.write_text("dive log: saw a turtle\n" * 50)
+    _one_error(_map(kit, v, tmp_path / "reef.ply"), "not a readable video")
+    _nothing_written(tmp_path, ["notes.mp4"])
+
+
+def test_folder_instead_of_video(kit, tmp_path):
+    _one_error(_map(kit, tmp_path, tmp_path / "reef.ply"), "is a folder")
+
+
+@pytest.mark.parametrize("args, needle", [(["--start", "10"], "--start 10 s is outside"),
+                                          (["--start", "0:01", "--end", "0:00.5"], "--end"),
+                                          (["--end", "99"], "outside the window"),
+                                          (["--start", "abc"], "cannot read the time")])
+def test_window_outside_the_video(kit, tmp_path, args, needle):
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", *args), needle)
+    _nothing_written(tmp_path, [])
+
+
+def test_broken_model_file(kit, tmp_path):
+    bad = tmp_path / "broken.onnx"
+    bad.write_bytes(b"\x00\x01garbage" * 100)
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", dp=bad), "not a loadable ONNX model")
+    _nothing_written(tmp_path, ["broken.onnx"])
+
+
+def test_model_of_the_wrong_kind(kit, tmp_path):
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", dp=kit["seg"]), "is a segment model, not a depthpose")
+
+
+@pytest.mark.parametrize("meta, needle", [({"reeffield.window": None}, "lacks reeffield.window"),
+                                          ({"reeffield.schema": 2}, "schema 2"),
+                                          ({"reeffield.kind": "flow"}, "unknown kind")])
+def test_model_breaking_the_contract(kit, tmp_path, meta, needle):
+    bad = depthpose_graph(tmp_path / "bad.onnx", metadata=meta)
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", dp=bad), needle)
+
+
+def test_segment_with_wrong_channel_count(kit, tmp_path):
+    bad = segment_graph(tmp_path / "seg3.onnx", class_ids=(5, 9), channels=3)
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", seg=bad), "3 channels but the class table has 2")
+
+
+def test_checksum_mismatch(kit, tmp_path, monkeypatch):
+    folder = tmp_path / "models"
+    folder.mkdir()
+    shutil.copy(kit["dp"], folder / "depthpose.onnx")
+    shutil.copy(kit["seg"], folder / "segment.onnx")
+    manifest = {"schema": 1, "models": {
+        "depthpose": {"file": "depthpose.onnx", "sha256": "0" * 64, "kind": "depthpose"},
+        "segment": {"file": "segment.onnx", "sha256": sha256(folder / "segment.onnx"), "kind": "segment"}}}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    monkeypatch.setenv("REEFFIELD_MODELS", str(folder))
+    r = runner.invoke(app, ["map", str(kit["video"]), "--out", str(tmp_path / "reef.ply"), "--camera",
+                            str(kit["camera"])])
+    _one_error(r, "fails its sha256 check")
+    r = runner.invoke(app, ["models"])
+    assert r.exit_code == 0 and "fails its sha256" in r.output and "segment" in r.output
+
+
+def test_unknown_model_name(kit, tmp_path):
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", dp="no-such-model"), "no model named 'no-such-model'")
+
+
+def test_unwritable_output(kit, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    _one_error(_map(kit, kit["video"], f / "reef.ply"), "is a file, not a folder")
+
+
+def test_bad_preset_and_camera(kit, tmp_path):
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", "--preset", "turbo"), "unknown preset")
+    r = runner.invoke(app, ["map", str(kit["video"]), "--out", str(tmp_path / "reef.ply"), "--camera", "gopro-13",
+                            "--depth-model", str(kit["dp"]), "--segment-model", str(kit["seg"])])
+    _one_error(r, "unknown camera profile")
+
+
+def test_interrupt_leaves_no_partial_outputs(kit, tmp_path):
+    from reeffield import pipeline
+
+    cfg = with_overrides(preset("balanced"), **{"video.camera": str(kit["camera"]), "depth.model": str(kit["dp"]),
+                                                "segment.model": str(kit["seg"]), "depth.rate_fps": 10.0})
+    calls = []
+
+    def progress(stage, k, n):
+        calls.append(k)
+        if k == 8:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run(cfg, [kit["video"]], tmp_path / "reef.ply", progress=progress)
+    _nothing_written(tmp_path, [])
+
+
+def test_chapters_play_as_one_dive(kit, tmp_path):
+    r = runner.invoke(app, ["map", str(kit["video"]), str(kit["video"]), "--out", str(tmp_path / "reef.ply"),
+                            "--camera", str(kit["camera"]), "--depth-model", str(kit["dp"]),
+                            "--segment-model", str(kit["seg"]), "--rate", "10"])
+    assert r.exit_code == 0, r.output
+    run = json.loads((tmp_path / "reef.run.json").read_text())
+    assert run["frames"]["with_pose"] == 30 and len(run["inputs"]) == 2  # 2 x 1.5 s at 10 fps
+    t = np.loadtxt(tmp_path / "reef.trajectory.txt")[:, 0]
+    assert np.allclose(np.diff(t), 0.1, atol=1e-6)
+
+
+def test_chapters_of_different_recordings_are_refused(kit, tmp_path):
+    other = write_clip(tmp_path / "other.mp4", W=64, H=48, frames=10)
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", str(other)), "same recording")
