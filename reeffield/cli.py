@@ -130,10 +130,16 @@ def map_(
             "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
             "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
             "device": device, "threads": threads})
-        with progress_bar("mapping") as bar:
+        import warnings
+
+        with warnings.catch_warnings(record=True) as caught, progress_bar("mapping") as bar:
+            warnings.simplefilter("always", RuntimeWarning)
             task = bar.add_task("frames", total=None)
             result = run(cfg, videos, out, force=force,
                          progress=lambda stage, k, n: bar.update(task, completed=k, total=n))
+        for w in caught:
+            if issubclass(w.category, RuntimeWarning) and "CUDA" in str(w.message):
+                console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
         r = result.record
         console.print(f"wrote {result.paths['ply']} ({r['points']:,} points, {r['units']}), "
                       f"{r['frames']['with_pose']} poses, {r['realtime_factor']:.2f}x real time", highlight=False)

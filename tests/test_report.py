@@ -1,0 +1,70 @@
+"""The ortho picture and the one-file HTML report; the report renders in headless Chromium."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from reeffield.cli import app
+
+from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
+
+runner = CliRunner()
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def mapped(tmp_path_factory):
+    d = tmp_path_factory.mktemp("report")
+    W, H = 32, 24
+    lm = np.zeros((H, W), np.int64)
+    lm[:, 16:] = 1  # right half massive coral alive, left half sand
+    args = ["map", str(write_clip(d / "clip.mp4", frames=60)), "--out", str(d / "reef.ply"), "--camera",
+            str(pinhole_json(d / "cam.json")), "--depth-model", str(depthpose_graph(d / "dp.onnx", uncertainty=False)),
+            "--segment-model", str(segment_graph(d / "seg.onnx", class_ids=(5, 17), label_map=lm)), "--rate", "10"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def test_report_is_self_contained(mapped):
+    html = (mapped / "reef.report.html").read_text()
+    assert "data:image/png;base64," in html and "<svg" in html
+    assert not re.search(r"(src|href)=\"(https?:)?//", html)  # nothing fetched from anywhere
+    assert "sand" in html and "massive/meandering alive" in html and "hard coral alive" in html
+
+
+def test_cover_command_recomputes(mapped, tmp_path):
+    out = tmp_path / "c.csv"
+    r = runner.invoke(app, ["cover", str(mapped / "reef.ply"), "--cell", "0.1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    lines = out.read_text().splitlines()
+    assert lines[0] == "id,name,group,cells,area_units2,percent"
+    pct = {ln.split(",")[1]: float(ln.split(",")[-1]) for ln in lines[1:]}
+    assert abs(sum(pct.values()) - 100) < 0.01 and 30 < pct["sand"] < 70
+    r = runner.invoke(app, ["cover", str(mapped / "reef.ply"), "--cell", "0.1", "--ignore", "17", "--out",
+                            str(tmp_path / "c2.csv")])
+    assert r.exit_code == 0 and "100.00%  sand" in r.output
+    r = runner.invoke(app, ["cover", str(mapped / "reef.ply")])
+    assert r.exit_code == 1 and "model units" in r.output
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")
+def test_report_renders_in_headless_chromium(mapped, tmp_path):
+    import cv2
+
+    shot = tmp_path / "shot.png"
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}", "--window-size=1300,1600",
+                    (mapped / "reef.report.html").as_uri()], check=True, capture_output=True, timeout=120)
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[0] >= 1000
+    # not a blank page: the charts and maps put colour on it
+    colourful = (img.max(axis=2).astype(int) - img.min(axis=2)) > 40
+    assert colourful.mean() > 0.01
