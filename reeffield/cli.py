@@ -115,6 +115,7 @@ def map_(
     markers: Annotated[Optional[float], typer.Option(help="Side (m) of the ArUco DICT_4X4_50 markers on the reef: scales the map.")] = None,
     depth_model: Annotated[Optional[str], typer.Option(help="Depth/pose model: manifest name or .onnx path.")] = None,
     segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
+    refine: Annotated[Optional[bool], typer.Option("--refine/--no-refine", help="Polish poses by photometric alignment (default: on).")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[Optional[int], typer.Option(help="CPU threads for inference (default: all cores).")] = None,
     force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
@@ -127,6 +128,7 @@ def map_(
 
         cfg = with_overrides(get_preset(preset), **{
             "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
+            "depth.refine": refine,
             "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
             "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
             "device": device, "threads": threads})
@@ -240,8 +242,10 @@ def eval_cmd(
                 confusion_png(s["confusion"], s["classes"], confusion)
         if depth_model:
             d = results["depthpose"] = evaluate_depthpose(depth_model, [gt])
+            r = results["depthpose_refined"] = evaluate_depthpose(depth_model, [gt], refine=True)
             typer.echo(f"depth: AbsRel {d['absrel']:.3f}, RMSE {d['rmse_m']:.3f} m, delta<1.25 {100 * d['delta1']:.1f}% "
-                       f"(median-scaled); model trajectory ATE {d['ate_percent_mean']:.2f}% of path")
+                       f"(median-scaled); trajectory ATE {d['ate_percent_mean']:.2f}% of path (network poses), "
+                       f"{r['ate_percent_mean']:.2f}% (refined)")
         if json_out:
             json_out.write_text(json.dumps(results, indent=2, default=float))
 

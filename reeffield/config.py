@@ -23,6 +23,7 @@ class DepthConfig:
     model: str = "depthpose"  # manifest name or .onnx path
     rate_fps: float = 7.5  # frames per second of video fed to the depth-pose network
     stride: int | None = None  # window step in frames (None: N-1, windows share one frame)
+    refine: bool = True  # polish each pair's pose by photometric alignment with the predicted depth
     drop_uncertain: float = 0.35  # per frame, this fraction of the most uncertain pixels is not fused
     max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
 

@@ -17,9 +17,11 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterable, Iterator
 
+import cv2
 import numpy as np
 
 from .models import ModelInfo
+from .refine import refine_pose
 
 log = logging.getLogger("reeffield")
 
@@ -59,8 +61,13 @@ def _spread(depths: list[np.ndarray]) -> np.ndarray:
 class DepthPoseEstimator:
     """Feed frames (index, t, rgb at the model's input size, payload); get DepthFrames in order."""
 
-    def __init__(self, info: ModelInfo, session, stride: int | None = None, align_scale: bool | None = None):
+    def __init__(self, info: ModelInfo, session, stride: int | None = None, align_scale: bool | None = None,
+                 K: np.ndarray | None = None, refine: bool = False):
+        """K: intrinsics of the frames fed (default: the model's own); refine: polish each pair's
+        pose by photometric alignment with the predicted depth (reeffield.refine)."""
         self.info = info
+        self.K = np.asarray(K, np.float64) if K is not None else None
+        self.refine = refine
         self.session = session
         self.N = info.window
         self.stride = stride or (self.N - 1)
@@ -123,6 +130,10 @@ class DepthPoseEstimator:
         depth = depth * scale
         pose = pose.copy()
         pose[:, :3, 3] *= scale
+        if self.refine:
+            gray = [cv2.cvtColor(p.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for p in win[:n_real]]
+            for i in range(n_real - 1):
+                pose[i] = refine_pose(gray[i], gray[i + 1], depth[i], self._K(), pose[i])
         for i in range(anchor, n_real - 1):
             if win[i + 1].T is None:
                 win[i + 1].T = win[i].T @ pose[i]
@@ -147,6 +158,8 @@ class DepthPoseEstimator:
         return DepthFrame(p.index, p.t, p.rgb, depth, unc.astype(np.float32), p.T, p.payload)
 
     def _K(self) -> np.ndarray:
+        if self.K is not None:
+            return self.K
         i = self.info.metadata["reeffield.intrinsics"]
         return np.array([[i["fx"], 0, i["cx"]], [0, i["fy"], i["cy"]], [0, 0, 1.0]])
 

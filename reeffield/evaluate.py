@@ -175,7 +175,7 @@ def _canvas(info, target):
     return Segmenter(info, None, (target.width, target.height)).canvas_size
 
 
-def evaluate_depthpose(model: str, dives: list[Path], device: str = "cpu") -> dict:
+def evaluate_depthpose(model: str, dives: list[Path], device: str = "cpu", refine: bool = False) -> dict:
     """Depth AbsRel/RMSE/δ1 (median-scaled per frame, as for relative depth) and the trajectory of
     the model's own chained poses (ATE % after Sim(3)) on GT frames."""
     from .depthpose import DepthPoseEstimator
@@ -186,7 +186,7 @@ def evaluate_depthpose(model: str, dives: list[Path], device: str = "cpu") -> di
     per_dive, absrel, rmse, delta = [], [], [], []
     for dive in dives:
         frames = list(gt_frames(dive, info.input_size))
-        est = DepthPoseEstimator(info, sess)
+        est = DepthPoseEstimator(info, sess, K=frames[0][5].K, refine=refine)
         gt_by_index = {i: f for i, f in enumerate(frames)}
         out = list(est.run((i, f[4], f[0], None) for i, f in enumerate(frames)))
         for df in out:

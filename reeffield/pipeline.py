@@ -143,7 +143,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     K = depth_adapter.camera.K
     segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), cfg.segment.patch, cfg.segment.overlap)
     seg_adapter = FrameAdapter(camera, segmenter.canvas_size)
-    estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride)
+    estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=K, refine=cfg.depth.refine)
     classes: ClassTable = seg_info.classes
     in_cloud = classes.lut("in_point_cloud")
     metric = dp_info.depth_units == "metres"

@@ -138,7 +138,8 @@ def test_interrupt_leaves_no_partial_outputs(kit, tmp_path):
     from reeffield import pipeline
 
     cfg = with_overrides(preset("balanced"), **{"video.camera": str(kit["camera"]), "depth.model": str(kit["dp"]),
-                                                "segment.model": str(kit["seg"]), "depth.rate_fps": 10.0})
+                                                "segment.model": str(kit["seg"]), "depth.rate_fps": 10.0,
+                                                "depth.refine": False})
     calls = []
 
     def progress(stage, k, n):
@@ -154,7 +155,7 @@ def test_interrupt_leaves_no_partial_outputs(kit, tmp_path):
 def test_chapters_play_as_one_dive(kit, tmp_path):
     r = runner.invoke(app, ["map", str(kit["video"]), str(kit["video"]), "--out", str(tmp_path / "reef.ply"),
                             "--camera", str(kit["camera"]), "--depth-model", str(kit["dp"]),
-                            "--segment-model", str(kit["seg"]), "--rate", "10"])
+                            "--segment-model", str(kit["seg"]), "--rate", "10", "--no-refine"])
     assert r.exit_code == 0, r.output
     run = json.loads((tmp_path / "reef.run.json").read_text())
     assert run["frames"]["with_pose"] == 30 and len(run["inputs"]) == 2  # 2 x 1.5 s at 10 fps

@@ -38,7 +38,7 @@ def setup(tmp_path_factory):
 
 def _map(s, out, *extra):
     return runner.invoke(app, ["map", str(s["video"]), "--out", str(out), "--camera", str(s["camera"]),
-                               "--depth-model", str(s["dp"]), "--segment-model", str(s["seg"]), "--rate", "10",
+                               "--depth-model", str(s["dp"]), "--segment-model", str(s["seg"]), "--rate", "10", "--no-refine",
                                *extra])
 
 
@@ -85,7 +85,7 @@ def test_most_uncertain_pixels_are_not_fused(setup):
     out = setup["dir"] / "unc.ply"
     r = runner.invoke(app, ["map", str(setup["video"]), "--out", str(out), "--camera", str(setup["camera"]),
                             "--depth-model", str(setup["dp_unc"]), "--segment-model", str(setup["seg"]),
-                            "--rate", "10"])
+                            "--rate", "10", "--no-refine"])
     assert r.exit_code == 0, r.output
     v, _ = read_ply(out)
     run = json.loads(out.with_suffix(".run.json").read_text())
