@@ -20,11 +20,12 @@ import numpy as np
 
 TRAIN_SEEDS = range(1000, 1016)
 VAL_SEEDS = range(2000, 2004)
+TEST_SEEDS = range(3001, 3004)  # held out: the accuracy reported in the manifest and README
 
 
-def dive_args(seed: int, duration: float, size: str) -> list[str]:
+def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole") -> list[str]:
     rng = np.random.default_rng([seed, 42])
-    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", "pinhole",
+    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", lens,
             "--gt-every", "3", "--altitude", f"{rng.uniform(1.2, 4.0):.2f}", "--pitch", f"{rng.uniform(-40, -10):.1f}",
             "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
             "--fish", f"{rng.uniform(2, 8):.1f}"]
@@ -37,20 +38,26 @@ def main() -> None:
     ap.add_argument("--train-duration", type=float, default=40.0)
     ap.add_argument("--val-duration", type=float, default=20.0)
     ap.add_argument("--n-train", type=int, default=len(TRAIN_SEEDS))
+    ap.add_argument("--test", action="store_true", help="render the held-out test dives instead (1280x720, "
+                                                        "HERO10 housing lens, as a camera would record them)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    plan = [("train", s, args.train_duration) for s in list(TRAIN_SEEDS)[:args.n_train]]
-    plan += [("val", s, args.val_duration) for s in VAL_SEEDS]
+    if args.test:
+        plan = [("test", s, 20.0, "1280x720", "hero10") for s in TEST_SEEDS]
+    else:
+        plan = [("train", s, args.train_duration, args.size, "pinhole") for s in list(TRAIN_SEEDS)[:args.n_train]]
+        plan += [("val", s, args.val_duration, args.size, "pinhole") for s in VAL_SEEDS]
     commands = []
-    for split, seed, duration in plan:
+    for split, seed, duration, size, lens in plan:
         out = args.out / split / f"dive{seed}"
-        cmd = [sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out), *dive_args(seed, duration, args.size)]
+        cmd = [sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out),
+               *dive_args(seed, duration, size, lens)]
         commands.append(" ".join(["reeffield", *cmd[3:]]))
         if (out / "scene.json").exists():
             continue
         print(commands[-1], flush=True)
         subprocess.run(cmd, check=True)
-    (args.out / "commands.json").write_text(json.dumps(commands, indent=2))
+    (args.out / ("commands_test.json" if args.test else "commands.json")).write_text(json.dumps(commands, indent=2))
 
 
 if __name__ == "__main__":

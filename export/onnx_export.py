@@ -154,6 +154,33 @@ def quantize_int8(fp32: Path, out: Path, calib: list[np.ndarray], input_name: st
     pre.unlink()
 
 
+def accuracy_on(sess, kind: str, clips, meta: dict, max_items: int = 60) -> dict:
+    """Quick accuracy of a session on calibration clips: pixel accuracy against the GT labels
+    (segment) or AbsRel against GT depth (depthpose), for the int8-vs-fp32 decision."""
+    if kind == "segment":
+        lut = np.full(256, 255, np.int64)
+        lut[meta["class_ids"]] = np.arange(len(meta["class_ids"]))
+        lut[0] = 255
+        hit = tot = 0
+        for c in clips:
+            for f in range(0, len(c.frames), max(1, len(c.frames) // max_items)):
+                p = sess.run(None, {"image": np.ascontiguousarray(c.frames[f][None])})[0][0].argmax(0)
+                t = lut[c.labels[f]]
+                ok = t != 255
+                hit += int((p[ok] == t[ok]).sum())
+                tot += int(ok.sum())
+        return {"pixel_accuracy": hit / max(tot, 1)}
+    N = meta["window"]
+    rel = []
+    for c in clips:
+        for s in range(0, len(c.frames) - N, max(1, (len(c.frames) - N) // max_items)):
+            d = sess.run(None, {"frames": c.frames[s:s + N][None]})[0][0]
+            g = c.depth[s:s + N]
+            m = (g > 0) & (g < 15)
+            rel.append(float((np.abs(d - g)[m] / g[m]).mean()))
+    return {"absrel": float(np.mean(rel))}
+
+
 def manifest_entry(path: Path, metadata: dict, extra: dict) -> dict:
     return {"file": path.name, "sha256": sha256(path), "bytes": path.stat().st_size,
             "kind": metadata["reeffield.kind"], "contract": {k: v for k, v in metadata.items()}, **extra}
@@ -239,8 +266,18 @@ def main(argv=None) -> None:
         quantize_int8(args.out, q, inputs, input_name)
         set_metadata(q, metadata)
         sq = ort_session(q)
-        extra["int8"] = {"file": q.name, "ms_per_call": time_ms(lambda: sq.run(None, {input_name: x0}))}
+        fp = accuracy_on(sess, args.kind, clips, meta)
+        i8 = accuracy_on(sq, args.kind, clips, meta)
+        ms = time_ms(lambda: sq.run(None, {input_name: x0}))
+        # keep int8 only when it is faster and loses little: 1 point of pixel accuracy, or 0.01 AbsRel
+        loss = (fp["pixel_accuracy"] - i8["pixel_accuracy"]) if args.kind == "segment" else (i8["absrel"] - fp["absrel"])
+        keep = loss <= (0.01 if args.kind == "segment" else 0.01) and ms < ort_ms
+        extra["int8"] = {"file": q.name if keep else None, "kept": keep, "ms_per_call": ms, "fp32_accuracy": fp,
+                         "int8_accuracy": i8, "sha256": sha256(q) if keep else None}
         print("int8:", extra["int8"])
+        if not keep:
+            q.unlink()
+            print("int8 dropped: its accuracy loss or speed does not justify it")
     if args.manifest:
         update_manifest(args.manifest, args.name or args.out.stem, manifest_entry(args.out, metadata, extra))
 

@@ -30,12 +30,16 @@ KIND_KEYS = {
 
 
 def models_dir() -> Path:
+    """$REEFFIELD_MODELS, else the installed ``reeffield.shipped`` package (models/ in the repo)."""
     env = os.environ.get("REEFFIELD_MODELS")
     if env:
         return Path(env)
     from importlib.resources import files
 
-    return Path(str(files("reeffield") / "models"))
+    try:
+        return Path(str(files("reeffield.shipped")))
+    except ModuleNotFoundError:  # a source tree used without installing
+        return Path(__file__).resolve().parents[1] / "models"
 
 
 def sha256(path: Path) -> str:

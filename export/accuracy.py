@@ -1,0 +1,69 @@
+"""Accuracy of the shipped models on held-out synthetic dives (seeds no model has seen), written
+into models/manifest.json and bench/results/accuracy.md.
+
+    python -m export.make_dataset --test           # data/synth/test/dive3001..3003 (1280x720, HERO10 lens)
+    python -m export.accuracy --dives data/synth/test/*
+
+Depth: AbsRel / RMSE / δ<1.25 after median scaling; trajectory: ATE after Sim(3) as % of the path,
+with the network's poses and with reeffield's photometric refinement; segmentation: pixel accuracy,
+mean class accuracy and per-class accuracy with pixel counts (the layout of the paper's Table 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+from pathlib import Path
+
+from reeffield.evaluate import confusion_png, evaluate_depthpose, evaluate_segmentation
+from reeffield.models import models_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dives", nargs="+", type=Path, required=True)
+    ap.add_argument("--depth-model", default="depthpose")
+    ap.add_argument("--segment-model", default="segment")
+    ap.add_argument("--every", type=int, default=3, help="segment every k-th GT frame")
+    args = ap.parse_args(argv)
+    dp = evaluate_depthpose(args.depth_model, args.dives)
+    dpr = evaluate_depthpose(args.depth_model, args.dives, refine=True)
+    seg = evaluate_segmentation(args.segment_model, args.dives, args.every)
+    confusion_png(seg["confusion"], seg["classes"], ROOT / "docs" / "confusion.png")
+    seeds = ", ".join(d.name for d in args.dives)
+    manifest_path = models_dir() / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    stamp = dt.date.today().isoformat()
+    cmd = "python -m export.accuracy --dives " + " ".join(str(d) for d in args.dives)
+    if args.depth_model in manifest["models"]:
+        manifest["models"][args.depth_model]["accuracy"] = {
+            "test_dives": seeds, "date": stamp, "command": cmd, "depth_absrel": dp["absrel"], "depth_rmse_m": dp["rmse_m"],
+            "depth_delta1": dp["delta1"], "ate_percent_network_poses": dp["ate_percent_mean"],
+            "ate_percent_refined": dpr["ate_percent_mean"], "per_dive": dp["dives"], "per_dive_refined": dpr["dives"]}
+    if args.segment_model in manifest["models"]:
+        manifest["models"][args.segment_model]["accuracy"] = {
+            "test_dives": seeds, "date": stamp, "command": cmd, "pixel_accuracy": seg["pixel_accuracy"],
+            "mean_class_accuracy": seg["mean_class_accuracy"], "per_class": seg["per_class"], "pixels": seg["pixels"]}
+    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    lines = [f"Held-out synthetic dives {seeds} (1280x720, HERO10 housing lens, rectified by the runtime); "
+             "targets: ATE <= 2% of path, pixel accuracy >= 90%, mean class accuracy >= 80% (the paper, on real "
+             "data: 84.1% and 68.6%).\n",
+             "| depth AbsRel | RMSE m | δ<1.25 | ATE % (network poses) | ATE % (refined) |", "|---|---|---|---|---|",
+             f"| {dp['absrel']:.3f} | {dp['rmse_m']:.3f} | {100 * dp['delta1']:.1f}% | {dp['ate_percent_mean']:.2f}% | "
+             f"{dpr['ate_percent_mean']:.2f}% |", "",
+             f"Segmentation: pixel accuracy **{100 * seg['pixel_accuracy']:.1f}%**, mean class accuracy "
+             f"**{100 * seg['mean_class_accuracy']:.1f}%** (confusion matrix: docs/confusion.png).\n",
+             "| class | accuracy | pixels |", "|---|---|---|"]
+    for name, acc in seg["per_class"].items():
+        if acc is not None:
+            lines.append(f"| {name} | {100 * acc:.1f}% | {seg['pixels'][name]:,} |")
+    from bench.common import write_section
+
+    write_section("accuracy", "Accuracy of the shipped models (held-out synthetic dives)", cmd, "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

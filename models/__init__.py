@@ -1,0 +1,1 @@
+"""reeffield's shipped default models (ONNX) and their manifest; see manifest.json."""
