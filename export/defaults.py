@@ -1,0 +1,75 @@
+"""The exact commands behind the shipped default models (models/), in one place.
+
+    python -m export.defaults data      # render the synthetic training, validation and test dives
+    python -m export.defaults train     # train both networks (concurrently, one thread each)
+    python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
+
+Each training command is recorded verbatim in models/manifest.json.
+"""
+
+from __future__ import annotations
+
+import glob
+import shlex
+import subprocess
+import sys
+
+TRAIN = "data/synth/train/*"
+VAL = "data/synth/val/*"
+
+DEPTHPOSE = ("python -m export.train_depthpose --dives {train} --val {val} --out runs/depthpose --window 5 "
+             "--size 320x192 --backbone light --batch 4 --lr 5e-4 --steps 1500 --sup-depth 1 --sup-pose 10 "
+             "--threads 1 --save-every 250")
+SEGMENT = ("python -m export.train_segment --dives {train} --val {val} --out runs/segment --size 384x224 "
+           "--backbone light --batch 8 --lr 1e-3 --steps 4000 --threads 1 --save-every 500")
+EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
+                    "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
+                    "--name depthpose")
+EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/segment/best.pt --out models/segment.onnx "
+                  "--patch 1920x1080 --overlap 0.1 --calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 "
+                  "--manifest models/manifest.json --name segment")
+
+
+def shown(cmd: str) -> str:
+    return cmd.format(train=TRAIN, val=VAL)
+
+
+def argv(cmd: str) -> list[str]:
+    parts = shlex.split(shown(cmd))
+    out = [sys.executable if parts[0] == "python" else parts[0]]
+    for p in parts[1:]:
+        out += sorted(glob.glob(p)) if "*" in p else [p]
+    return out
+
+
+def main() -> None:
+    what = sys.argv[1] if len(sys.argv) > 1 else ""
+    if what == "data":
+        subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--n-train", "12"], check=True)
+        subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--test"], check=True)
+    elif what == "train":
+        procs = [subprocess.Popen(argv(c)) for c in (DEPTHPOSE, SEGMENT)]
+        if any(p.wait() for p in procs):
+            sys.exit("training failed")
+    elif what == "ship":
+        subprocess.run(argv(EXPORT_DEPTHPOSE) + ["--command", shown(DEPTHPOSE)], check=True)
+        subprocess.run(argv(EXPORT_SEGMENT) + ["--command", shown(SEGMENT)], check=True)
+        subprocess.run([sys.executable, "-c", _SAVE_TORCH], check=True)
+        subprocess.run([sys.executable, "-m", "export.accuracy", "--dives", *sorted(glob.glob("data/synth/test/*"))],
+                       check=True)
+    else:
+        sys.exit(__doc__)
+
+
+# the torch weights the ONNX graphs came from (for bench/models_bench.py and re-export)
+_SAVE_TORCH = """
+import pathlib, torch
+pathlib.Path("models/torch").mkdir(exist_ok=True)
+for name in ("depthpose", "segment"):
+    s = torch.load(f"runs/{name}/best.pt", map_location="cpu", weights_only=False)
+    torch.save({"model": s["model"], "meta": s["meta"], "step": s["step"], "val": s.get("val", {})},
+               f"models/torch/{name}.pt")
+"""
+
+if __name__ == "__main__":
+    main()
