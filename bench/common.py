@@ -5,12 +5,13 @@ from __future__ import annotations
 import datetime as _dt
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from reeffield.pipeline import memory_mb
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -29,24 +30,12 @@ def machine() -> str:
 
 def rss_mb() -> float:
     """Current resident set size of this process in MiB."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return memory_mb("VmRSS")
 
 
 def peak_rss_mb() -> float:
     """Peak resident set since the last reset_peak_rss() (VmHWM), MiB."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return memory_mb("VmHWM")
 
 
 def reset_peak_rss() -> None:

@@ -20,21 +20,11 @@ from .common import median, write_section
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
-def _time(fn, repeat: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return 1e3 * median(ts)
-
-
 def main() -> None:
     import onnxruntime as ort
     import torch
 
-    from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint
+    from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint, time_ms
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=20)
@@ -66,11 +56,11 @@ def main() -> None:
         q = entry.get("int8", {}).get("file")
         qsess = ort.InferenceSession(str(MODELS / q), so, providers=["CPUExecutionProvider"]) if q else None
         for _ in range(3):  # interleave the engines so machine noise hits all of them
-            times["ort"].append(_time(lambda: sess.run(None, {feed: x}), args.repeat))
+            times["ort"].append(time_ms(lambda: sess.run(None, {feed: x}), args.repeat))
             with torch.no_grad():
-                times["torch"].append(_time(lambda: wrapper(tx), args.repeat))
+                times["torch"].append(time_ms(lambda: wrapper(tx), args.repeat))
             if qsess:
-                times["int8"].append(_time(lambda: qsess.run(None, {feed: x}), args.repeat))
+                times["int8"].append(time_ms(lambda: qsess.run(None, {feed: x}), args.repeat))
         o, t = median(times["ort"]), median(times["torch"])
         i8 = median(times["int8"]) if qsess else None
         rows.append((name, kind, f"{W}x{H}", per, o, t, i8, entry["bytes"] / 1e6))

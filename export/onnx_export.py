@@ -13,7 +13,6 @@ fp32 graph and kept only when its accuracy loss is small.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import time
@@ -24,6 +23,7 @@ import torch
 import torch.nn as nn
 
 from reeffield import classes as C
+from reeffield.models import sha256
 
 from .nets import DepthPoseNet, SegNet, normalise
 
@@ -52,14 +52,6 @@ class SegmentWrapper(nn.Module):
 
     def forward(self, image):
         return torch.softmax(self.net(normalise(image)), dim=1)
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def set_metadata(path: Path, metadata: dict) -> None:

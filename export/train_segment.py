@@ -11,9 +11,6 @@ Resumable from ``last.pt``; ``best.pt`` keeps the best validation mean class acc
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +22,7 @@ from reeffield import classes as C
 
 from .data import SegDataset, cityscapes_pairs, folder_pairs, load_synth_dive
 from .nets import SegNet, load_imagenet, normalise
-from .train_depthpose import parse_size
+from .training import Run, add_common_args, parse_size
 
 # the classes a synthetic dive can show (reeffield.synth)
 SYNTH_CLASSES = sorted({C.SEAGRASS_ID, C.SAND, C.TRANSECT_TOOLS, C.FISH, C.ALGAE_SUBSTRATE, C.HARD_SUBSTRATE,
@@ -63,18 +60,7 @@ def main(argv=None) -> None:
     ap.add_argument("--masks", type=Path, default=None)
     ap.add_argument("--classes", default=None, help="comma-separated class ids (default: synthetic classes, "
                                                      "or all Coralscapes ids with --cityscapes)")
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--cache", type=Path, default=Path("data/cache"))
-    ap.add_argument("--size", default="384x224", help="network input W x H")
-    ap.add_argument("--backbone", default="light")
-    ap.add_argument("--imagenet", type=Path, default=None)
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--steps", type=int, default=10000)
-    ap.add_argument("--minutes", type=float, default=0)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--save-every", type=int, default=250)
-    ap.add_argument("--seed", type=int, default=0)
+    add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
     args = ap.parse_args(argv)
 
     torch.manual_seed(args.seed)
@@ -86,11 +72,9 @@ def main(argv=None) -> None:
         class_ids = [c.id for c in C.CORALSCAPES if c.id != 0]
     else:
         class_ids = SYNTH_CLASSES
-    # dives are cached at the depth net's size; segmentation crops from them at 512x288 if present
-    arrays = []
-    for d in args.dives:
-        clip = load_synth_dive(Path(d), (512, 288), args.cache)
-        arrays.append((clip.frames, clip.labels))
+    # synthetic dives are decoded at 512x288; random resized crops are cut from those
+    arrays = [(clip.frames, clip.labels) for clip in (load_synth_dive(Path(d), (512, 288), args.cache)
+                                                      for d in args.dives)]
     files = []
     if args.cityscapes:
         files += cityscapes_pairs(args.cityscapes)
@@ -112,55 +96,25 @@ def main(argv=None) -> None:
     if args.imagenet:
         load_imagenet(net.encoder, args.imagenet)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
-    args.out.mkdir(parents=True, exist_ok=True)
-    step, best = 0, -1.0
-    if (args.out / "last.pt").exists():
-        state = torch.load(args.out / "last.pt", map_location="cpu", weights_only=False)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optim"])
-        step, best = state["step"], state["best"]
-        print(f"resumed at step {step}", flush=True)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "class_ids": class_ids, "size": list(size), "backbone": args.backbone,
             "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])}
-    (args.out / "meta.json").write_text(json.dumps(meta, indent=2))
-    log = open(args.out / "log.jsonl", "a")
-    t0 = time.time()
+    run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)
+    if val_loader is not None:
+        run.validate, run.metric = (lambda: evaluate(net, val_loader, len(class_ids))), "mean_class_acc"
     net.train()
-    done = False
+    done = run.step >= args.steps
     while not done:
         for batch in loader:
-            for g in opt.param_groups:
-                g["lr"] = args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(step, args.steps) / args.steps)))
-            logits = net(normalise(batch["image"]))
-            loss = F.cross_entropy(logits, batch["target"], ignore_index=255)
+            run.set_lr()
+            loss = F.cross_entropy(net(normalise(batch["image"])), batch["target"], ignore_index=255)
             opt.zero_grad()
             loss.backward()
             opt.step()
-            step += 1
-            if step % 20 == 0:
-                rec = {"step": step, "loss": float(loss), "min": round((time.time() - t0) / 60, 2)}
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-                print(rec, flush=True)
-            out_of_time = args.minutes and (time.time() - t0) / 60 > args.minutes
-            if step % args.save_every == 0 or step >= args.steps or out_of_time:
-                if val_loader:
-                    m = evaluate(net, val_loader, len(class_ids))
-                    log.write(json.dumps({"step": step, "val": {k: m[k] for k in ("pixel_acc", "mean_class_acc")}}) + "\n")
-                    log.flush()
-                    print("val", {k: round(m[k], 4) for k in ("pixel_acc", "mean_class_acc")}, flush=True)
-                    if m["mean_class_acc"] > best:
-                        best = m["mean_class_acc"]
-                        torch.save({"model": net.state_dict(), "step": step, "val": m, "meta": meta}, args.out / "best.pt")
-                state = {"model": net.state_dict(), "optim": opt.state_dict(), "step": step, "best": best, "meta": meta}
-                torch.save(state, args.out / "last.pt.tmp")
-                (args.out / "last.pt.tmp").replace(args.out / "last.pt")
-            if step >= args.steps or out_of_time:
+            if run.after_step(float(loss.detach())):
                 done = True
                 break
-    if not (args.out / "best.pt").exists():
-        torch.save({"model": net.state_dict(), "step": step, "val": {}, "meta": meta}, args.out / "best.pt")
+    run.finish()
 
 
 if __name__ == "__main__":

@@ -287,14 +287,14 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
 
 
 def _rss_mb() -> float:
-    return _status_mb("VmRSS")
+    return memory_mb("VmRSS")
 
 
 def _peak_rss_mb() -> float:
-    return _status_mb("VmHWM")
+    return memory_mb("VmHWM")
 
 
-def _status_mb(key: str) -> float:
+def memory_mb(key: str) -> float:
     """A /proc/self/status memory line in MiB (0 where /proc does not exist, e.g. macOS)."""
     try:
         for line in Path("/proc/self/status").read_text().splitlines():

@@ -203,3 +203,26 @@ def test_segformer_converter(tmp_path):
     info = resolve(str(out), "segment")
     assert len(info.classes) == 40 and info.classes.classes[17].name == "massive/meandering alive"
     assert info.metadata["reeffield.patch"] == [1024, 1024]
+
+
+def test_training_scripts_run_checkpoint_and_resume(tmp_path):
+    import shutil
+
+    from export import train_depthpose, train_segment
+    from reeffield.synth import DiveSpec, write_dive
+
+    dive = tmp_path / "dive"
+    write_dive(DiveSpec(seed=2, width=192, height=128, duration_s=1.5, gt_every=3, lens="pinhole",
+                        codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
+    common = ["--cache", str(tmp_path / "cache"), "--batch", "2", "--save-every", "2", "--threads", "2"]
+    train_depthpose.main(["--dives", str(dive), "--val", str(dive), "--out", str(tmp_path / "dp"), "--window", "3",
+                          "--size", "128x64", "--steps", "2", "--sup-depth", "1", *common])
+    train_segment.main(["--dives", str(dive), "--val", str(dive), "--out", str(tmp_path / "seg"), "--size", "96x64",
+                        "--steps", "2", *common])
+    for run in ("dp", "seg"):
+        assert (tmp_path / run / "best.pt").exists() and (tmp_path / run / "last.pt").exists()
+    # the same command with more steps resumes from last.pt
+    train_segment.main(["--dives", str(dive), "--out", str(tmp_path / "seg"), "--size", "96x64", "--steps", "3",
+                        *common])
+    state = torch.load(tmp_path / "seg" / "last.pt", weights_only=False)
+    assert state["step"] == 3
