@@ -446,6 +446,22 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
             cone_s[bv, bu], cone_level[bv, bu] = cone_start(o[0], o[1], o[2], wx, wy, wz, math.tan(theta), vis, lut,
                                                            tx0, ty0, mips, offs, T, LT, cell)
     surf = opt[_SURF]
+    # per row, the fish whose screen box spans it
+    F = fish.shape[0]
+    row_fish = np.empty((H, max(F, 1)), np.int64)
+    row_nfish = np.zeros(H, np.int64)
+    for f in range(F):
+        for v in range(max(0, fish_box[f, 1]), min(H - 1, fish_box[f, 3]) + 1):
+            row_fish[v, row_nfish[v]] = f
+            row_nfish[v] += 1
+    # one box around all marker plates: most hits need not look at the markers at all
+    mk_box = np.array([1e30, -1e30, 1e30, -1e30])
+    for m in range(markers.shape[0]):
+        r = 1.5 * half_plate
+        mk_box[0] = min(mk_box[0], markers[m, 1] - r)
+        mk_box[1] = max(mk_box[1], markers[m, 1] + r)
+        mk_box[2] = min(mk_box[2], markers[m, 2] - r)
+        mk_box[3] = max(mk_box[3], markers[m, 2] + r)
     half_rows = (H + 1) // 2
     for row in prange(H):
         v = 2 * row if row < half_rows else 2 * (row - half_rows) + 1
@@ -459,10 +475,11 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
             tmax = vis / norm
             t = march(o[0], o[1], o[2], dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell,
                       cone_s[v // BLOCK, u // BLOCK] / norm, cone_level[v // BLOCK, u // BLOCK])
-            # fish in front of the seabed?
+            # fish in front of the seabed? (only those whose box spans this row)
             fi = -1
-            for f in range(fish.shape[0]):
-                if u < fish_box[f, 0] or u > fish_box[f, 2] or v < fish_box[f, 1] or v > fish_box[f, 3]:
+            for q in range(row_nfish[v]):
+                f = row_fish[v, q]
+                if u < fish_box[f, 0] or u > fish_box[f, 2]:
                     continue
                 tf = _fish_hit(fish[f], o[0], o[1], o[2], dx, dy, dz)
                 if tf > 0.0 and tf < tmax and (t < 0.0 or tf < t):
@@ -525,7 +542,9 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                         ar *= k
                         ag *= k
                         ab *= k
-                    mi, black = _marker_at(px, py, markers, marker_bits, half_plate)
+                    mi, black = -1, False
+                    if mk_box[0] <= px <= mk_box[1] and mk_box[2] <= py <= mk_box[3]:
+                        mi, black = _marker_at(px, py, markers, marker_bits, half_plate)
                     if mi >= 0:
                         label = C.TRANSECT_TOOLS
                         ar = ag = ab = 0.04 if black else 0.85
