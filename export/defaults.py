@@ -21,7 +21,7 @@ DEPTHPOSE = ("python -m export.train_depthpose --dives {train} --val {val} --out
              "--size 320x192 --backbone light --batch 4 --lr 5e-4 --steps 1500 --sup-depth 1 --sup-pose 10 "
              "--threads 1 --save-every 250")
 SEGMENT = ("python -m export.train_segment --dives {train} --val {val} --out runs/segment --size 384x224 "
-           "--backbone light --batch 8 --lr 1e-3 --steps 4000 --threads 1 --save-every 500")
+           "--backbone light --batch 8 --lr 1e-3 --steps 4000 --balance 0.5 --threads 1 --save-every 500")
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

@@ -51,6 +51,18 @@ def evaluate(net, loader, n_classes: int, max_batches: int = 100) -> dict:
             "per_class": per_class.tolist(), "pixels": conf.sum(1).tolist(), "confusion": conf.tolist()}
 
 
+def class_weights(arrays, class_ids: list[int], power: float) -> np.ndarray:
+    """Per-channel weights frequency^-power (normalised to a pixel-weighted mean of 1), from the
+    labels of the training arrays; classes never seen get the largest weight."""
+    counts = np.zeros(256, np.float64)
+    for _, labels in arrays:
+        counts += np.bincount(labels[::4].ravel(), minlength=256)
+    freq = counts[class_ids] / max(counts[class_ids].sum(), 1.0)
+    w = np.where(freq > 0, np.maximum(freq, 1e-6) ** -power, 0.0)
+    w[freq == 0] = w.max() if w.max() > 0 else 1.0
+    return w / max((w * freq).sum(), 1e-12)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dives", nargs="*", default=[])
@@ -60,6 +72,8 @@ def main(argv=None) -> None:
     ap.add_argument("--masks", type=Path, default=None)
     ap.add_argument("--classes", default=None, help="comma-separated class ids (default: synthetic classes, "
                                                      "or all Coralscapes ids with --cityscapes)")
+    ap.add_argument("--balance", type=float, default=0.0,
+                    help="weight classes by frequency^-balance in the cross-entropy (0 = plain, 0.5 = inverse sqrt)")
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
     args = ap.parse_args(argv)
 
@@ -92,12 +106,16 @@ def main(argv=None) -> None:
             val_arrays.append((clip.frames[::3], clip.labels[::3]))
         val_loader = DataLoader(SegDataset(size, class_ids, val_arrays, augment=False), batch_size=args.batch)
 
+    weight = None
+    if args.balance > 0:
+        weight = torch.from_numpy(class_weights(arrays, class_ids, args.balance)).float()
     net = SegNet(len(class_ids), args.backbone)
     if args.imagenet:
         load_imagenet(net.encoder, args.imagenet)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "class_ids": class_ids, "size": list(size), "backbone": args.backbone,
+            "class_weights": None if weight is None else weight.tolist(),
             "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])}
     run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)
     if val_loader is not None:
@@ -107,7 +125,7 @@ def main(argv=None) -> None:
     while not done:
         for batch in loader:
             run.set_lr()
-            loss = F.cross_entropy(net(normalise(batch["image"])), batch["target"], ignore_index=255)
+            loss = F.cross_entropy(net(normalise(batch["image"])), batch["target"], weight=weight, ignore_index=255)
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -1,0 +1,47 @@
+"""The shipped models end to end on a synthetic dive they never saw: every frame gets a pose, the
+cloud lies on the true seabed, the trajectory follows the truth."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from typer.testing import CliRunner
+
+from reeffield.cli import app
+from reeffield.models import read_manifest
+
+runner = CliRunner()
+CODEC = "h264" if shutil.which("ffmpeg") else "mp4v"
+pytestmark = pytest.mark.skipif(not {"depthpose", "segment"} <= set(read_manifest()["models"]),
+                                reason="the default models are not installed")
+
+
+@pytest.fixture(scope="module")
+def mapped(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shipped")
+    r = runner.invoke(app, ["synth", "--out", str(d / "dive"), "--seed", "4242", "--size", "640x360",
+                            "--duration", "6", "--gt-every", "15", "--codec", CODEC])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["map", str(d / "dive/dive.mp4"), "--out", str(d / "reef.ply")])
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def test_every_frame_contributes(mapped):
+    run = json.loads((mapped / "reef.run.json").read_text())
+    f = run["frames"]
+    assert f["with_pose"] == f["expected"] == 45  # 6 s at 7.5 fps
+    assert f["fused"] >= f["expected"] // 2 - 1  # every second depth frame is fused
+    assert run["levelling"]["source"].startswith("gravity")  # the dive carries GRAV
+    assert not [w for w in run["warnings"] if "frames got a pose" in w]
+
+
+def test_cloud_on_the_true_seabed(mapped):
+    r = runner.invoke(app, ["eval", "--gt", str(mapped / "dive"), "--map", str(mapped / "reef.ply"), "--json",
+                            str(mapped / "eval.json")])
+    assert r.exit_code == 0, r.output
+    ev = json.loads((mapped / "eval.json").read_text())["map"]
+    assert ev["cloud"]["median_m"] < 0.10  # median distance to the true surface, after Sim(3)
+    assert ev["trajectory"]["ate_percent"] < 10.0
