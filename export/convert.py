@@ -221,7 +221,9 @@ class SegformerWrapper(nn.Module):
         x = normalise(image)
         logits = self.model(pixel_values=x).logits
         logits = F.interpolate(logits, size=image.shape[1:3], mode="bilinear", align_corners=False)
-        return torch.softmax(logits, 1)
+        from .onnx_export import channel_softmax
+
+        return channel_softmax(logits)
 
 
 def coralscapes_table() -> list[dict]:

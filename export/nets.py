@@ -122,23 +122,25 @@ def load_imagenet(encoder: Encoder, path: str | Path) -> list[str]:
     return list(result.missing_keys)
 
 
-def conv_block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ELU(inplace=True))
+def conv_block(cin: int, cout: int, act: str = "elu") -> nn.Sequential:
+    # ELU as monodepth2's decoder; ReLU fuses into the convolution in onnxruntime (cheaper on a CPU)
+    nonlin = nn.ELU(inplace=True) if act == "elu" else nn.ReLU(inplace=True)
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nonlin)
 
 
 class UNetDecoder(nn.Module):
     """U-Net decoder over 5 encoder scales -> a map at full resolution with ``out`` channels."""
 
-    def __init__(self, enc_channels: list[int], out: int, widths=(16, 32, 64, 128, 256)):
+    def __init__(self, enc_channels: list[int], out: int, widths=(16, 32, 64, 128, 256), act: str = "elu"):
         super().__init__()
         widths = list(widths)
         self.up = nn.ModuleList()
         self.fuse = nn.ModuleList()
         cin = enc_channels[-1]
         for i in range(4, -1, -1):
-            self.up.append(conv_block(cin, widths[i]))
+            self.up.append(conv_block(cin, widths[i], act))
             skip = enc_channels[i - 1] if i > 0 else 0
-            self.fuse.append(conv_block(widths[i] + skip, widths[i]))
+            self.fuse.append(conv_block(widths[i] + skip, widths[i], act))
             cin = widths[i]
         self.head = nn.Conv2d(widths[0], out, 3, 1, 1)
 
@@ -232,10 +234,10 @@ class DepthPoseNet(nn.Module):
 class SegNet(nn.Module):
     """Benthic segmentation U-Net. forward(x -- [B, 3, H, W] normalised) -> logits [B, C, H, W]."""
 
-    def __init__(self, n_classes: int, backbone: str = "light", dec_widths=(16, 32, 48, 64, 128)):
+    def __init__(self, n_classes: int, backbone: str = "light", dec_widths=(16, 32, 48, 64, 128), act: str = "relu"):
         super().__init__()
         self.encoder = Encoder(backbone, 3)
-        self.decoder = UNetDecoder(self.encoder.channels, n_classes, dec_widths)
+        self.decoder = UNetDecoder(self.encoder.channels, n_classes, dec_widths, act)
 
     def forward(self, x):
         return self.decoder(self.encoder(x))

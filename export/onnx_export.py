@@ -51,7 +51,14 @@ class SegmentWrapper(nn.Module):
         self.net = net
 
     def forward(self, image):
-        return torch.softmax(self.net(normalise(image)), dim=1)
+        return channel_softmax(self.net(normalise(image)))
+
+
+def channel_softmax(logits: torch.Tensor) -> torch.Tensor:
+    """Softmax over dim 1 written out: onnxruntime's Softmax on the channel axis of an NCHW
+    tensor transposes internally and costs more than the whole network."""
+    e = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+    return e / e.sum(dim=1, keepdim=True)
 
 
 def set_metadata(path: Path, metadata: dict) -> None:
@@ -190,7 +197,7 @@ def load_checkpoint(kind: str, path: Path):
     if kind == "depthpose":
         net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"))
     else:
-        net = SegNet(len(meta["class_ids"]), meta["backbone"])
+        net = SegNet(len(meta["class_ids"]), meta["backbone"], act=meta.get("act", "relu"))
     net.load_state_dict(state["model"])
     net.eval()
     return net, meta, state

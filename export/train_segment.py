@@ -114,7 +114,7 @@ def main(argv=None) -> None:
         load_imagenet(net.encoder, args.imagenet)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-            "class_ids": class_ids, "size": list(size), "backbone": args.backbone,
+            "class_ids": class_ids, "size": list(size), "backbone": args.backbone, "act": "relu",
             "class_weights": None if weight is None else weight.tolist(),
             "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])}
     run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)

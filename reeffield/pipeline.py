@@ -186,8 +186,11 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     try:
         stream = estimator.run(frames())
         while True:
-            with timer("depth_pose"):
-                df = next(stream, None)
+            # the frame generator decodes inside next(): book that time to decode, not depth_pose
+            decode_before = timer.seconds["decode"]
+            t_next = time.perf_counter()
+            df = next(stream, None)
+            timer.seconds["depth_pose"] += time.perf_counter() - t_next - (timer.seconds["decode"] - decode_before)
             if df is None:
                 break
             trajectory.append(df)
