@@ -150,9 +150,15 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     units = "metres" if metric else "model units"
     step = max(1, int(round(dive.fps / cfg.depth.rate_fps)))
     n_expected = dive.expected_frames(step)
+    log.info("video: %d chapter(s), %dx%d at %.3f fps, window %.1f s; every %d-th frame to depth/pose",
+             len(dive.chapters), dive.width, dive.height, dive.fps, dive.window_s, step)
+    log.info("models: %s (%s, window %d), %s (%d classes); camera %s -> %s", dp_info.path.name, dp_info.depth_units,
+             dp_info.window, seg_info.path.name, len(seg_info.classes), camera.name or cfg.video.camera,
+             f"{depth_adapter.camera.width}x{depth_adapter.camera.height} pinhole")
     warnings_: list[str] = []
     telemetry = read_telemetry([c.path for c in dive.chapters], [c.duration_s for c in dive.chapters])
     warnings_ += telemetry.warnings
+    log.info("telemetry: %s", telemetry.summary())
     markers = MarkerDetector(camera, depth_adapter.camera) if cfg.scale.marker_size_m else None
     observations = MarkerObservations()
 
@@ -218,9 +224,11 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         times = np.array([d.t for d in trajectory])
         with timer("levelling"):
             level = level_map(poses, times, telemetry, writer.sample_xyz)
+            log.info("levelled by %s", level.source)
             R = level.R
             scale, scale_source = find_scale(cfg, writer.class_points(TRANSECT_LINE) @ R.T, observations)
             metric = metric or scale_source is not None
+            log.info("scale %.6g (%s)", scale, scale_source or "none: model units")
             units = "metres" if metric else "model units"
             writer.units = units
         with timer("writing"):
