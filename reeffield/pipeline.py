@@ -75,12 +75,15 @@ class StageTimer:
             self.seconds[stage] += time.perf_counter() - t
 
 
-def load_camera(spec: str, width: int, height: int) -> Camera:
+def load_camera(spec: str, width: int, height: int, warnings_: list[str] | None = None) -> Camera:
+    """The camera of the video: a profile or JSON, scaled to the video size. A different aspect
+    ratio is taken as a resize of the camera's frame (non-square pixels), with a warning: a cropped
+    video mode needs its own --camera."""
     cam = Camera.from_json(spec) if spec.endswith(".json") else profile(spec)
     if (cam.width, cam.height) != (width, height):
-        if abs(cam.width / cam.height - width / height) > 0.02:
-            raise InputError(f"camera '{spec}' is {cam.width}x{cam.height} but the video is {width}x{height} "
-                             "(another aspect ratio)", "give --camera FILE.json for this video mode")
+        if abs(cam.width / cam.height - width / height) > 0.02 and warnings_ is not None:
+            warnings_.append(f"the video is {width}x{height} but camera '{spec}' is {cam.width}x{cam.height}: "
+                             "assuming a resize of the whole frame; give --camera FILE.json for a cropped mode")
         cam = cam.scaled(width, height)
     return cam
 
@@ -133,7 +136,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     for p in paths.values():
         check_writable(p, force)
     dive = Dive.open(videos, cfg.video.start, cfg.video.end)
-    camera = load_camera(cfg.video.camera, dive.width, dive.height)
+    warnings_: list[str] = []
+    camera = load_camera(cfg.video.camera, dive.width, dive.height, warnings_)
     dp_info = resolve(cfg.depth.model, "depthpose")
     seg_info = resolve(cfg.segment.model, "segment")
     timer = StageTimer()
@@ -155,7 +159,6 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     log.info("models: %s (%s, window %d), %s (%d classes); camera %s -> %s", dp_info.path.name, dp_info.depth_units,
              dp_info.window, seg_info.path.name, len(seg_info.classes), camera.name or cfg.video.camera,
              f"{depth_adapter.camera.width}x{depth_adapter.camera.height} pinhole")
-    warnings_: list[str] = []
     telemetry = read_telemetry([c.path for c in dive.chapters], [c.duration_s for c in dive.chapters])
     warnings_ += telemetry.warnings
     log.info("telemetry: %s", telemetry.summary())
