@@ -190,7 +190,9 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     writer.keep_classes = {TRANSECT_LINE}
     fuser = Fuser(cfg.fusion, writer.append, timer)
     depths_seen: list[float] = []
-    trajectory: list[DepthFrame] = []
+    # only (time, pose) per frame: the images and depth maps are released as soon as they are fused,
+    # so memory does not grow with the length of the dive
+    trajectory: list[tuple[float, np.ndarray]] = []
     skipped_empty = 0
     try:
         stream = estimator.run(frames())
@@ -202,7 +204,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             timer.seconds["depth_pose"] += time.perf_counter() - t_next - (timer.seconds["decode"] - decode_before)
             if df is None:
                 break
-            trajectory.append(df)
+            trajectory.append((df.t, df.T_world_cam))
             if df.payload is None:
                 continue
             canvas, full = df.payload
@@ -223,8 +225,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         fuser.close()
         volume = fuser.volume
         fused = fuser.fused
-        poses = np.stack([d.T_world_cam for d in trajectory])
-        times = np.array([d.t for d in trajectory])
+        poses = np.stack([T for _, T in trajectory])
+        times = np.array([t for t, _ in trajectory])
         with timer("levelling"):
             level = level_map(poses, times, telemetry, writer.sample_xyz)
             log.info("levelled by %s", level.source)
