@@ -45,3 +45,21 @@ def test_cloud_on_the_true_seabed(mapped):
     ev = json.loads((mapped / "eval.json").read_text())["map"]
     assert ev["cloud"]["median_m"] < 0.10  # median distance to the true surface, after Sim(3)
     assert ev["trajectory"]["ate_percent"] < 10.0
+
+
+REEF = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data" / "reef" / "demo_input.mp4"
+
+
+@pytest.mark.skipif(not REEF.exists(), reason="../shared/data/reef is not here")
+def test_real_reef_clip_maps_end_to_end(tmp_path):
+    """The real Red Sea transect (HERO10 Linear, re-encoded, no telemetry): every frame gets a pose,
+    the cloud is levelled by its dominant plane, a cover table and report are written. (The shipped
+    models are trained on synthetic reefs; this checks the runtime on real video, not accuracy.)"""
+    r = runner.invoke(app, ["map", str(REEF), "--out", str(tmp_path / "reef.ply")])
+    assert r.exit_code == 0, r.output
+    run = json.loads((tmp_path / "reef.run.json").read_text())
+    assert run["frames"]["with_pose"] == run["frames"]["expected"] == 75
+    assert run["levelling"]["source"] == "dominant plane of the cloud"
+    assert any("no GoPro telemetry" in w for w in run["warnings"])
+    assert run["points"] > 10_000
+    assert (tmp_path / "reef.cover.csv").read_text().startswith("id,name,group,cells,area_units2,percent")
