@@ -35,14 +35,11 @@ def transform(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 
 
 def inverse_rigid(T: torch.Tensor) -> torch.Tensor:
-    R = T[:, :3, :3]
-    t = T[:, :3, 3:]
-    Ri = R.transpose(1, 2)
-    out = torch.zeros_like(T)
-    out[:, :3, :3] = Ri
-    out[:, :3, 3:] = -Ri @ t
-    out[:, 3, 3] = 1.0
-    return out
+    """Inverse of rigid transforms -- [B, 4, 4] (built by concatenation: in-place writes into a
+    new tensor would put the autograd graph in a reference cycle)."""
+    Ri = T[:, :3, :3].transpose(1, 2)
+    top = torch.cat([Ri, -Ri @ T[:, :3, 3:]], 2)
+    return torch.cat([top, T[:, 3:4, :]], 1)
 
 
 def sample(img: torch.Tensor, uv: torch.Tensor, H: int, W: int) -> torch.Tensor:

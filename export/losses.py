@@ -54,21 +54,24 @@ def window_loss(imgs, depth, uncertainty, pose, K, w: LossWeights, gt_depth=None
     Returns (total, dict of the terms as floats)."""
     B, N = imgs.shape[:2]
     photo = geo = smooth = 0.0
-    residual = torch.zeros_like(depth)
+    # per-frame geometric residual for the uncertainty target: detached, kept in a list (slice
+    # assignment into one tensor would tie every step's graph into a reference cycle that the
+    # garbage collector frees too late: 60 MB a step)
+    residual = [torch.zeros_like(depth[:, 0]) for _ in range(N)]
     for i in range(N - 1):
         T = pose[:, i]
         p1, g1, r1 = pair_terms(imgs[:, i], imgs[:, i + 1], depth[:, i], depth[:, i + 1], T, K, w)
         p2, g2, r2 = pair_terms(imgs[:, i + 1], imgs[:, i], depth[:, i + 1], depth[:, i], inverse_rigid(T), K, w)
         photo = photo + p1 + p2
         geo = geo + g1 + g2
-        residual[:, i] = torch.maximum(residual[:, i], r1)
-        residual[:, i + 1] = torch.maximum(residual[:, i + 1], r2)
+        residual[i] = torch.maximum(residual[i], r1.detach())
+        residual[i + 1] = torch.maximum(residual[i + 1], r2.detach())
     for i in range(N):
         smooth = smooth + smoothness(depth[:, i], imgs[:, i])
     pairs = 2 * (N - 1)
     terms = {"photo": photo / pairs, "geometry": geo / pairs, "smooth": smooth / N}
     total = w.photo * terms["photo"] + w.geometry * terms["geometry"] + w.smooth * terms["smooth"]
-    err = residual.detach()
+    err = torch.stack(residual, 1)
     if gt_depth is not None and w.sup_depth > 0:
         has = (gt_depth > 0).to(depth.dtype)
         if gt_valid is not None:
