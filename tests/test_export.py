@@ -226,3 +226,26 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path):
                         *common])
     state = torch.load(tmp_path / "seg" / "last.pt", weights_only=False)
     assert state["step"] == 3
+
+
+def test_loss_graph_is_freed_without_the_garbage_collector():
+    """No reference cycles in a step's graph (they made training grow 60 MB a step)."""
+    import gc
+    import weakref
+
+    torch.manual_seed(0)
+    net = DepthPoseNet(3, "light")
+    frames = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (1, 3, 64, 96, 3), dtype=np.uint8))
+    K = torch.tensor(_K(96, 64, 60.0), dtype=torch.float32)[None]
+    gc.disable()
+    try:
+        depth, unc, pose = net(normalise(frames))
+        ref = weakref.ref(depth)
+        loss, _ = window_loss(frames.float().permute(0, 1, 4, 2, 3) / 255, depth, unc, pose, K,
+                              LossWeights(sup_depth=1.0, sup_pose=1.0), torch.full_like(depth, 2.0),
+                              torch.eye(4).expand(1, 2, 4, 4))
+        loss.backward()
+        del depth, unc, pose, loss
+        assert ref() is None
+    finally:
+        gc.enable()
