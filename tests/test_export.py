@@ -228,24 +228,33 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path):
     assert state["step"] == 3
 
 
-def test_loss_graph_is_freed_without_the_garbage_collector():
-    """No reference cycles in a step's graph (they made training grow 60 MB a step)."""
-    import gc
-    import weakref
-
+def test_training_steps_do_not_grow_memory():
+    """Resident memory stays flat over training steps (in-place writes into new tensors in the
+    losses once kept every step's autograd graph alive: training grew 60 MB a step)."""
     torch.manual_seed(0)
-    net = DepthPoseNet(3, "light")
-    frames = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (1, 3, 64, 96, 3), dtype=np.uint8))
-    K = torch.tensor(_K(96, 64, 60.0), dtype=torch.float32)[None]
-    gc.disable()
-    try:
+    net = DepthPoseNet(5, "light")
+    opt = torch.optim.Adam(net.parameters(), 1e-4)
+    frames = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (2, 5, 128, 192, 3), dtype=np.uint8))
+    K = torch.tensor(_K(192, 128, 120.0), dtype=torch.float32).expand(2, 3, 3)
+    gt = torch.full((2, 5, 128, 192), 2.0)
+    gt[:, :, :40] = 0  # open water: no GT depth there
+
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(ln.split()[1]) / 1024 for ln in f if ln.startswith("VmRSS"))
+
+    def step():
         depth, unc, pose = net(normalise(frames))
-        ref = weakref.ref(depth)
         loss, _ = window_loss(frames.float().permute(0, 1, 4, 2, 3) / 255, depth, unc, pose, K,
-                              LossWeights(sup_depth=1.0, sup_pose=1.0), torch.full_like(depth, 2.0),
-                              torch.eye(4).expand(1, 2, 4, 4))
+                              LossWeights(sup_depth=1.0, sup_pose=1.0), gt, torch.eye(4).expand(2, 4, 4, 4),
+                              torch.tensor([True, True]))
+        opt.zero_grad()
         loss.backward()
-        del depth, unc, pose, loss
-        assert ref() is None
-    finally:
-        gc.enable()
+        opt.step()
+
+    for _ in range(6):  # allocator warm-up
+        step()
+    before = rss_mb()
+    for _ in range(12):
+        step()
+    assert rss_mb() - before < 40
