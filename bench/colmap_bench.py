@@ -25,6 +25,7 @@ from reeffield import metrics as M
 from .common import median, write_section
 
 DIVES = [(3101, -25.0, 2.0), (3102, -35.0, 3.0)]  # seed, pitch, altitude — never used for training
+MAJOR_PERCENT = 5.0  # a "major" class covers at least this much of the true corridor
 
 
 def make_dive(folder: Path, seed: int, pitch: float, altitude: float, seconds: float, size: str) -> Path:
@@ -106,15 +107,20 @@ def run_reeffield(dive: Path, work: Path, preset: str = "balanced") -> dict:
     from reeffield.evaluate import evaluate_map
 
     out = work / "reef.ply"
+    side = json.loads((dive / "gt/markers.json").read_text())["side_m"]
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str(dive / "dive.mp4"), "--out", str(out),
-                    "--preset", preset, "--threads", "2"], check=True, capture_output=True)
+                    "--preset", preset, "--threads", "2", "--markers", str(side)], check=True, capture_output=True)
     wall = time.perf_counter() - t0
     run = json.loads(out.with_suffix(".run.json").read_text())
     ev = evaluate_map(out, dive)
+    truth = ev["cover"]["truth"]
+    major = {n: e for n, e in ev["cover"]["per_class_pp"].items() if truth.get(n, 0.0) >= MAJOR_PERCENT}
+    worst = max(major, key=major.get)
     return {"frames": run["frames"]["expected"], "registered": run["frames"]["with_pose"], "wall_s": wall,
             "ate_percent": ev["trajectory"]["ate_percent"], "ate_m": ev["trajectory"]["ate_rmse"],
-            "step": run["frame_step"]}
+            "step": run["frame_step"], "markers": ev.get("markers", {"pairs": 0, "mare_percent": float("nan")}),
+            "cover_worst": (worst, major[worst]), "cloud_median_m": ev["cloud"]["median_m"]}
 
 
 def main() -> None:
@@ -134,6 +140,13 @@ def main() -> None:
         rows.append((seed, pitch, alt, ours, peer))
     lines = ["| dive (seed, pitch, altitude) | frames | reeffield registered | COLMAP registered | reeffield ATE | "
              "COLMAP ATE | reeffield wall s | COLMAP wall s | speed-up |", "|---|---|---|---|---|---|---|---|---|"]
+    quality = ["| dive | marker pairs seen | marker MARE (paper: 7.84%) | max marker error | cloud to true seabed, "
+               "median | worst major-class cover error |", "|---|---|---|---|---|---|"]
+    for seed, pitch, alt, o, p in rows:
+        mk, (cls, pp) = o["markers"], o["cover_worst"]
+        quality.append(f"| {seed} | {mk['pairs']} of {mk.get('of_pairs', 12)} | **{mk['mare_percent']:.2f}%** | "
+                       f"{mk.get('max_percent', float('nan')):.2f}% | {100 * o['cloud_median_m']:.1f} cm | "
+                       f"{pp:.1f} pp ({cls}) |")
     for seed, pitch, alt, o, p in rows:
         pa = f"{p['ate_percent']:.2f}%" if "ate_percent" in p else "n/a (failed)"
         lines.append(f"| {seed}, {pitch:g}°, {alt:g} m | {o['frames']} | {100 * o['registered'] / o['frames']:.0f}% | "
@@ -143,8 +156,12 @@ def main() -> None:
             "reeffield's default preset (every 4th). COLMAP is given the true RADIAL intrinsics (not refined), "
             "SIFT on the CPU, sequential matching (overlap 10), incremental mapping, 2 threads; its ATE is over the "
             "frames it registered, in its largest model. reeffield: `reeffield map --preset balanced` with the "
-            "shipped models, wall time of the whole command (decode, depth/pose, segmentation, fusion, ortho).\n\n"
-            + "\n".join(lines))
+            "shipped models and `--markers 0.15`, wall time of the whole command (decode, depth/pose, segmentation, fusion, "
+            "ortho).\n\n" + "\n".join(lines) + "\n\nThe same reeffield maps against the truth: the paper's spatial "
+            "error (mean absolute relative error of the 12 measured marker distances after scaling by "
+            "mean(d̂)/mean(d)), the cloud's distance to the true seabed after Sim(3) alignment of the trajectory, and "
+            f"the largest cover error over classes with >= {MAJOR_PERCENT:g}% true cover (percentage points, corridor "
+            "cover from the 5 cm ortho grid).\n\n" + "\n".join(quality))
     write_section("colmap", "reeffield vs COLMAP on the same frames", "python -m bench.colmap_bench", body)
 
 

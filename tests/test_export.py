@@ -257,4 +257,5 @@ def test_training_steps_do_not_grow_memory():
     before = rss_mb()
     for _ in range(12):
         step()
-    assert rss_mb() - before < 40
+    # the leak grew 60 MB a step (720 MB here); allocator noise after other tests is a few tens of MB
+    assert rss_mb() - before < 150
