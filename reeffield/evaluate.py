@@ -214,15 +214,15 @@ def confusion_png(conf: np.ndarray, names: list[str], path: Path) -> None:
     for i in range(n):
         for j in range(n):
             v = norm[i, j]
-            color = tuple(int(c) for c in cv2.applyColorMap(np.uint8([[255 * v]]), cv2.COLORMAP_BLUES if hasattr(
-                cv2, "COLORMAP_BLUES") else cv2.COLORMAP_VIRIDIS)[0, 0][::-1])
+            # white -> dark blue, so that a dark cell always means "much of this row"
+            color = tuple(int(round(255 + v * (c - 255))) for c in (8, 48, 107))
             cv2.rectangle(img, (left + j * cell, top + i * cell), (left + (j + 1) * cell - 1, top + (i + 1) * cell - 1),
                           color, -1)
             cv2.putText(img, f"{100 * v:.0f}", (left + j * cell + 5, top + i * cell + 22), cv2.FONT_HERSHEY_SIMPLEX,
                         0.38, (255, 255, 255) if v > 0.5 else (0, 0, 0), 1, cv2.LINE_AA)
         cv2.putText(img, names[i][:30], (5, top + i * cell + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1,
                     cv2.LINE_AA)
-    col = np.full((left, n * cell, 3), 255, np.uint8)
+    col = np.full((n * cell, left, 3), 255, np.uint8)  # one label per row, turned upright below
     for j in range(n):
         cv2.putText(col, names[j][:30], (5, j * cell + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     col = cv2.rotate(col, cv2.ROTATE_90_COUNTERCLOCKWISE)

@@ -100,3 +100,16 @@ def test_association_by_time():
 
 def test_cover_error():
     assert M.cover_error({5: 60.0, 17: 40.0}, {5: 55.0, 17: 40.0, 10: 5.0}) == {5: 5.0, 10: 5.0, 17: 0.0}
+
+
+def test_confusion_png_draws_every_class_that_has_truth(tmp_path):
+    import cv2
+
+    from reeffield.evaluate import confusion_png
+
+    conf = np.array([[8, 2, 0], [1, 9, 0], [0, 0, 0]])  # the third class has no truth pixels: left out
+    confusion_png(conf, ["sand", "rock", "fish"], tmp_path / "c.png")
+    img = cv2.imread(str(tmp_path / "c.png"))
+    assert img.shape == (230 + 2 * 34 + 10, 230 + 2 * 34 + 10, 3)
+    # the 80% cell is darker than the 20% cell beside it
+    assert img[230 + 30, 230 + 30].sum() < img[230 + 30, 230 + 34 + 30].sum()
