@@ -237,7 +237,9 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
             tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + f) / (w_old + 1.0) * _TSDF_SCALE)
             a = 1.0 / w_new
             for c in range(3):
-                rgb[s, i, c] = np.uint8(min(255.0, max(0.0, rgb[s, i, c] + (color[v, u, c] - rgb[s, i, c]) * a + 0.5)))
+                # in float: uint8 - uint8 wraps around (a darker pixel would brighten the voxel)
+                old = np.float32(rgb[s, i, c])
+                rgb[s, i, c] = np.uint8(min(255.0, max(0.0, old + (np.float32(color[v, u, c]) - old) * a + 0.5)))
             # weighted Boyer-Moore vote (the margin in 1/64ths, capped so it cannot overflow)
             lab = cls[v, u]
             p = prob[v, u]

@@ -150,3 +150,19 @@ def test_finalize_releases_blocks_and_keeps_points():
     T[0, 3] = -50.0
     vol.integrate(depth, rgb, *args[:3], K, T)
     assert vol.capacity == cap
+
+
+def test_colour_is_the_running_mean_of_what_the_voxel_saw():
+    """Bright, then dark, then mid grey frames: the voxel colour is their mean (uint8 arithmetic
+    once wrapped a darker pixel into a brighter voxel: maps came out white and speckled)."""
+    depth, _, K = plane_frame()
+    vol = TsdfVolume(voxel=0.05)
+    ones = np.ones(depth.shape, np.float32)
+    for grey in (200, 40, 120):
+        rgb = np.full(depth.shape + (3,), grey, np.uint8)
+        rgb[..., 2] = 255 - grey
+        vol.integrate(depth, rgb, np.full(depth.shape, 5, np.uint8), ones, 0 * ones, K, np.eye(4))
+    pts = vol.extract()
+    assert len(pts) > 100
+    assert np.abs(np.median(pts.rgb[:, 0].astype(int)) - 120) <= 2  # (200 + 40 + 120) / 3
+    assert np.abs(np.median(pts.rgb[:, 2].astype(int)) - 135) <= 2  # (55 + 215 + 135) / 3
