@@ -43,7 +43,7 @@ from .ortho import cover, enclosed_holes, group_cover, ortho_grid
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from .telemetry import read_telemetry
 from .tsdf import TsdfVolume
-from .video import Dive
+from .video import Dive, prefetch
 
 log = logging.getLogger("reeffield")
 
@@ -167,24 +167,32 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
 
     memory: list[tuple[float, float]] = []  # (video seconds, resident MiB) every 10 s of video
 
+    def decoded():
+        """(frame, network image, keyframe payload) — run ahead in a thread by prefetch()."""
+        for n, f in enumerate(dive.frames(step)):
+            keyframe = n % cfg.segment.every == 0
+            payload = (seg_adapter(f.rgb), f.rgb if markers is not None else None) if keyframe else None
+            yield f, depth_adapter(f.rgb), payload
+
     def frames():
-        it = dive.frames(step)
+        it = prefetch(decoded())
         n = 0
         next_sample = 0.0
-        while True:
-            with timer("decode"):
-                f = next(it, None)
-                if f is None:
+        try:
+            while True:
+                with timer("decode"):  # what the pipeline waits for the decoder thread
+                    item = next(it, None)
+                if item is None:
                     return
-                rgb = depth_adapter(f.rgb)
-                keyframe = n % cfg.segment.every == 0
-                payload = (seg_adapter(f.rgb), f.rgb if markers is not None else None) if keyframe else None
-            n += 1
-            progress("frames", n, n_expected)
-            if f.t - dive.start_s >= next_sample:
-                memory.append((round(f.t - dive.start_s, 2), _rss_mb()))
-                next_sample += 10.0
-            yield f.index, f.t, rgb, payload
+                f, rgb, payload = item
+                n += 1
+                progress("frames", n, n_expected)
+                if f.t - dive.start_s >= next_sample:
+                    memory.append((round(f.t - dive.start_s, 2), _rss_mb()))
+                    next_sample += 10.0
+                yield f.index, f.t, rgb, payload
+        finally:
+            it.close()  # stops the decoder thread when the map ends early (error, Ctrl-C)
 
     writer = PlyStreamWriter(paths["ply"], units, __version__, classes, cfg.fusion.drop_uncertain_points)
     writer.keep_classes = {TRANSECT_LINE}

@@ -4,7 +4,10 @@ markers of known size that divers drop on the reef.
 ArUco corners are found in the full-resolution video frame (before undistortion), undistorted with
 the camera model into the network's pinhole image, lifted with the depth there and moved into the
 world with the frame's pose; a marker's side in model units against its printed size gives the
-scale. Marker centres are kept too: they are the paper's ground markers for spatial accuracy.
+scale (the cloud is made of the same depth, so its areas get the same scale). Marker centres are the
+paper's ground markers for spatial accuracy: a marker seen from several places is located by
+triangulating its corner rays from the camera poses (the poses are far more accurate than one
+frame's depth); one seen from too narrow a baseline keeps the median of its depth-lifted centres.
 """
 
 from __future__ import annotations
@@ -23,9 +26,15 @@ class MarkerObservations:
     """3-D corners (model units, world frame) of every detection, by marker id."""
 
     corners: dict = field(default_factory=dict)  # id -> list of (4, 3) arrays
+    rays: dict = field(default_factory=dict)  # id -> list of (camera centre (3,), corner directions (4, 3))
 
-    def add(self, marker_id: int, corners_world: np.ndarray) -> None:
+    def add(self, marker_id: int, corners_world: np.ndarray, centre: np.ndarray | None = None,
+            directions: np.ndarray | None = None) -> None:
         self.corners.setdefault(int(marker_id), []).append(np.asarray(corners_world, np.float64))
+        if centre is not None and directions is not None:
+            d = np.asarray(directions, np.float64)
+            self.rays.setdefault(int(marker_id), []).append(
+                (np.asarray(centre, np.float64), d / np.linalg.norm(d, axis=1, keepdims=True)))
 
     def side_lengths(self) -> np.ndarray:
         sides = []
@@ -34,9 +43,15 @@ class MarkerObservations:
                 sides.extend(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1))
         return np.asarray(sides)
 
-    def centres(self) -> dict[int, np.ndarray]:
-        """Median centre of each marker over its detections."""
-        return {i: np.median([c.mean(axis=0) for c in obs], axis=0) for i, obs in self.corners.items()}
+    def centres(self, min_angle_deg: float = 3.0) -> dict[int, np.ndarray]:
+        """Centre of each marker (world, model units): the mean of its triangulated corners where
+        its rays span at least ``min_angle_deg``, else the median of its depth-lifted centres."""
+        out = {}
+        for i, obs in self.corners.items():
+            tri = [triangulate([(c, d[j]) for c, d in self.rays.get(i, [])], min_angle_deg) for j in range(4)]
+            out[i] = (np.mean(tri, axis=0) if all(t is not None for t in tri)
+                      else np.median([c.mean(axis=0) for c in obs], axis=0))
+        return out
 
     def __len__(self) -> int:
         return sum(len(v) for v in self.corners.values())
@@ -70,9 +85,32 @@ class MarkerDetector:
             if d is None:
                 continue
             cam = np.stack([x * d, y * d, d], 1)
-            obs.add(i, cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3])
+            R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+            obs.add(i, cam @ R.T + t, centre=t, directions=np.stack([x, y, np.ones_like(x)], 1) @ R.T)
             n += 1
         return n
+
+
+def triangulate(rays: list[tuple[np.ndarray, np.ndarray]], min_angle_deg: float = 3.0) -> np.ndarray | None:
+    """The point nearest (least squares) to rays (origin (3,), unit direction (3,)); None with fewer
+    than 3 rays or when they span less than ``min_angle_deg`` (depth along the rays is then
+    ill-posed). One pass drops rays farther than 3x the median miss distance."""
+    if len(rays) < 3:
+        return None
+    C = np.array([c for c, _ in rays])
+    D = np.array([d for _, d in rays])
+    spread = np.degrees(np.arccos(np.clip(D @ D.T, -1.0, 1.0))).max()
+    if spread < min_angle_deg:
+        return None
+    keep = np.ones(len(rays), bool)
+    for _ in range(2):
+        P = np.eye(3)[None] - D[keep, :, None] * D[keep, None, :]  # projectors orthogonal to each ray
+        x = np.linalg.solve(P.sum(0), np.einsum("nij,nj->i", P, C[keep]))
+        miss = np.linalg.norm(np.cross(x - C, D), axis=1)
+        keep = miss <= 3 * np.median(miss) + 1e-12
+        if keep.sum() < 3:
+            break
+    return x
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray):

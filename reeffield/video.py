@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import re
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator, TypeVar
 
 import cv2
 import numpy as np
@@ -181,3 +183,54 @@ class Dive:
             finally:
                 cap.release()
                 self.stats.update(decoded=decoded, grabbed=grabbed)
+
+
+T = TypeVar("T")
+
+
+def prefetch(items: Iterable[T], depth: int = 4) -> Iterator[T]:
+    """``items`` produced by a background thread, at most ``depth`` ahead, in order.
+
+    OpenCV's decoding, colour conversion and resizing release the GIL, so the next frames are read
+    while this one is in inference (decoding 1080p is the largest single cost of a map on 2 cores).
+    An exception in the producer is raised here; closing this generator stops the producer."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        it = iter(items)
+        try:
+            for x in it:
+                if not put((True, x)):
+                    return
+            put((True, end))
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer, which raises it
+            put((False, e))
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+
+    worker = threading.Thread(target=work, name="reeffield-decode", daemon=True)
+    worker.start()
+    try:
+        while True:
+            ok, x = q.get()
+            if not ok:
+                raise x
+            if x is end:
+                return
+            yield x
+    finally:
+        stop.set()
+        worker.join(timeout=5)

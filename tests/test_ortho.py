@@ -138,3 +138,33 @@ def test_heading_lays_the_path_along_x():
 def test_rotation_between_opposite_vectors():
     R = rotation_between(np.array([0, 0, -1.0]), np.array([0, 0, 1.0]))
     assert np.allclose(R @ [0, 0, -1.0], [0, 0, 1]) and abs(np.linalg.det(R) - 1) < 1e-9
+
+
+def test_triangulated_marker_centre_is_exact_and_ignores_an_outlier_ray():
+    from reeffield.scale import triangulate
+
+    target = np.array([1.0, -0.5, 0.2])
+    rays = []
+    for x in np.linspace(-1, 1, 7):
+        c = np.array([x, 0.3 * x, 2.5])
+        d = target - c
+        rays.append((c, d / np.linalg.norm(d)))
+    assert np.allclose(triangulate(rays), target, atol=1e-9)
+    bad = (np.array([0.0, 0.0, 2.5]), np.array([0.6, 0.0, -0.8]))
+    assert np.linalg.norm(triangulate(rays + [bad]) - target) < 1e-6
+    # all rays from one place: depth along them is unknown
+    assert triangulate([(np.zeros(3), r[1]) for r in rays[:1]] * 4) is None
+
+
+def test_marker_centres_prefer_triangulation_over_depth():
+    obs = MarkerObservations()
+    corners = np.array([[0, 0, 0], [0.15, 0, 0], [0.15, 0.15, 0], [0, 0.15, 0.0]])
+    for x in np.linspace(-1, 1, 5):
+        c = np.array([x, 0.0, 2.0])
+        d = corners - c
+        # depth-lifted corners 10% too far along the ray (a biased depth map)
+        obs.add(7, c + 1.1 * d, centre=c, directions=d)
+    assert np.allclose(obs.centres()[7], corners.mean(0), atol=1e-9)
+    only_depth = MarkerObservations()
+    only_depth.add(3, corners + 1.0)
+    assert np.allclose(only_depth.centres()[3], corners.mean(0) + 1.0)
