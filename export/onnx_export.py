@@ -278,15 +278,7 @@ def main(argv=None) -> None:
             q.unlink()
             print("int8 dropped: its accuracy loss or speed does not justify it")
     if args.manifest:
-        name = args.name or args.out.stem
-        update_manifest(args.manifest, name, manifest_entry(args.out, metadata, extra))
-        if extra.get("int8", {}).get("kept"):
-            # its own manifest entry, so that `--depth-model depthpose-int8` is sha256-checked like any model
-            q = args.out.with_name(extra["int8"]["file"])
-            update_manifest(args.manifest, f"{name}-int8", manifest_entry(q, metadata, {
-                "quantised_from": name, "ms_per_call_ort_int8": extra["int8"]["ms_per_call"],
-                "val_accuracy_int8": extra["int8"]["int8_accuracy"], "val_accuracy_fp32": extra["int8"]["fp32_accuracy"],
-                "training_command": args.command, "trained_on": trained_on}))
+        update_manifest(args.manifest, args.name or args.out.stem, manifest_entry(args.out, metadata, extra))
 
 
 if __name__ == "__main__":
