@@ -116,11 +116,11 @@ def run_reeffield(dive: Path, work: Path, preset: str = "balanced") -> dict:
     ev = evaluate_map(out, dive)
     truth = ev["cover"]["truth"]
     major = {n: e for n, e in ev["cover"]["per_class_pp"].items() if truth.get(n, 0.0) >= MAJOR_PERCENT}
-    worst = max(major, key=major.get)
+    worst = max(major, key=major.get) if major else None  # a dive without a class that large
     return {"frames": run["frames"]["expected"], "registered": run["frames"]["with_pose"], "wall_s": wall,
             "ate_percent": ev["trajectory"]["ate_percent"], "ate_m": ev["trajectory"]["ate_rmse"],
             "step": run["frame_step"], "markers": ev.get("markers", {"pairs": 0, "mare_percent": float("nan")}),
-            "cover_worst": (worst, major[worst]), "cloud_median_m": ev["cloud"]["median_m"]}
+            "cover_worst": (worst or "none", major.get(worst, float("nan"))), "cloud_median_m": ev["cloud"]["median_m"]}
 
 
 def main() -> None:
