@@ -166,11 +166,11 @@ def cover_cmd(
         from .errors import InputError
         from .io.atomic import check_writable
         from .io.cover_csv import write_cover
-        from .io.ply import read_ply
-        from .ortho import cover, group_cover, ortho_grid
+        from .io.ply import ply_points, read_header
+        from .ortho import cover, group_cover, ortho_grid_chunked
 
-        v, info = read_ply(cloud)
-        if not len(v):
+        _, n, info = read_header(cloud)
+        if not n:
             raise InputError(f"{cloud} has no points", "map the dive again")
         metric = info["units"] == "metres" or scale != 1.0
         if cell is None:
@@ -183,10 +183,8 @@ def cover_cmd(
             raise InputError(f"cannot read --ignore '{ignore}'", "give class ids like 8,15") from None
         target = out or cloud.with_suffix(".cover.csv")
         check_writable(target, force)
-        xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64) * scale
-        rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
         table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
-        grid = ortho_grid(xyz, rgb, np.asarray(v["scalar_class"]), cell)
+        grid = ortho_grid_chunked(ply_points(cloud, lambda xyz: xyz * scale), cell)
         rows = cover(grid, table, ignored)
         write_cover(target, rows, metric)
         for r in sorted(rows, key=lambda r: -r.percent):

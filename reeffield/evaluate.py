@@ -19,10 +19,10 @@ from .camera import Camera, FrameAdapter
 from .classes import CORALSCAPES, ClassTable
 from .errors import InputError
 from .io.cover_csv import read_cover
-from .io.ply import read_ply
+from .io.ply import ply_points, read_header
 from .io.trajectory import read_tum
 from . import metrics as M
-from .ortho import cover, ortho_grid
+from .ortho import cover, ortho_grid_chunked
 
 
 def _require(path: Path, what: str) -> Path:
@@ -68,12 +68,13 @@ def surface_distance(xyz: np.ndarray, truth, sample: int = 200_000) -> dict:
     return {"median_m": float(np.median(d)), "p90_m": float(np.quantile(d, 0.9)), "points": int(len(pts))}
 
 
-def corridor_cover(xyz, rgb, label, truth, cell: float, table: ClassTable) -> dict[int, float]:
+def corridor_cover(chunks, truth, cell: float, table: ClassTable) -> dict[int, float]:
+    """Cover of the surveyed corridor from a cloud in the truth frame, given as point chunks
+    (see :func:`reeffield.ortho.ortho_grid_chunked`)."""
     c = truth["scene"]["corridor"]
-    inside = (xyz[:, 0] >= c["x0"]) & (xyz[:, 0] < c["x1"]) & (xyz[:, 1] >= c["y0"]) & (xyz[:, 1] < c["y1"])
-    if inside.sum() == 0:
+    grid = ortho_grid_chunked(chunks, cell, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    if not grid.occupied.any():
         return {}
-    grid = ortho_grid(xyz[inside], rgb[inside], label[inside], cell, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
     return {r.id: r.percent for r in cover(grid, table)}
 
 
@@ -85,13 +86,14 @@ def evaluate_map(ply: Path, dive: Path, cell: float = 0.05) -> dict:
     t, poses = read_tum(_require(Path(f"{stem}.trajectory.txt"), "map trajectory"))
     err, sim = align(t, poses, truth)
     out = {"trajectory": asdict(err)}
-    v, info = read_ply(ply)
-    xyz = apply_sim3(np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64), sim)
-    rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
-    label = np.asarray(v["scalar_class"])
-    out["cloud"] = {"points": int(len(xyz)), **surface_distance(xyz, truth)}
+    _, n, info = read_header(ply)
+    to_truth = ply_points(ply, lambda xyz: apply_sim3(xyz, sim))
+    # a strided sample of the cloud for the seabed distance (the cloud itself may not fit in memory)
+    stride = max(1, n // 200_000)
+    sample = np.concatenate([xyz[::stride] for xyz, _, _ in to_truth()] or [np.zeros((0, 3))])
+    out["cloud"] = {"points": int(n), **surface_distance(sample, truth)}
     table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
-    est_cover = corridor_cover(xyz, rgb, label, truth, cell, table)
+    est_cover = corridor_cover(to_truth, truth, cell, table)
     gt_rows, _ = read_cover(truth["dir"] / "gt/cover.csv")
     true_cover = {r.id: r.percent for r in gt_rows}
     errs = M.cover_error(est_cover, true_cover)

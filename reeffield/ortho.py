@@ -4,17 +4,29 @@ Per cell of the grid (5 cm when metric): the 30% highest points vote — class b
 height by mean — so the map shows the reef's top surface, as a photo from above would. Cover is
 cells per class over the occupied cells of classes that count for cover; empty cells the occupied
 map encloses are reported as holes (what the video did not see).
+
+The grid is built from chunks of points in a few passes (bounds; count and height range per cell;
+two levels of a per-cell height histogram that find each cell's top-fraction threshold; votes), so
+memory follows the grid's area, never the number of points: a 20-minute dive's 40 M points are
+read from the PLY on disk a chunk at a time. Exactly ``ceil(top_fraction * n)`` points of a cell
+vote; which of those within 1/4096 of the cell's height range of the threshold do is arbitrary.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable, Iterable
 
 import numpy as np
+from numba import njit
 
 from .classes import COVER_GROUPS, ClassTable
 from .io.cover_csv import CoverRow, cover_rows
+
+# a source of point chunks: called once per pass, yields (xyz (n, 3), rgb (n, 3) u1, label (n,) u1)
+Chunks = Callable[[], Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]]
+BINS = 64  # histogram bins per level; two levels resolve 1/4096 of a cell's height range
 
 
 @dataclass
@@ -42,47 +54,137 @@ class OrthoGrid:
 def ortho_grid(xyz: np.ndarray, rgb: np.ndarray, label: np.ndarray, cell: float, top_fraction: float = 0.3,
                bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
     """Grid the points (N, 3) of a levelled cloud. bounds = (x0, y0, x1, y1) crops the grid."""
-    xyz = np.asarray(xyz, np.float64)
+    return ortho_grid_chunked(lambda: [(xyz, rgb, label)], cell, top_fraction, bounds)
+
+
+def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = 0.3,
+                       bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
+    """:func:`ortho_grid` over a cloud given as chunks (``chunks()`` is called once per pass)."""
     if bounds is None:
-        if not len(xyz):
+        lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+        for xyz, _, _ in chunks():
+            if len(xyz):
+                lo = np.minimum(lo, np.min(xyz[:, :2], axis=0))
+                hi = np.maximum(hi, np.max(xyz[:, :2], axis=0))
+        if not np.isfinite(lo).all():
             raise ValueError("no points to grid")
-        x0, y0 = np.floor(xyz[:, :2].min(axis=0) / cell) * cell
-        x1, y1 = xyz[:, :2].max(axis=0)
+        x0, y0 = np.floor(lo / cell) * cell
+        x1, y1 = hi
     else:
         x0, y0, x1, y1 = bounds
     W = max(1, int(math.ceil((x1 - x0) / cell)))
     H = max(1, int(math.ceil((y1 - y0) / cell)))
-    ij = np.floor((xyz[:, :2] - (x0, y0)) / cell).astype(np.int64)
-    inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
-    ij, z, rgb, label = ij[inside], xyz[inside, 2], rgb[inside], label[inside]
-    flat = ij[:, 1] * W + ij[:, 0]
     n = H * W
-    count = np.bincount(flat, minlength=n)
-    # the top `top_fraction` of each cell's points by height
-    order = np.lexsort((-z, flat))
-    flat_s = flat[order]
-    starts = np.concatenate([[0], np.cumsum(count)])[:-1]
-    rank = np.arange(len(order)) - starts[flat_s]
-    quota = np.maximum(1, np.ceil(top_fraction * count[flat_s]).astype(np.int64))
-    top = order[rank < quota]
-    cells = flat[top]
-    k = np.bincount(cells, minlength=n).astype(np.float64)
-    height = np.full(n, np.nan)
-    nz = k > 0
-    height[nz] = np.bincount(cells, weights=z[top], minlength=n)[nz] / k[nz]
+
+    def cells_of(xyz):
+        """Flat cell index per point (-1 outside the grid), heights f8."""
+        xyz = np.asarray(xyz)
+        ij = np.floor((xyz[:, :2].astype(np.float64) - (x0, y0)) / cell).astype(np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+        return np.where(inside, ij[:, 1] * W + ij[:, 0], -1), xyz[:, 2].astype(np.float64)
+
+    count = np.zeros(n, np.int64)
+    zmin, zmax = np.full(n, np.inf), np.full(n, -np.inf)
+    present = np.zeros(256, bool)
+    for xyz, _, label in chunks():
+        flat, z = cells_of(xyz)
+        _count_range(flat, z, count, zmin, zmax)
+        present |= np.bincount(np.asarray(label)[flat >= 0], minlength=256) > 0
+    occ = np.flatnonzero(count)
+    slot = np.full(n, -1, np.int64)  # flat cell -> row of the per-occupied-cell arrays
+    slot[occ] = np.arange(len(occ))
+    # the interval [lo, lo + width) that holds the threshold, narrowed by one histogram per level
+    lo = zmin[occ].copy()
+    width = np.maximum(zmax[occ] - lo, 1e-9) * (1 + 1e-9)  # zmax falls inside the last bin
+    need = np.maximum(1, np.ceil(top_fraction * count[occ])).astype(np.int64)
+    hist = np.zeros((len(occ), BINS), np.int64)
+    for _level in range(2):
+        hist[:] = 0
+        for xyz, _, _ in chunks():
+            flat, z = cells_of(xyz)
+            _histogram(flat, z, slot, lo, width, hist)
+        _narrow(hist, lo, width, need)
+    # points above the final sliver all vote; of those in it, the first `need` (a point on an edge
+    # counts as inside, whatever the rounding)
+    upper, lower = lo + 0.999 * width, lo - 1e-3 * width
+    classes = np.flatnonzero(present)
+    class_slot = np.full(256, -1, np.int64)
+    class_slot[classes] = np.arange(len(classes))
+    votes = np.zeros((len(occ), max(1, len(classes))), np.int32)
+    sums = np.zeros((len(occ), 4))  # r, g, b, z of the voting points
+    for xyz, rgb, label in chunks():
+        flat, z = cells_of(xyz)
+        _vote(flat, z, np.asarray(rgb), np.asarray(label), slot, lower, upper, need, class_slot, votes, sums)
+    k = votes.sum(axis=1).astype(np.float64)
+    height = np.full(n, np.nan, np.float32)
     mean_rgb = np.zeros((n, 3), np.uint8)
-    for c in range(3):
-        mean_rgb[nz, c] = np.round(np.bincount(cells, weights=rgb[top, c].astype(np.float64), minlength=n)[nz] / k[nz])
-    # majority class among the top points
-    key = cells * 256 + label[top].astype(np.int64)
-    keys, votes = np.unique(key, return_counts=True)
-    kc = keys // 256
-    best = np.lexsort((-votes, kc))
-    first = np.concatenate([[True], kc[best][1:] != kc[best][:-1]])
     lab = np.zeros(n, np.uint8)
-    lab[kc[best][first]] = (keys[best][first] % 256).astype(np.uint8)
+    if len(occ):
+        height[occ] = sums[:, 3] / k
+        mean_rgb[occ] = np.round(sums[:, :3] / k[:, None])
+        lab[occ] = classes[np.argmax(votes, axis=1)]  # ties: the lower class id, as np.argmax
     return OrthoGrid((float(x0), float(y0)), float(cell), lab.reshape(H, W), mean_rgb.reshape(H, W, 3),
-                     height.reshape(H, W).astype(np.float32), count.reshape(H, W).astype(np.int32))
+                     height.reshape(H, W), count.reshape(H, W).astype(np.int32))
+
+
+@njit(cache=True)
+def _count_range(flat, z, count, zmin, zmax):
+    for i in range(flat.shape[0]):
+        c = flat[i]
+        if c < 0:
+            continue
+        count[c] += 1
+        if z[i] < zmin[c]:
+            zmin[c] = z[i]
+        if z[i] > zmax[c]:
+            zmax[c] = z[i]
+
+
+@njit(cache=True)
+def _histogram(flat, z, slot, lo, width, hist):
+    nb = hist.shape[1]
+    for i in range(flat.shape[0]):
+        if flat[i] < 0:
+            continue
+        s = slot[flat[i]]
+        b = int(math.floor((z[i] - lo[s]) / width[s] * nb))
+        if 0 <= b < nb:
+            hist[s, b] += 1
+
+
+@njit(cache=True)
+def _narrow(hist, lo, width, need):
+    """Per cell: the bin, counted from the top, where the points still needed run out; the
+    interval becomes that bin and ``need`` what is left to take from it."""
+    nb = hist.shape[1]
+    for s in range(hist.shape[0]):
+        above = 0
+        b = nb - 1
+        while b > 0 and above + hist[s, b] < need[s]:
+            above += hist[s, b]
+            b -= 1
+        need[s] -= above
+        width[s] /= nb
+        lo[s] += b * width[s]
+
+
+@njit(cache=True)
+def _vote(flat, z, rgb, label, slot, lower, upper, need, class_slot, votes, sums):
+    for i in range(flat.shape[0]):
+        if flat[i] < 0:
+            continue
+        s = slot[flat[i]]
+        if z[i] < lower[s]:
+            continue
+        if z[i] < upper[s]:
+            if need[s] <= 0:
+                continue
+            need[s] -= 1
+        votes[s, class_slot[label[i]]] += 1
+        sums[s, 0] += rgb[i, 0]
+        sums[s, 1] += rgb[i, 1]
+        sums[s, 2] += rgb[i, 2]
+        sums[s, 3] += z[i]
 
 
 def enclosed_holes(occupied: np.ndarray) -> np.ndarray:

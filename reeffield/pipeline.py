@@ -37,9 +37,9 @@ from .segment import Segmenter
 from .classes import TRANSECT_LINE
 from .gravity import Levelling, from_gravity, from_plane, heading
 from .io.cover_csv import write_cover
-from .io.ply import read_ply
+from .io.ply import ply_points
 from .io.report import ortho_panels, report_html, write_png
-from .ortho import cover, enclosed_holes, group_cover, ortho_grid
+from .ortho import cover, enclosed_holes, group_cover, ortho_grid_chunked
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from .telemetry import read_telemetry
 from .tsdf import TsdfVolume
@@ -257,10 +257,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         raise
     with timer("ortho"):
         cell = cfg.ortho.cell_m if metric else float(np.median(depths_seen)) * cfg.ortho.cell_per_depth
-        vertices, _ = read_ply(paths["ply"])
-        xyz = np.stack([vertices["x"], vertices["y"], vertices["z"]], 1)
-        rgb = np.stack([vertices["red"], vertices["green"], vertices["blue"]], 1)
-        grid = ortho_grid(xyz, rgb, np.asarray(vertices["scalar_class"]), cell, cfg.ortho.top_fraction)
+        # streamed from the written cloud: memory follows the map's area, not its point count
+        grid = ortho_grid_chunked(ply_points(paths["ply"]), cell, cfg.ortho.top_fraction)
         holes = enclosed_holes(grid.occupied)
         rows = cover(grid, classes)
         write_cover(paths["cover"], rows, metric)

@@ -10,7 +10,7 @@ from plyfile import PlyData
 from typer.testing import CliRunner
 
 from reeffield.cli import app
-from reeffield.io.ply import read_ply
+from reeffield.io.ply import ply_chunks, ply_points, read_ply
 from reeffield.io.trajectory import read_tum
 
 from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
@@ -105,6 +105,19 @@ def test_ply_reads_in_plyfile(setup):
     assert any(c.startswith("units") for c in ply.comments)
     conf = np.asarray(ply["vertex"]["scalar_confidence"])
     assert np.all((conf > 0.5) & (conf <= 1.0))
+
+
+def test_ply_streams_in_chunks(setup):
+    out = setup["dir"] / "reef2.ply"
+    if not out.exists():
+        assert _map(setup, out).exit_code == 0
+    whole, _ = read_ply(out)
+    assert len(whole) > 100
+    parts = list(ply_chunks(out, chunk=37))
+    assert max(len(p) for p in parts) == 37
+    assert np.array_equal(np.concatenate(parts), whole)
+    xyz = np.concatenate([c[0] for c in ply_points(out, lambda p: p * 2.0, chunk=50)()])
+    assert np.allclose(xyz, 2.0 * np.stack([whole["x"], whole["y"], whole["z"]], 1))
 
 
 def test_ply_reads_in_open3d_when_installed(setup):

@@ -17,7 +17,7 @@ from reeffield.config import FusionConfig
 from reeffield.evaluate import gt_frames
 from reeffield.gravity import from_gravity, from_plane, heading, rotation_between
 from reeffield.io.cover_csv import read_cover
-from reeffield.ortho import cover, enclosed_holes, group_cover, ortho_grid
+from reeffield.ortho import cover, enclosed_holes, group_cover, ortho_grid, ortho_grid_chunked
 from reeffield.pipeline import Fuser
 from reeffield.scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from reeffield.synth import DiveSpec, write_dive
@@ -168,3 +168,51 @@ def test_marker_centres_prefer_triangulation_over_depth():
     only_depth = MarkerObservations()
     only_depth.add(3, corners + 1.0)
     assert np.allclose(only_depth.centres()[3], corners.mean(0) + 1.0)
+
+
+def _exact_top_fraction(xyz, label, cell, top_fraction=0.3):
+    """Reference: sort every cell's points by height, take the top ceil(f * n), vote."""
+    x0, y0 = np.floor(xyz[:, :2].min(axis=0) / cell) * cell
+    ij = np.floor((xyz[:, :2] - (x0, y0)) / cell).astype(np.int64)
+    cells = {}
+    for k, key in enumerate(map(tuple, ij)):
+        cells.setdefault(key, []).append(k)
+    out = {}
+    for (i, j), idx in cells.items():
+        idx = np.array(idx)
+        top = idx[np.argsort(-xyz[idx, 2])][: max(1, int(np.ceil(top_fraction * len(idx))))]
+        ids, n = np.unique(label[top], return_counts=True)
+        out[(j, i)] = (ids[np.argmax(n)], xyz[top, 2].mean(), len(idx))
+    return out
+
+
+def test_chunked_grid_matches_exact_top_fraction():
+    rng = np.random.default_rng(3)
+    n = 20_000
+    xyz = np.c_[rng.uniform(0, 1.0, n), rng.uniform(0, 0.5, n), rng.normal(0, 0.1, n)]
+    # the upper points are class 7, the lower ones 3: the top 30% must vote 7 nearly everywhere
+    label = np.where(xyz[:, 2] > 0.0, 7, 3).astype(np.uint8)
+    rgb = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    parts = np.array_split(np.arange(n), 7)
+    grid = ortho_grid_chunked(lambda: ((xyz[p], rgb[p], label[p]) for p in parts), 0.05)
+    ref = _exact_top_fraction(xyz, label, 0.05)
+    assert grid.occupied.sum() == len(ref)
+    for (r, c), (lab, h, cnt) in ref.items():
+        assert grid.count[r, c] == cnt
+        assert grid.label[r, c] == lab
+        assert abs(grid.height[r, c] - h) < 1e-4  # float32 storage
+    # one chunk or seven: the same grid
+    whole = ortho_grid(xyz, rgb, label, 0.05)
+    assert np.array_equal(whole.label, grid.label) and np.allclose(whole.height, grid.height, equal_nan=True)
+
+
+def test_chunked_grid_of_a_flat_cell_and_bounds():
+    # every point at the same height: all of them tie, exactly the quota votes
+    xyz = np.array([[0.01, 0.01, 1.0]] * 10 + [[0.5, 0.5, 2.0]])
+    label = np.array([4] * 3 + [9] * 7 + [4], np.uint8)
+    rgb = np.zeros((11, 3), np.uint8)
+    g = ortho_grid(xyz, rgb, label, 0.1, top_fraction=1.0, bounds=(0.0, 0.0, 0.2, 0.2))
+    assert g.shape == (2, 2) and g.count.sum() == 10  # the far point is outside the bounds
+    assert g.label[0, 0] == 9 and g.height[0, 0] == 1.0
+    with pytest.raises(ValueError):
+        ortho_grid_chunked(lambda: [], 0.1)

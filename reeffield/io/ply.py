@@ -138,17 +138,21 @@ class PlyStreamWriter:
         self._tmp.unlink(missing_ok=True)
 
 
-def read_ply(path: str | Path) -> tuple[np.ndarray, dict]:
-    """Read a reeffield PLY -> (vertex records with VERTEX fields, header info: units, classes)."""
+def read_header(path: str | Path) -> tuple[int, int, dict]:
+    """(offset of the vertex data, vertex count, header info: units, classes) of a reeffield PLY."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            head_bytes = f.read(1 << 16)
+            size = os.fstat(f.fileno()).st_size
     except FileNotFoundError:
         raise InputError(f"point cloud not found: {path}", "check the path") from None
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply") or end < 0:
+    except IsADirectoryError:
+        raise InputError(f"{path} is a folder, not a point cloud", "give a .ply written by reeffield map") from None
+    end = head_bytes.find(b"end_header\n")
+    if not head_bytes.startswith(b"ply") or end < 0:
         raise InputError(f"{path} is not a PLY file", "give a cloud written by reeffield map")
-    head = data[:end].decode("ascii", "replace").splitlines()
+    head = head_bytes[:end].decode("ascii", "replace").splitlines()
     info = {"units": "model units", "classes": []}
     n = 0
     for line in head:
@@ -163,7 +167,36 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, dict]:
             n = int(parts[2])
     if "format binary_little_endian" not in "\n".join(head):
         raise InputError(f"{path} is not a binary little-endian PLY", "give a cloud written by reeffield map")
-    body = data[end + len(b"end_header\n"):]
-    if len(body) < n * VERTEX.itemsize:
-        raise InputError(f"{path} is truncated ({len(body)} bytes for {n} points)", "write the cloud again")
-    return np.frombuffer(body, VERTEX, count=n), info
+    offset = end + len(b"end_header\n")
+    if size - offset < n * VERTEX.itemsize:
+        raise InputError(f"{path} is truncated ({size - offset} bytes for {n} points)", "write the cloud again")
+    return offset, n, info
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, dict]:
+    """Read a reeffield PLY -> (vertex records with VERTEX fields, header info: units, classes)."""
+    offset, n, info = read_header(path)
+    return np.fromfile(path, VERTEX, count=n, offset=offset), info
+
+
+def ply_chunks(path: str | Path, chunk: int = 1 << 20):
+    """The vertex records of a reeffield PLY, ``chunk`` at a time (memory bounded by the chunk)."""
+    offset, n, _ = read_header(path)
+    with open(path, "rb") as f:
+        f.seek(offset)
+        for start in range(0, n, chunk):
+            yield np.fromfile(f, VERTEX, count=min(chunk, n - start))
+
+
+def ply_points(path: str | Path, transform=None, chunk: int = 1 << 20):
+    """A re-iterable source of (xyz (n, 3) f8, rgb (n, 3) u1, label (n,) u1) chunks of a reeffield
+    PLY, positions mapped by ``transform`` (a callable on (n, 3) f8) — what
+    :func:`reeffield.ortho.ortho_grid_chunked` takes."""
+
+    def chunks():
+        for v in ply_chunks(path, chunk):
+            xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
+            yield (transform(xyz) if transform is not None else xyz,
+                   np.stack([v["red"], v["green"], v["blue"]], 1), np.ascontiguousarray(v["scalar_class"]))
+
+    return chunks
