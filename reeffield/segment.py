@@ -92,8 +92,16 @@ class Segmenter:
 
     def __call__(self, canvas: np.ndarray, out_size: tuple[int, int]) -> Segmentation:
         """Labels and probabilities at ``out_size`` (W, H), e.g. the depth map's size."""
-        probs = self.probabilities(canvas)
         W, H = out_size
+        if len(self.tiles()) == 1:
+            # one tile (the fast and balanced presets): straight from the network's output to
+            # out_size, one interpolation instead of two and no accumulation buffers
+            iw, ih = self.input_size
+            x = cv2.resize(canvas, (iw, ih), interpolation=cv2.INTER_LINEAR)[None]
+            probs = self.session.run(["probs"], {"image": x})[0][0]
+            self.calls += 1
+        else:
+            probs = self.probabilities(canvas)
         if probs.shape[1:] != (H, W):
             probs = cv2.resize(probs.transpose(1, 2, 0), (W, H), interpolation=cv2.INTER_LINEAR)
             probs = probs.reshape(H, W, -1).transpose(2, 0, 1)
