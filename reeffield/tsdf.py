@@ -4,7 +4,8 @@ Three calls, as in Open3D's pipeline: ``TsdfVolume(voxel)`` / ``integrate(frame)
 ``extract()``; plus ``finalize(idle_frames)``, which turns blocks that left the view long ago into
 surface points and releases them, so memory follows what is in view, not the dive's length.
 
-Voxels live in blocks of B³ (B = 8); blocks are found through an open-addressing hash table of
+Voxels live in blocks of B³ (B = 4: blocks that hug the surface band, since every voxel of a
+touched block is visited each frame); blocks are found through an open-addressing hash table of
 packed block coordinates. Integration is the classic projective TSDF (Curless & Levoy): each voxel
 of the blocks near the observed surface is projected into the frame, ``sdf = depth - z`` along the
 optical axis, truncated at ``trunc``, and averaged with weights. Class votes are a weighted
@@ -21,9 +22,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
-B = 8  # voxels per block side
+B = 4  # voxels per block side
+_LOG2B = 2
 B3 = B * B * B
 _EMPTY = np.int64(-1)
 _OFF = 1 << 20  # block coordinates are packed as 21-bit unsigned offsets
@@ -101,59 +103,109 @@ def _insert(keys, vals, key, val):
     vals[i] = val
 
 
-@njit(cache=True)
-def _touched_blocks(depth, valid, K, R, t, voxel, trunc, stride):
-    """Block coordinates within ``trunc`` of the surface seen by every ``stride``-th pixel:
-    (M, 3) int64, with duplicates (the caller dedups)."""
-    H, W = depth.shape
+@njit(parallel=True, cache=True)
+def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
+    """Packed keys of the blocks within ``trunc`` of the surface seen by every pixel with depth
+    (``pix[..., 0] > 0``): (M,) int64, with duplicates (the caller dedups). Rows are split in
+    ``n_chunks`` bands, one task each; ``out`` is a scratch buffer, replaced (and returned) when
+    too small. Returns (keys, out)."""
+    H, W = pix.shape[0], pix.shape[1]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    bs = voxel * B
-    out = np.empty((((H + stride - 1) // stride) * ((W + stride - 1) // stride) * 3, 3), np.int64)
+    inv_bs = 1.0 / (voxel * B)
+    rows = (H + n_chunks - 1) // n_chunks
+    # samples per pixel: 3 along the ray, times ns^2 where a pixel is wider than a block
+    d_max = 0.0
+    for v in range(H):
+        for u in range(W):
+            d_max = max(d_max, pix[v, u, 0])
+    foot = (d_max + trunc) / min(fx, fy) * inv_bs
+    ns_max = 1 if foot <= 1.0 else min(16, int(math.ceil(foot)) + 1)
+    if out.shape[0] < n_chunks or out.shape[1] < rows * W * 3 * ns_max * ns_max:
+        out = np.empty((n_chunks, rows * W * 3 * ns_max * ns_max), np.int64)
+    counts = np.zeros(n_chunks, np.int64)
+    for c in prange(n_chunks):
+        # neighbouring pixels mostly fall in the same blocks: a small direct-mapped cache of
+        # recent blocks drops most duplicates before they reach the hash table
+        recent = np.full(4096, -1, np.int64)
+        n = 0
+        for v in range(c * rows, min(H, (c + 1) * rows)):
+            for u in range(W):
+                d = pix[v, u, 0]
+                if d <= 0:
+                    continue
+                # a pixel wider than a block (small images, fine voxels) is sampled at ns x ns
+                # points from edge to edge of its footprint, no farther apart than a block: the
+                # voxels it covers read its depth (nearest pixel), so their blocks must exist
+                ns = 1
+                if ns_max > 1:
+                    foot = (d + trunc) / min(fx, fy) * inv_bs  # footprint in blocks, at the far end
+                    ns = 1 if foot <= 1.0 else min(16, int(math.ceil(foot)) + 1)
+                for j in range(ns * ns):
+                    du = 0.0 if ns == 1 else (j % ns) / (ns - 1) - 0.5
+                    dv = 0.0 if ns == 1 else (j // ns) / (ns - 1) - 0.5
+                    xn = (u + du - cx) / fx
+                    yn = (v + dv - cy) / fy
+                    # samples along the ray over [d - trunc, d + trunc]
+                    for k in range(3):
+                        z = d + (k - 1) * trunc
+                        if z <= 0:
+                            continue
+                        px = xn * z
+                        py = yn * z
+                        wx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * z + t[0]
+                        wy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * z + t[1]
+                        wz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * z + t[2]
+                        key = _pack(int(math.floor(wx * inv_bs)), int(math.floor(wy * inv_bs)),
+                                    int(math.floor(wz * inv_bs)))
+                        h = _hash(key, 4095)
+                        if recent[h] == key:
+                            continue
+                        recent[h] = key
+                        out[c, n] = key
+                        n += 1
+        counts[c] = n
+    keys = np.empty(counts.sum(), np.int64)
     n = 0
-    # neighbouring pixels mostly fall in the same blocks: a small direct-mapped cache of recent
-    # blocks drops most duplicates before they reach the hash table
-    recent = np.full(1024, -1, np.int64)
-    for v in range(0, H, stride):
-        for u in range(0, W, stride):
+    for c in range(n_chunks):
+        keys[n:n + counts[c]] = out[c, :counts[c]]
+        n += counts[c]
+    return keys, out
+
+
+@njit(cache=True, inline="always")
+def _unpack(key):
+    m = (1 << 21) - 1
+    return ((key >> 42) & m) - _OFF, ((key >> 21) & m) - _OFF, (key & m) - _OFF
+
+
+@njit(parallel=True, cache=True)
+def _pixel_records(depth, valid, rgb, labels, prob, uncertainty, pix, pix_u8):
+    """Fill the (H, W, 4) f4 per-pixel records ``pix`` read by ``_integrate``: depth (0 where not
+    to fuse), prob, uncertainty, then (through ``pix_u8``, the same memory as (H, W, 16) bytes)
+    colour and class id in bytes 12-15."""
+    H, W = depth.shape
+    for v in prange(H):
+        for u in range(W):
             d = depth[v, u]
-            if d <= 0 or not valid[v, u]:
-                continue
-            xn = (u - cx) / fx
-            yn = (v - cy) / fy
-            # samples along the ray over [d - trunc, d + trunc]
-            for k in range(3):
-                z = d + (k - 1) * trunc
-                if z <= 0:
-                    continue
-                px = xn * z
-                py = yn * z
-                wx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * z + t[0]
-                wy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * z + t[1]
-                wz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * z + t[2]
-                bx = int(math.floor(wx / bs))
-                by = int(math.floor(wy / bs))
-                bz = int(math.floor(wz / bs))
-                key = _pack(bx, by, bz)
-                h = _hash(key, 1023)
-                if recent[h] == key:
-                    continue
-                recent[h] = key
-                out[n, 0] = bx
-                out[n, 1] = by
-                out[n, 2] = bz
-                n += 1
-    return out[:n]
+            # NaN > 0 is False: an invalid depth becomes 0, never NaN
+            pix[v, u, 0] = d if (valid[v, u] and d > 0) else np.float32(0)
+            pix[v, u, 1] = prob[v, u]
+            pix[v, u, 2] = uncertainty[v, u]
+            pix_u8[v, u, 12] = rgb[v, u, 0]
+            pix_u8[v, u, 13] = rgb[v, u, 1]
+            pix_u8[v, u, 14] = rgb[v, u, 2]
+            pix_u8[v, u, 15] = labels[v, u]
 
 
 @njit(cache=True)
-def _allocate(coords, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt,
-              tsdf, weight, rgb, label, vote, conf, unc):
-    """Insert the blocks of ``coords[start:]`` that are missing (duplicates are fine) and list each
-    block seen at ``frame`` once in ``touched``. Stops early when the pool or the hash table is
-    full. Returns (next index, n_blocks, n_free, nt)."""
+def _allocate(wanted, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt,
+              tsdf, weight, aweight, rgb, label, vote, conf, unc):
+    """Insert the blocks of packed keys ``wanted[start:]`` that are missing (duplicates are fine)
+    and list each block seen at ``frame`` once in ``touched``. Stops early when the pool or the
+    hash table is full. Returns (next index, n_blocks, n_free, nt)."""
     capacity = block_xyz.shape[0]
-    for i in range(start, coords.shape[0]):
-        key = _pack(coords[i, 0], coords[i, 1], coords[i, 2])
+    for i in range(start, wanted.shape[0]):
+        key = wanted[i]
         s = _find(keys, vals, key)
         if s < 0:
             if n_free > 0:
@@ -167,27 +219,32 @@ def _allocate(coords, start, keys, vals, block_xyz, last_seen, frame, n_blocks, 
             _insert(keys, vals, key, s)
             tsdf[s, :] = _TSDF_ONE
             weight[s, :] = 0
+            aweight[s, :] = 0
             rgb[s, :, :] = 0
             label[s, :] = 0
             vote[s, :] = 0
             conf[s, :] = 0
             unc[s, :] = 0
-            block_xyz[s, 0] = coords[i, 0]
-            block_xyz[s, 1] = coords[i, 1]
-            block_xyz[s, 2] = coords[i, 2]
+            block_xyz[s, 0], block_xyz[s, 1], block_xyz[s, 2] = _unpack(key)
             last_seen[s] = -1
         if last_seen[s] != frame:
             last_seen[s] = frame
             touched[nt] = s
             nt += 1
-    return coords.shape[0], n_blocks, n_free, nt
+    return wanted.shape[0], n_blocks, n_free, nt
 
 
-@njit(parallel=True, cache=True)
-def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, depth, valid, color, cls, prob,
-               pix_unc, K, R_cw, t_cw, voxel, trunc, max_weight):
-    """Projective TSDF update of every voxel of the given blocks. R_cw, t_cw map world -> camera."""
-    H, W = depth.shape
+@njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+def _integrate(slots, block_xyz, tsdf, weight, aweight, rgb, label, vote, conf, unc, pix, pix_u8, K, R_cw, t_cw,
+               voxel, trunc, attr_band, max_weight, recip):
+    """Projective TSDF update of every voxel of the given blocks. R_cw, t_cw map world -> camera.
+
+    pix (H, W, 4) f4 holds each pixel's depth (0 wherever it is not to be fused; never NaN:
+    fastmath), label probability and uncertainty; pix_u8 (H, W, 16) is the same memory as bytes,
+    with the colour in bytes 12-14 and the class id in byte 15 — one cache line per pixel, since
+    the voxels' projections gather from the image in no particular order."""
+    H, W = pix.shape[0], pix.shape[1]
+    inv_trunc = 1.0 / trunc
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     # camera-frame steps of one voxel along world x, y, z (the columns of R_cw, scaled)
     ex0, ex1, ex2 = R_cw[0, 0] * voxel, R_cw[1, 0] * voxel, R_cw[2, 0] * voxel
@@ -204,8 +261,8 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
         b2 = R_cw[2, 0] * vx + R_cw[2, 1] * vy + R_cw[2, 2] * vz + t_cw[2]
         for i in range(B3):
             ix = i & (B - 1)
-            iy = (i >> 3) & (B - 1)
-            iz = i >> 6
+            iy = (i >> _LOG2B) & (B - 1)
+            iz = i >> (2 * _LOG2B)
             cxw = b0 + ix * ex0 + iy * ey0 + iz * ez0
             cyw = b1 + ix * ex1 + iy * ey1 + iz * ez1
             czw = b2 + ix * ex2 + iy * ey2 + iz * ez2
@@ -218,31 +275,40 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
                 continue
             u = int(fu)
             v = int(fv)
-            d = depth[v, u]
-            if d <= 0.0 or not valid[v, u]:
+            d = pix[v, u, 0]
+            if d <= 0.0:
                 continue
             sdf = d - czw
             if sdf < -trunc:
                 continue
-            w_old = np.float32(weight[s, i])
-            w_new = min(w_old + 1.0, max_weight)
+            w_old = np.int64(weight[s, i])
+            w_new = min(w_old + 1, max_weight)
             weight[s, i] = np.uint8(w_new)
+            # running means by reciprocal table: the weights are small integers
+            r_old = recip[w_old + 1]
             if sdf > trunc:
                 # free space in front of the surface: carve, but no colour or vote; a voxel that
                 # is already free stays exactly 1 (the common case: skip the arithmetic)
                 if tsdf[s, i] != _TSDF_ONE:
-                    tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + 1.0) / (w_old + 1.0) * _TSDF_SCALE)
+                    tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + 1.0) * r_old * _TSDF_SCALE)
                 continue
-            f = sdf / trunc
-            tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + f) / (w_old + 1.0) * _TSDF_SCALE)
-            a = 1.0 / w_new
+            f = sdf * inv_trunc
+            tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + f) * r_old * _TSDF_SCALE)
+            if abs(sdf) > attr_band:
+                continue
+            # colour, class vote, confidence and uncertainty only from frames that saw the voxel
+            # near their surface: extraction reads the voxel nearest each zero crossing, and
+            # observations 2-4 voxels away would only blur it (and cost half the kernel's time)
+            aw_new = min(np.int64(aweight[s, i]) + 1, max_weight)
+            aweight[s, i] = np.uint8(aw_new)
+            a = recip[aw_new]
             for c in range(3):
                 # in float: uint8 - uint8 wraps around (a darker pixel would brighten the voxel)
                 old = np.float32(rgb[s, i, c])
-                rgb[s, i, c] = np.uint8(min(255.0, max(0.0, old + (np.float32(color[v, u, c]) - old) * a + 0.5)))
+                rgb[s, i, c] = np.uint8(min(255.0, max(0.0, old + (np.float32(pix_u8[v, u, 12 + c]) - old) * a + 0.5)))
             # weighted Boyer-Moore vote (the margin in 1/64ths, capped so it cannot overflow)
-            lab = cls[v, u]
-            p = prob[v, u]
+            lab = pix_u8[v, u, 15]
+            p = pix[v, u, 1]
             margin = vote[s, i] * _VOTE_INV
             if margin <= 0.0:
                 label[s, i] = lab
@@ -250,17 +316,17 @@ def _integrate(slots, block_xyz, tsdf, weight, rgb, label, vote, conf, unc, dept
                 conf[s, i] = np.uint8(p * 255.0 + 0.5)
             elif label[s, i] == lab:
                 margin = min(margin + p, _VOTE_MAX)
-                c0 = conf[s, i] / 255.0
+                c0 = conf[s, i] * (1.0 / 255.0)
                 conf[s, i] = np.uint8((c0 + (p - c0) * a) * 255.0 + 0.5)
             else:
                 margin -= p
             vote[s, i] = _q16(margin * _VOTE_SCALE)
             u_old = _unc_decode(unc[s, i])
-            unc[s, i] = _unc_encode(u_old + (pix_unc[v, u] - u_old) * a)
+            unc[s, i] = _unc_encode(u_old + (pix[v, u, 2] - u_old) * a)
 
 
-# quantised voxel storage: 12 bytes a voxel (tsdf i2, weight u1, rgb 3xu1, label u1, vote i2,
-# confidence u1, uncertainty u2: linear over [0, 4) — uncertainties are relative errors)
+# quantised voxel storage: 13 bytes a voxel (tsdf i2, weight u1, attribute weight u1, rgb 3xu1,
+# label u1, vote i2, confidence u1, uncertainty u2: linear over [0, 4) — uncertainties are relative errors)
 _TSDF_SCALE = 32767.0
 _TSDF_INV = 1.0 / 32767.0
 _TSDF_ONE = np.int16(32767)
@@ -270,6 +336,7 @@ _VOTE_MAX = 511.0
 
 
 _UNC_SCALE = 16384.0
+_RECIP = np.concatenate([[0.0], 1.0 / np.arange(1, 258)])  # 1/w for the integer weights
 
 
 @njit(cache=True, inline="always")
@@ -299,7 +366,7 @@ def _voxel(keys, vals, bx, by, bz, ix, iy, iz):
 
 
 @njit(cache=True)
-def _extract(slots, block_xyz, keys, vals, tsdf, weight, rgb, label, conf, unc, voxel, min_weight):
+def _extract(slots, block_xyz, keys, vals, tsdf, weight, aweight, rgb, label, conf, unc, voxel, min_weight):
     """Zero crossings of the TSDF along +x, +y, +z from each voxel of ``slots``.
     Returns arrays xyz (N, 3) f4, rgb (N, 3) u1, label (N,) u1, conf (N,) f4, unc (N,) f4."""
     cap = 1024
@@ -348,13 +415,15 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, rgb, label, conf, unc, 
                 xyz[n, 0] = ((bx * B + ix + 0.5) + a * (jx - ix)) * voxel
                 xyz[n, 1] = ((by * B + iy + 0.5) + a * (jy - iy)) * voxel
                 xyz[n, 2] = ((bz * B + iz + 0.5) + a * (jz - iz)) * voxel
-                # attributes from the voxel nearer the surface
+                # attributes from the voxel nearer the surface (the other if it has none)
                 src_s, src_i = (s, i) if a < 0.5 else (s2, j)
+                if aweight[src_s, src_i] == 0:
+                    src_s, src_i = (s2, j) if a < 0.5 else (s, i)
                 for c in range(3):
                     col[n, c] = rgb[src_s, src_i, c]
                 lab[n] = label[src_s, src_i]
                 cf[n] = conf[src_s, src_i] / 255.0
-                un[n] = _unc_decode(unc[src_s, src_i]) / math.sqrt(max(np.float64(weight[src_s, src_i]), 1.0))
+                un[n] = _unc_decode(unc[src_s, src_i]) / math.sqrt(max(np.float64(aweight[src_s, src_i]), 1.0))
                 n += 1
     return xyz[:n], col[:n], lab[:n], cf[:n], un[:n]
 
@@ -367,7 +436,7 @@ class TsdfVolume:
     """
 
     def __init__(self, voxel: float, trunc: float | None = None, max_weight: float = 64.0,
-                 min_weight: float = 2.0, capacity: int = 4096):
+                 min_weight: float = 2.0, capacity: int = 32768):
         if voxel <= 0:
             raise ValueError("voxel size must be positive")
         self.voxel = float(voxel)
@@ -377,13 +446,16 @@ class TsdfVolume:
         self.frame = 0
         self.n_blocks = 0
         self._free = np.zeros(0, np.int64)
+        self._pix = np.empty((0, 0, 4), np.float32)
+        self._scratch = np.empty((0, 0), np.int64)
         self._alloc(capacity)
 
     # --- storage ----------------------------------------------------------------------------------
     def _alloc(self, capacity: int) -> None:
         old = getattr(self, "tsdf", None)
         n = self.n_blocks
-        fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint8), "rgb": ((B3, 3), np.uint8),
+        fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint8), "aweight": ((B3,), np.uint8),
+                  "rgb": ((B3, 3), np.uint8),
                   "label": ((B3,), np.uint8), "vote": ((B3,), np.int16), "conf": ((B3,), np.uint8),
                   "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64), "last_seen": ((), np.int64)}
         for name, (shape, dtype) in fields.items():
@@ -418,7 +490,7 @@ class TsdfVolume:
 
     @property
     def nbytes(self) -> int:
-        return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "rgb", "label", "vote", "conf", "unc",
+        return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "aweight", "rgb", "label", "vote", "conf", "unc",
                                                       "block_xyz", "last_seen", "keys", "vals"))
 
     # --- the three calls ----------------------------------------------------------------------
@@ -431,16 +503,25 @@ class TsdfVolume:
         K = np.asarray(K, np.float64)
         T = np.asarray(T_world_cam, np.float64)
         R, t = T[:3, :3].copy(), T[:3, 3].copy()
-        coords = _touched_blocks(depth, valid, K, R, t, self.voxel, self.trunc, 1)
+        H, W = depth.shape
+        # per-frame buffers are kept from frame to frame: fresh multi-MB arrays each frame cost page
+        # faults (the kernel zeroes every page) comparable to the work itself
+        if self._pix.shape[:2] != (H, W):
+            self._pix = np.empty((H, W, 4), np.float32)
+        pix = self._pix
+        _pixel_records(depth, valid, np.asarray(rgb, np.uint8), np.asarray(labels, np.uint8),
+                       np.asarray(prob, np.float32), np.asarray(uncertainty, np.float32), pix, pix.view(np.uint8))
+        wanted, self._scratch = _touched_keys(pix, K, R, t, self.voxel, self.trunc, 4 * get_num_threads(),
+                                              self._scratch)
         self.frame += 1
-        touched = np.empty(len(coords), np.int64)
+        touched = np.empty(len(wanted), np.int64)
         i, nt, n_free = 0, 0, len(self._free)
         while True:
-            i, self.n_blocks, n_free, nt = _allocate(coords, i, self.keys, self.vals, self.block_xyz,
+            i, self.n_blocks, n_free, nt = _allocate(wanted, i, self.keys, self.vals, self.block_xyz,
                                                      self.last_seen, self.frame, self.n_blocks, self._free,
-                                                     n_free, touched, nt, self.tsdf, self.weight, self.rgb,
-                                                     self.label, self.vote, self.conf, self.unc)
-            if i == len(coords):
+                                                     n_free, touched, nt, self.tsdf, self.weight, self.aweight,
+                                                     self.rgb, self.label, self.vote, self.conf, self.unc)
+            if i == len(wanted):
                 break
             self._free = self._free[:n_free]
             self._alloc(int(1.5 * self.capacity) + 256)  # grow the pool and the hash table, then go on
@@ -448,16 +529,15 @@ class TsdfVolume:
         slots = touched[:nt]
         R_cw = R.T.copy()
         t_cw = -R_cw @ t
-        _integrate(slots, self.block_xyz, self.tsdf, self.weight, self.rgb, self.label, self.vote, self.conf,
-                   self.unc, depth, valid, np.ascontiguousarray(rgb, np.uint8), np.ascontiguousarray(labels, np.uint8),
-                   np.ascontiguousarray(prob, np.float32), np.ascontiguousarray(uncertainty, np.float32), K, R_cw,
-                   t_cw, self.voxel, self.trunc, self.max_weight)
+        _integrate(slots, self.block_xyz, self.tsdf, self.weight, self.aweight, self.rgb, self.label, self.vote,
+                   self.conf, self.unc, pix, pix.view(np.uint8), K, R_cw, t_cw, self.voxel, self.trunc,
+                   0.5 * self.trunc, int(self.max_weight), _RECIP)
 
     def extract(self, slots: np.ndarray | None = None) -> Points:
         """Surface points of the given blocks (default: all live blocks)."""
         slots = self.live_slots() if slots is None else np.asarray(slots, np.int64)
-        out = _extract(slots, self.block_xyz, self.keys, self.vals, self.tsdf, self.weight, self.rgb, self.label,
-                       self.conf, self.unc, self.voxel, self.min_weight)
+        out = _extract(slots, self.block_xyz, self.keys, self.vals, self.tsdf, self.weight, self.aweight, self.rgb,
+                       self.label, self.conf, self.unc, self.voxel, self.min_weight)
         return Points(*out)
 
     def finalize(self, idle_frames: int) -> Points:

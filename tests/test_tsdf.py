@@ -28,7 +28,7 @@ def reference_blocks(depth, K, T, voxel, trunc):
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
     out = set()
     for dz in (-trunc, 0.0, trunc):
-        z = depth + dz
+        z = depth.astype(np.float64) + dz  # in float64, as the implementation (float32 rounds 2 - 0.2 below 1.8)
         ok = (depth > 0) & (z > 0)
         pts = (rays[ok] * z[ok, None]) @ T[:3, :3].T + T[:3, 3]
         out |= set(map(tuple, np.floor(pts / (voxel * B)).astype(int).tolist()))
@@ -166,3 +166,20 @@ def test_colour_is_the_running_mean_of_what_the_voxel_saw():
     assert len(pts) > 100
     assert np.abs(np.median(pts.rgb[:, 0].astype(int)) - 120) <= 2  # (200 + 40 + 120) / 3
     assert np.abs(np.median(pts.rgb[:, 2].astype(int)) - 135) <= 2  # (55 + 215 + 135) / 3
+
+
+def test_attributes_come_from_frames_that_saw_the_voxel_near_their_surface():
+    """Colour (and votes) are fused only within trunc/2 of a frame's surface: a frame whose surface
+    lies 3 voxels behind moves the TSDF a little but does not paint the surface voxels."""
+    depth, _, K = plane_frame()
+    vol = TsdfVolume(voxel=0.05)  # trunc 0.2, attribute band 0.1
+    ones = np.ones(depth.shape, np.float32)
+    for grey, offset in ((200, 0.0), (200, 0.0), (200, 0.0), (40, 0.15)):
+        rgb = np.full(depth.shape + (3,), grey, np.uint8)
+        vol.integrate(depth + offset, rgb, np.full(depth.shape, 5, np.uint8), ones, 0 * ones, K, np.eye(4))
+    pts = vol.extract()
+    assert len(pts) > 100
+    # the fused surface sits at 2.0375 m (3 frames at 2.0, one at 2.15), next to the voxel centred
+    # at 2.025 m, which the 2.15 m frame saw 0.125 m (> 0.1) in front of its surface
+    assert np.abs(np.median(pts.xyz[:, 2]) - 2.0375) < 0.01
+    assert np.abs(np.median(pts.rgb[:, 0].astype(int)) - 200) <= 2  # all-bands averaging gave 160
