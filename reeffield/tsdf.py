@@ -105,23 +105,23 @@ def _insert(keys, vals, key, val):
 
 @njit(parallel=True, cache=True)
 def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
-    """Packed keys of the blocks within ``trunc`` of the surface seen by every pixel with depth
-    (``pix[..., 0] > 0``): (M,) int64, with duplicates (the caller dedups). Rows are split in
-    ``n_chunks`` bands, one task each; ``out`` is a scratch buffer, replaced (and returned) when
-    too small. Returns (keys, out)."""
+    """Packed keys of the blocks from ``2 trunc`` in front of to ``trunc`` behind the surface seen
+    by every pixel with depth (``pix[..., 0] > 0``): (M,) int64, with duplicates (the caller
+    dedups). Rows are split in ``n_chunks`` bands, one task each; ``out`` is a scratch buffer,
+    replaced (and returned) when too small. Returns (keys, out)."""
     H, W = pix.shape[0], pix.shape[1]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     inv_bs = 1.0 / (voxel * B)
     rows = (H + n_chunks - 1) // n_chunks
-    # samples per pixel: 3 along the ray, times ns^2 where a pixel is wider than a block
+    # samples per pixel: 4 along the ray, times ns^2 where a pixel is wider than a block
     d_max = 0.0
     for v in range(H):
         for u in range(W):
             d_max = max(d_max, pix[v, u, 0])
     foot = (d_max + trunc) / min(fx, fy) * inv_bs
     ns_max = 1 if foot <= 1.0 else min(16, int(math.ceil(foot)) + 1)
-    if out.shape[0] < n_chunks or out.shape[1] < rows * W * 3 * ns_max * ns_max:
-        out = np.empty((n_chunks, rows * W * 3 * ns_max * ns_max), np.int64)
+    if out.shape[0] < n_chunks or out.shape[1] < rows * W * 4 * ns_max * ns_max:
+        out = np.empty((n_chunks, rows * W * 4 * ns_max * ns_max), np.int64)
     counts = np.zeros(n_chunks, np.int64)
     for c in prange(n_chunks):
         # neighbouring pixels mostly fall in the same blocks: a small direct-mapped cache of
@@ -145,9 +145,12 @@ def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
                     dv = 0.0 if ns == 1 else (j // ns) / (ns - 1) - 0.5
                     xn = (u + du - cx) / fx
                     yn = (v + dv - cy) / fy
-                    # samples along the ray over [d - trunc, d + trunc]
-                    for k in range(3):
-                        z = d + (k - 1) * trunc
+                    # samples along the ray over [d - 2 trunc, d + trunc]: the band, and free space
+                    # up to 2 trunc in front of it, which later frames carve (learned depth
+                    # disagrees from frame to frame by more than trunc: 8^3 blocks carved that
+                    # far by their size alone, and without it the cloud keeps stray layers)
+                    for k in range(4):
+                        z = d - (k - 1) * trunc  # d + trunc, d, d - trunc, d - 2 trunc
                         if z <= 0:
                             continue
                         px = xn * z

@@ -22,12 +22,13 @@ def plane_frame(H=48, W=64, f=50.0, depth=2.0, tilt=0.0):
 
 
 def reference_blocks(depth, K, T, voxel, trunc):
-    """Blocks within trunc of the surface each pixel sees (the same rule, in numpy)."""
+    """Blocks from 2 trunc in front of to trunc behind the surface each pixel sees (the same rule,
+    in numpy)."""
     H, W = depth.shape
     u, v = np.meshgrid(np.arange(W), np.arange(H))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
     out = set()
-    for dz in (-trunc, 0.0, trunc):
+    for dz in (-2 * trunc, -trunc, 0.0, trunc):
         z = depth.astype(np.float64) + dz  # in float64, as the implementation (float32 rounds 2 - 0.2 below 1.8)
         ok = (depth > 0) & (z > 0)
         pts = (rays[ok] * z[ok, None]) @ T[:3, :3].T + T[:3, 3]
