@@ -301,7 +301,7 @@ def _integrate(slots, block_xyz, tsdf, weight, aweight, rgb, label, vote, conf, 
                 continue
             # colour, class vote, confidence and uncertainty only from frames that saw the voxel
             # near their surface: extraction reads the voxel nearest each zero crossing, and
-            # observations 2-4 voxels away would only blur it (and cost half the kernel's time)
+            # observations 2-4 voxels away would only blur it
             aw_new = min(np.int64(aweight[s, i]) + 1, max_weight)
             aweight[s, i] = np.uint8(aw_new)
             a = recip[aw_new]
