@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import get_num_threads, njit, prange
 
-B = 4  # voxels per block side
-_LOG2B = 2
+B = 4  # voxels per block side (a power of two)
+_LOG2B = B.bit_length() - 1
 B3 = B * B * B
 _EMPTY = np.int64(-1)
 _OFF = 1 << 20  # block coordinates are packed as 21-bit unsigned offsets
@@ -103,6 +103,14 @@ def _insert(keys, vals, key, val):
     vals[i] = val
 
 
+@njit(cache=True, inline="always")
+def _samples_across(d, trunc, f_min, inv_bs):
+    """Samples per side of a pixel of depth ``d`` whose footprint (at ``d + trunc``) is wider than
+    a block: edge to edge, no farther apart than a block; 1 (its centre) otherwise."""
+    foot = (d + trunc) / f_min * inv_bs  # footprint in blocks, at the far end
+    return 1 if foot <= 1.0 else min(16, int(math.ceil(foot)) + 1)
+
+
 @njit(parallel=True, cache=True)
 def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
     """Packed keys of the blocks from ``2 trunc`` in front of to ``trunc`` behind the surface seen
@@ -118,8 +126,7 @@ def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
     for v in range(H):
         for u in range(W):
             d_max = max(d_max, pix[v, u, 0])
-    foot = (d_max + trunc) / min(fx, fy) * inv_bs
-    ns_max = 1 if foot <= 1.0 else min(16, int(math.ceil(foot)) + 1)
+    ns_max = _samples_across(d_max, trunc, min(fx, fy), inv_bs)
     if out.shape[0] < n_chunks or out.shape[1] < rows * W * 4 * ns_max * ns_max:
         out = np.empty((n_chunks, rows * W * 4 * ns_max * ns_max), np.int64)
     counts = np.zeros(n_chunks, np.int64)
@@ -136,10 +143,7 @@ def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
                 # a pixel wider than a block (small images, fine voxels) is sampled at ns x ns
                 # points from edge to edge of its footprint, no farther apart than a block: the
                 # voxels it covers read its depth (nearest pixel), so their blocks must exist
-                ns = 1
-                if ns_max > 1:
-                    foot = (d + trunc) / min(fx, fy) * inv_bs  # footprint in blocks, at the far end
-                    ns = 1 if foot <= 1.0 else min(16, int(math.ceil(foot)) + 1)
+                ns = 1 if ns_max == 1 else _samples_across(d, trunc, min(fx, fy), inv_bs)
                 for j in range(ns * ns):
                     du = 0.0 if ns == 1 else (j % ns) / (ns - 1) - 0.5
                     dv = 0.0 if ns == 1 else (j // ns) / (ns - 1) - 0.5
@@ -442,6 +446,9 @@ class TsdfVolume:
                  min_weight: float = 2.0, capacity: int = 32768):
         if voxel <= 0:
             raise ValueError("voxel size must be positive")
+        if not 1 <= max_weight <= 255 or max_weight != int(max_weight):
+            raise ValueError("max_weight must be a whole number in 1..255 (weights are stored as "
+                             "uint8)")
         self.voxel = float(voxel)
         self.trunc = float(trunc if trunc is not None else 4.0 * voxel)
         self.max_weight = float(max_weight)
@@ -458,9 +465,8 @@ class TsdfVolume:
         old = getattr(self, "tsdf", None)
         n = self.n_blocks
         fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint8), "aweight": ((B3,), np.uint8),
-                  "rgb": ((B3, 3), np.uint8),
-                  "label": ((B3,), np.uint8), "vote": ((B3,), np.int16), "conf": ((B3,), np.uint8),
-                  "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64), "last_seen": ((), np.int64)}
+                  "rgb": ((B3, 3), np.uint8), "label": ((B3,), np.uint8), "vote": ((B3,), np.int16),
+                  "conf": ((B3,), np.uint8), "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64), "last_seen": ((), np.int64)}
         for name, (shape, dtype) in fields.items():
             # np.empty: pages of slots never used are never touched, so they cost no memory
             arr = np.empty((capacity, *shape), dtype)

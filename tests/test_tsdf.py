@@ -184,3 +184,9 @@ def test_attributes_come_from_frames_that_saw_the_voxel_near_their_surface():
     # at 2.025 m, which the 2.15 m frame saw 0.125 m (> 0.1) in front of its surface
     assert np.abs(np.median(pts.xyz[:, 2]) - 2.0375) < 0.01
     assert np.abs(np.median(pts.rgb[:, 0].astype(int)) - 200) <= 2  # all-bands averaging gave 160
+
+
+@pytest.mark.parametrize("max_weight", [0, 256, 10.5])
+def test_max_weight_must_fit_the_uint8_weights(max_weight):
+    with pytest.raises(ValueError, match="max_weight"):
+        TsdfVolume(voxel=0.05, max_weight=max_weight)
