@@ -466,7 +466,8 @@ class TsdfVolume:
         n = self.n_blocks
         fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint8), "aweight": ((B3,), np.uint8),
                   "rgb": ((B3, 3), np.uint8), "label": ((B3,), np.uint8), "vote": ((B3,), np.int16),
-                  "conf": ((B3,), np.uint8), "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64), "last_seen": ((), np.int64)}
+                  "conf": ((B3,), np.uint8), "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64),
+                  "last_seen": ((), np.int64)}
         for name, (shape, dtype) in fields.items():
             # np.empty: pages of slots never used are never touched, so they cost no memory
             arr = np.empty((capacity, *shape), dtype)
