@@ -25,7 +25,7 @@ from reeffield.camera import Camera, profile
 from .data import WindowDataset, load_synth_dive, load_video
 from .losses import LossWeights, window_loss
 from .nets import DepthPoseNet, load_imagenet, normalise
-from .training import Run, add_common_args, parse_size
+from .training import Run, add_common_args, load_init, parse_size
 
 
 def batch_forward(net, batch):
@@ -90,6 +90,8 @@ def main(argv=None) -> None:
     if args.imagenet:
         load_imagenet(net.frame_encoder, args.imagenet)
         load_imagenet(net.seq_encoder, args.imagenet)
+    if args.init:
+        load_init(net, args.init)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     weights = LossWeights(sup_depth=args.sup_depth, sup_pose=args.sup_pose)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},

@@ -22,7 +22,7 @@ from reeffield import classes as C
 
 from .data import SegDataset, cityscapes_pairs, folder_pairs, load_synth_dive
 from .nets import SegNet, load_imagenet, normalise
-from .training import Run, add_common_args, parse_size
+from .training import Run, add_common_args, load_init, parse_size
 
 # the classes a synthetic dive can show (reeffield.synth)
 SYNTH_CLASSES = sorted({C.SEAGRASS_ID, C.SAND, C.TRANSECT_TOOLS, C.FISH, C.ALGAE_SUBSTRATE, C.HARD_SUBSTRATE,
@@ -112,6 +112,8 @@ def main(argv=None) -> None:
     net = SegNet(len(class_ids), args.backbone)
     if args.imagenet:
         load_imagenet(net.encoder, args.imagenet)
+    if args.init:
+        load_init(net, args.init)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "class_ids": class_ids, "size": list(size), "backbone": args.backbone, "act": "relu",

@@ -23,6 +23,9 @@ def add_common_args(ap: argparse.ArgumentParser, size: str, batch: int, lr: floa
     ap.add_argument("--size", default=size, help="network input W x H (sides divisible by 32)")
     ap.add_argument("--backbone", default="light", help="light, resnet18, resnet34, resnext50_32x4d")
     ap.add_argument("--imagenet", type=Path, default=None, help="local torchvision-format ImageNet weights")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="start from the weights of this checkpoint (best.pt, last.pt or models/torch/*.pt) "
+                         "with a fresh optimiser and schedule: fine-tuning")
     ap.add_argument("--batch", type=int, default=batch)
     ap.add_argument("--lr", type=float, default=lr)
     ap.add_argument("--steps", type=int, default=steps)
@@ -30,6 +33,20 @@ def add_common_args(ap: argparse.ArgumentParser, size: str, batch: int, lr: floa
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--save-every", type=int, default=save_every)
     ap.add_argument("--seed", type=int, default=0)
+
+
+def load_init(net: torch.nn.Module, path: Path) -> int:
+    """Load a checkpoint's weights into ``net`` for fine-tuning; returns the step it was saved at.
+    Refuses (SystemExit, one line) a checkpoint of another architecture or class count."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    weights = state.get("model", state)
+    try:
+        net.load_state_dict(weights)
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
+        raise SystemExit(f"--init {path}: its weights do not fit this network ({first}); "
+                         "use the same --backbone and classes it was trained with") from None
+    return int(state.get("step", 0))
 
 
 class Run:

@@ -226,6 +226,18 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path):
                         *common])
     state = torch.load(tmp_path / "seg" / "last.pt", weights_only=False)
     assert state["step"] == 3
+    # --init fine-tunes: a new run (its own step count) that starts from the checkpoint's weights
+    best = torch.load(tmp_path / "seg" / "best.pt", weights_only=False)["model"]
+    train_segment.main(["--dives", str(dive), "--out", str(tmp_path / "ft"), "--size", "96x64", "--steps", "1",
+                        "--lr", "0", "--init", str(tmp_path / "seg" / "best.pt"), *common])
+    tuned = torch.load(tmp_path / "ft" / "last.pt", weights_only=False)
+    assert tuned["step"] == 1
+    assert all(torch.equal(best[k], tuned["model"][k]) for k in best if not k.endswith("num_batches_tracked")
+               and "running" not in k)
+    # a checkpoint of another network is refused in one line
+    with pytest.raises(SystemExit, match="do not fit this network"):
+        train_segment.main(["--dives", str(dive), "--out", str(tmp_path / "ft2"), "--size", "96x64", "--steps", "1",
+                            "--init", str(tmp_path / "dp" / "best.pt"), *common])
 
 
 def test_training_steps_do_not_grow_memory():
