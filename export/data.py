@@ -251,8 +251,18 @@ class SegDataset(Dataset):
             h0, w0 = img.shape[:2]
             # crop of (scale x output size) in source pixels relative to a full-frame fit
             fit = min(w0 / W, h0 / H)
-            cw = min(w0, max(8, int(W * fit / scale * math.sqrt(aspect))))
-            ch = min(h0, max(8, int(H * fit / scale / math.sqrt(aspect))))
+            cw = max(8, int(W * fit / scale * math.sqrt(aspect)))
+            ch = max(8, int(H * fit / scale / math.sqrt(aspect)))
+            if cw > w0 or ch > h0:
+                # zoom out (scale < 1): a window larger than the frame, filled by mirroring it, so
+                # the network also sees objects smaller than the training videos show them (a
+                # wider lens or a higher swim); mirrored labels stay consistent with the pixels
+                px, py = max(0, cw - w0), max(0, ch - h0)
+                img = cv2.copyMakeBorder(np.ascontiguousarray(img), py // 2, py - py // 2, px // 2, px - px // 2,
+                                         cv2.BORDER_REFLECT_101)
+                mask = cv2.copyMakeBorder(np.ascontiguousarray(mask), py // 2, py - py // 2, px // 2, px - px // 2,
+                                          cv2.BORDER_REFLECT_101)
+                h0, w0 = img.shape[:2]
             x0 = int(rng.integers(0, w0 - cw + 1))
             y0 = int(rng.integers(0, h0 - ch + 1))
             img = img[y0:y0 + ch, x0:x0 + cw]

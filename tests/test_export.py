@@ -94,6 +94,27 @@ def test_a_few_steps_reduce_the_loss():
     assert losses[-1] < 0.7 * losses[0]
 
 
+def test_seg_crops_zoom_out_and_keep_labels_on_their_pixels():
+    """Random resized crops below scale 1 show the frame smaller (mirrored out to the window), and
+    every augmented label still sits on the pixels of its class."""
+    from export.data import SegDataset
+
+    img = np.full((1, 96, 160, 3), 40, np.uint8)
+    lab = np.full((1, 96, 160), 1, np.uint8)
+    img[0, 36:60, 68:92] = 220  # a bright square of class 2 in the middle
+    lab[0, 36:60, 68:92] = 2
+    full = (lab == 2).mean()
+    ds = SegDataset((160, 96), [1, 2], [(img, lab)], augment=True, seed=3)
+    fractions = []
+    for _ in range(40):
+        s = ds[0]
+        bright = s["image"].numpy().mean(2) > 130
+        square = s["target"].numpy() == 1  # channel index of class 2
+        assert (bright == square).mean() > 0.97  # only resampled edges may disagree
+        fractions.append(square.mean())
+    assert min(fractions) < 0.6 * full  # zoomed out: the square covers less of the crop
+    assert max(fractions) > 1.2 * full  # and zoomed in
+
 def test_segnet_few_steps_reduce_cross_entropy():
     torch.manual_seed(0)
     net = SegNet(3, "light")
