@@ -214,6 +214,10 @@ def main(argv=None) -> None:
     ap.add_argument("--cache", type=Path, default=Path("data/cache"))
     ap.add_argument("--int8", action="store_true")
     ap.add_argument("--tolerance", type=float, default=1e-3)
+    ap.add_argument("--size", default=None,
+                    help="segment: network input W x H of the graph (default: the training crops' size). The "
+                         "U-Net is fully convolutional, so it can run on more pixels than it was trained on; "
+                         "sides divisible by 32")
     ap.add_argument("--patch", default="1920x1080")
     ap.add_argument("--overlap", type=float, default=0.1)
     ap.add_argument("--manifest", type=Path, default=None)
@@ -222,6 +226,13 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
 
     net, meta, state = load_checkpoint(args.kind, args.checkpoint)
+    if args.size:
+        if args.kind != "segment":
+            ap.error("--size is for segment graphs (the depth-pose graph's K is tied to its training size)")
+        W, H = (int(v) for v in args.size.lower().split("x"))
+        if W % 32 or H % 32:
+            ap.error(f"--size {args.size}: both sides must be divisible by 32 (the U-Net halves them 5 times)")
+        meta = {**meta, "size": [W, H], "training_size": meta["size"]}
     W, H = meta["size"]
     clips = [load_synth_dive(Path(d), (W, H), args.cache) for d in args.calib]
     trained_on = "synthetic reef dives (reeffield synth, seeds " + ", ".join(meta.get("trained_on", [])) + ")"

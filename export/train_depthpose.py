@@ -90,14 +90,14 @@ def main(argv=None) -> None:
     if args.imagenet:
         load_imagenet(net.frame_encoder, args.imagenet)
         load_imagenet(net.seq_encoder, args.imagenet)
-    if args.init:
-        load_init(net, args.init)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     weights = LossWeights(sup_depth=args.sup_depth, sup_pose=args.sup_pose)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "weights": asdict(weights), "K": clips[0].K.tolist(), "window": args.window, "size": list(size),
             "backbone": args.backbone, "seq_backbone": args.seq_backbone or args.backbone,
             "trained_on": [c.name for c in clips]}
+    if args.init:
+        load_init(net, args.init, meta)
     run = Run(args, net, opt, meta, lr_floor=0.1, higher_is_better=False)
     if val_loader is not None:
         run.validate, run.metric = (lambda: evaluate(net, val_loader)), "absrel"

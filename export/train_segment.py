@@ -112,13 +112,13 @@ def main(argv=None) -> None:
     net = SegNet(len(class_ids), args.backbone)
     if args.imagenet:
         load_imagenet(net.encoder, args.imagenet)
-    if args.init:
-        load_init(net, args.init)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "class_ids": class_ids, "size": list(size), "backbone": args.backbone, "act": "relu",
             "class_weights": None if weight is None else weight.tolist(),
             "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])}
+    if args.init:
+        load_init(net, args.init, meta)
     run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)
     if val_loader is not None:
         run.validate, run.metric = (lambda: evaluate(net, val_loader, len(class_ids))), "mean_class_acc"

@@ -35,9 +35,10 @@ def add_common_args(ap: argparse.ArgumentParser, size: str, batch: int, lr: floa
     ap.add_argument("--seed", type=int, default=0)
 
 
-def load_init(net: torch.nn.Module, path: Path) -> int:
-    """Load a checkpoint's weights into ``net`` for fine-tuning; returns the step it was saved at.
-    Refuses (SystemExit, one line) a checkpoint of another architecture or class count."""
+def load_init(net: torch.nn.Module, path: Path, meta: dict) -> None:
+    """Load a checkpoint's weights into ``net`` for fine-tuning, and note in ``meta`` (the new run's)
+    where they came from: ``init`` (path, step, its training data) and the union of both runs'
+    ``trained_on``. Refuses (SystemExit, one line) a checkpoint of another architecture or class count."""
     state = torch.load(path, map_location="cpu", weights_only=False)
     weights = state.get("model", state)
     try:
@@ -46,7 +47,9 @@ def load_init(net: torch.nn.Module, path: Path) -> int:
         first = str(e).strip().splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
         raise SystemExit(f"--init {path}: its weights do not fit this network ({first}); "
                          "use the same --backbone and classes it was trained with") from None
-    return int(state.get("step", 0))
+    before = state.get("meta", {}).get("trained_on", [])
+    meta["init"] = {"checkpoint": str(path), "step": int(state.get("step", 0)), "trained_on": before}
+    meta["trained_on"] = list(dict.fromkeys([*before, *meta.get("trained_on", [])]))
 
 
 class Run:

@@ -160,6 +160,28 @@ def test_export_contract_and_parity(tmp_path):
     assert np.allclose(probs.sum(1), 1.0, atol=1e-5)
 
 
+def test_segment_graph_exported_at_a_larger_size_than_its_crops(tmp_path):
+    """--size: the fully convolutional U-Net trained on 96x64 crops ships as a 160x96 graph, and the
+    contract says so; a size the U-Net cannot halve five times is refused."""
+    from export.onnx_export import main as export_main
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "seg.pt"
+    torch.save({"model": SegNet(4, "light").state_dict(), "step": 7, "meta": {
+        "size": [96, 64], "class_ids": [5, 9, 13, 17], "backbone": "light", "trained_on": ["dive1"]}}, ckpt)
+    out = tmp_path / "seg.onnx"
+    export_main(["segment", str(ckpt), "--out", str(out), "--size", "160x96"])
+    info = resolve(str(out), "segment")
+    assert info.input_size == (160, 96)
+    import onnxruntime as ort
+
+    img = np.zeros((1, 96, 160, 3), np.uint8)
+    assert ort.InferenceSession(str(out)).run(None, {"image": img})[0].shape == (1, 4, 96, 160)
+    with pytest.raises(SystemExit):
+        export_main(["segment", str(ckpt), "--out", str(tmp_path / "bad.onnx"), "--size", "100x64"])
+    assert not (tmp_path / "bad.onnx").exists()
+
+
 def test_imagenet_weights_load_into_wider_first_conv(tmp_path):
     enc = Encoder("resnet18", 3)
     ckpt = tmp_path / "r18.pth"
