@@ -217,10 +217,16 @@ def folder_pairs(images: Path, masks: Path) -> list[tuple[Path, Path]]:
 class SegDataset(Dataset):
     """Image + class-id mask samples with flips and random resized crops (scale 0.5–1.4 of the
     output size, aspect 0.7–1.4). Sources: in-memory arrays (synthetic dives) and file pairs.
-    Item: image uint8 [H, W, 3], target int64 [H, W] (channel index, 255 = ignore)."""
+    Item: image uint8 [H, W, 3], target int64 [H, W] (channel index, 255 = ignore).
 
-    def __init__(self, size: tuple[int, int], class_ids: list[int], arrays=(), files=(), augment=True, seed=0):
+    A crop cannot be larger than the frame: scales below 1 show the whole frame, unless
+    ``zoom_out``, where the window grows past the frame and is filled by mirroring it (the shipped
+    model was trained without it)."""
+
+    def __init__(self, size: tuple[int, int], class_ids: list[int], arrays=(), files=(), augment=True, seed=0,
+                 zoom_out: bool = False):
         self.size = size
+        self.zoom_out = zoom_out
         self.lut = label_lut(class_ids)
         self.arrays = list(arrays)  # (images [F, H, W, 3], labels [F, H, W])
         self.items = [("a", a, f) for a, (imgs, _) in enumerate(self.arrays) for f in range(len(imgs))]
@@ -253,7 +259,9 @@ class SegDataset(Dataset):
             fit = min(w0 / W, h0 / H)
             cw = max(8, int(W * fit / scale * math.sqrt(aspect)))
             ch = max(8, int(H * fit / scale / math.sqrt(aspect)))
-            if cw > w0 or ch > h0:
+            if not self.zoom_out:
+                cw, ch = min(w0, cw), min(h0, ch)
+            elif cw > w0 or ch > h0:
                 # zoom out (scale < 1): a window larger than the frame, filled by mirroring it, so
                 # the network also sees objects smaller than the training videos show them (a
                 # wider lens or a higher swim); mirrored labels stay consistent with the pixels

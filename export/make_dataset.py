@@ -1,6 +1,8 @@
 """Render the synthetic dives the shipped models are trained and validated on.
 
     python -m export.make_dataset --out data/synth            # 16 training + 4 validation dives
+    python -m export.make_dataset --out data/synth --camera-val   # 2 validation dives as a camera records
+    python -m export.make_dataset --out data/synth --test     # the 3 held-out test dives
 
 Each dive is one `reeffield synth` call with parameters drawn from its seed (altitude, pitch,
 turbidity, speed, fish), pinhole lens (the runtime feeds the networks rectified frames), ground
@@ -21,6 +23,10 @@ import numpy as np
 TRAIN_SEEDS = range(1000, 1016)
 VAL_SEEDS = range(2000, 2004)
 TEST_SEEDS = range(3001, 3004)  # held out: the accuracy reported in the manifest and README
+# validation dives recorded like the test ones (1280x720, HERO10 housing lens, rectified by the
+# runtime): the pinhole validation dives show objects larger than the wider HERO10 lens does, so
+# choices about the deployed model (input size, which fine-tune) are made on these instead
+CAMERA_VAL_SEEDS = range(2100, 2102)
 
 
 def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole") -> list[str]:
@@ -40,10 +46,14 @@ def main() -> None:
     ap.add_argument("--n-train", type=int, default=len(TRAIN_SEEDS))
     ap.add_argument("--test", action="store_true", help="render the held-out test dives instead (1280x720, "
                                                         "HERO10 housing lens, as a camera would record them)")
+    ap.add_argument("--camera-val", action="store_true", help="render the validation dives recorded like the test "
+                                                              "ones (seeds 2100-2101, 12 s, 1280x720, HERO10 lens)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.test:
         plan = [("test", s, 20.0, "1280x720", "hero10") for s in TEST_SEEDS]
+    elif args.camera_val:
+        plan = [("val_camera", s, 12.0, "1280x720", "hero10") for s in CAMERA_VAL_SEEDS]
     else:
         plan = [("train", s, args.train_duration, args.size, "pinhole") for s in list(TRAIN_SEEDS)[:args.n_train]]
         plan += [("val", s, args.val_duration, args.size, "pinhole") for s in VAL_SEEDS]
@@ -57,7 +67,8 @@ def main() -> None:
             continue
         print(commands[-1], flush=True)
         subprocess.run(cmd, check=True)
-    (args.out / ("commands_test.json" if args.test else "commands.json")).write_text(json.dumps(commands, indent=2))
+    name = "commands_test.json" if args.test else "commands_camera_val.json" if args.camera_val else "commands.json"
+    (args.out / name).write_text(json.dumps(commands, indent=2))
 
 
 if __name__ == "__main__":

@@ -74,6 +74,8 @@ def main(argv=None) -> None:
                                                      "or all Coralscapes ids with --cityscapes)")
     ap.add_argument("--balance", type=float, default=0.0,
                     help="weight classes by frequency^-balance in the cross-entropy (0 = plain, 0.5 = inverse sqrt)")
+    ap.add_argument("--zoom-out", action="store_true",
+                    help="crops below scale 1 zoom out past the frame (mirrored) instead of showing the whole frame")
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
     args = ap.parse_args(argv)
 
@@ -94,7 +96,7 @@ def main(argv=None) -> None:
         files += cityscapes_pairs(args.cityscapes)
     if args.images and args.masks:
         files += folder_pairs(args.images, args.masks)
-    train = SegDataset(size, class_ids, arrays, files, augment=True, seed=args.seed)
+    train = SegDataset(size, class_ids, arrays, files, augment=True, seed=args.seed, zoom_out=args.zoom_out)
     if not len(train):
         ap.error("no training samples: give --dives, --cityscapes or --images/--masks")
     loader = DataLoader(train, batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)

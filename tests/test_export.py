@@ -95,16 +95,19 @@ def test_a_few_steps_reduce_the_loss():
 
 
 def test_seg_crops_zoom_out_and_keep_labels_on_their_pixels():
-    """Random resized crops below scale 1 show the frame smaller (mirrored out to the window), and
-    every augmented label still sits on the pixels of its class."""
+    """With zoom_out, random resized crops below scale 1 show the frame smaller (mirrored out to the
+    window); without, never smaller than the full frame; every augmented label stays on its pixels."""
     from export.data import SegDataset
 
+    np.random.seed(0)  # the dataset draws each item's augmentation seed from numpy's global state
     img = np.full((1, 96, 160, 3), 40, np.uint8)
     lab = np.full((1, 96, 160), 1, np.uint8)
     img[0, 36:60, 68:92] = 220  # a bright square of class 2 in the middle
     lab[0, 36:60, 68:92] = 2
     full = (lab == 2).mean()
-    ds = SegDataset((160, 96), [1, 2], [(img, lab)], augment=True, seed=3)
+    clamped = SegDataset((160, 96), [1, 2], [(img, lab)], augment=True, seed=3)
+    assert min((clamped[0]["target"].numpy() == 1).mean() for _ in range(40)) > 0.9 * full  # never smaller
+    ds = SegDataset((160, 96), [1, 2], [(img, lab)], augment=True, seed=3, zoom_out=True)
     fractions = []
     for _ in range(40):
         s = ds[0]
@@ -277,6 +280,13 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path):
     assert tuned["step"] == 1
     assert all(torch.equal(best[k], tuned["model"][k]) for k in best if not k.endswith("num_batches_tracked")
                and "running" not in k)
+    # the input-size study scores every GT pixel of the model's classes, at each size
+    from export.seg_sizes import size_scores
+
+    scores = size_scores(tmp_path / "seg" / "best.pt", [dive], [(96, 64), (128, 96)], every=1)
+    assert set(scores) == {(96, 64), (128, 96)}
+    assert scores[(96, 64)].pixels.sum() == scores[(128, 96)].pixels.sum() > 0.5 * 192 * 128
+    assert all(0.0 <= s.pixel_accuracy <= 1.0 for s in scores.values())
     # a checkpoint of another network is refused in one line
     with pytest.raises(SystemExit, match="do not fit this network"):
         train_segment.main(["--dives", str(dive), "--out", str(tmp_path / "ft2"), "--size", "96x64", "--steps", "1",
