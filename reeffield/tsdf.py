@@ -130,6 +130,7 @@ def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
     if out.shape[0] < n_chunks or out.shape[1] < rows * W * 4 * ns_max * ns_max:
         out = np.empty((n_chunks, rows * W * 4 * ns_max * ns_max), np.int64)
     counts = np.zeros(n_chunks, np.int64)
+    ox, oy, oz = t[0] * inv_bs, t[1] * inv_bs, t[2] * inv_bs
     for c in prange(n_chunks):
         # neighbouring pixels mostly fall in the same blocks: a small direct-mapped cache of
         # recent blocks drops most duplicates before they reach the hash table
@@ -149,6 +150,10 @@ def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
                     dv = 0.0 if ns == 1 else (j // ns) / (ns - 1) - 0.5
                     xn = (u + du - cx) / fx
                     yn = (v + dv - cy) / fy
+                    # the ray in block units: world point at z-depth z = o + z * r
+                    rx = (R[0, 0] * xn + R[0, 1] * yn + R[0, 2]) * inv_bs
+                    ry = (R[1, 0] * xn + R[1, 1] * yn + R[1, 2]) * inv_bs
+                    rz = (R[2, 0] * xn + R[2, 1] * yn + R[2, 2]) * inv_bs
                     # samples along the ray over [d - 2 trunc, d + trunc]: the band, and free space
                     # up to 2 trunc in front of it, which later frames carve (learned depth
                     # disagrees from frame to frame by more than trunc: 8^3 blocks carved that
@@ -157,13 +162,8 @@ def _touched_keys(pix, K, R, t, voxel, trunc, n_chunks, out):
                         z = d - (k - 1) * trunc  # d + trunc, d, d - trunc, d - 2 trunc
                         if z <= 0:
                             continue
-                        px = xn * z
-                        py = yn * z
-                        wx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * z + t[0]
-                        wy = R[1, 0] * px + R[1, 1] * py + R[1, 2] * z + t[1]
-                        wz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * z + t[2]
-                        key = _pack(int(math.floor(wx * inv_bs)), int(math.floor(wy * inv_bs)),
-                                    int(math.floor(wz * inv_bs)))
+                        key = _pack(int(math.floor(ox + z * rx)), int(math.floor(oy + z * ry)),
+                                    int(math.floor(oz + z * rz)))
                         h = _hash(key, 4095)
                         if recent[h] == key:
                             continue
@@ -204,16 +204,27 @@ def _pixel_records(depth, valid, rgb, labels, prob, uncertainty, pix, pix_u8):
             pix_u8[v, u, 15] = labels[v, u]
 
 
+@njit(parallel=True, cache=True)
+def _lookup_all(wanted, keys, vals, found):
+    """found[i] = slot of block ``wanted[i]``, -1 if it has none yet: the read-only half of
+    allocation, in parallel (the table is far larger than the caches; each probe is a miss)."""
+    for i in prange(wanted.shape[0]):
+        found[i] = _find(keys, vals, wanted[i])
+
+
 @njit(cache=True)
-def _allocate(wanted, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt,
+def _allocate(wanted, found, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt,
               tsdf, weight, aweight, rgb, label, vote, conf, unc):
     """Insert the blocks of packed keys ``wanted[start:]`` that are missing (duplicates are fine)
-    and list each block seen at ``frame`` once in ``touched``. Stops early when the pool or the
-    hash table is full. Returns (next index, n_blocks, n_free, nt)."""
+    and list each block seen at ``frame`` once in ``touched``. ``found`` holds the slots that
+    ``_lookup_all`` found before any insertion (-1: look again, a duplicate may have made it).
+    Stops early when the pool or the hash table is full. Returns (next index, n_blocks, n_free, nt)."""
     capacity = block_xyz.shape[0]
     for i in range(start, wanted.shape[0]):
         key = wanted[i]
-        s = _find(keys, vals, key)
+        s = found[i]
+        if s < 0:
+            s = _find(keys, vals, key)
         if s < 0:
             if n_free > 0:
                 n_free -= 1
@@ -525,9 +536,11 @@ class TsdfVolume:
                                               self._scratch)
         self.frame += 1
         touched = np.empty(len(wanted), np.int64)
+        found = np.empty(len(wanted), np.int64)
+        _lookup_all(wanted, self.keys, self.vals, found)
         i, nt, n_free = 0, 0, len(self._free)
         while True:
-            i, self.n_blocks, n_free, nt = _allocate(wanted, i, self.keys, self.vals, self.block_xyz,
+            i, self.n_blocks, n_free, nt = _allocate(wanted, found, i, self.keys, self.vals, self.block_xyz,
                                                      self.last_seen, self.frame, self.n_blocks, self._free,
                                                      n_free, touched, nt, self.tsdf, self.weight, self.aweight,
                                                      self.rgb, self.label, self.vote, self.conf, self.unc)
@@ -535,6 +548,7 @@ class TsdfVolume:
                 break
             self._free = self._free[:n_free]
             self._alloc(int(1.5 * self.capacity) + 256)  # grow the pool and the hash table, then go on
+            found[i:] = -1  # slots are kept by a rehash, but look the rest up in the new table
         self._free = self._free[:n_free]
         slots = touched[:nt]
         R_cw = R.T.copy()
