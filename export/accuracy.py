@@ -32,7 +32,9 @@ def main(argv=None) -> None:
     dp = evaluate_depthpose(args.depth_model, args.dives)
     dpr = evaluate_depthpose(args.depth_model, args.dives, refine=True)
     seg = evaluate_segmentation(args.segment_model, args.dives, args.every)
-    confusion_png(seg["confusion"], seg["classes"], ROOT / "docs" / "confusion.png")
+    # what `reeffield map` does by default (SegmentConfig.flip): each frame averaged with its mirror
+    segf = evaluate_segmentation(args.segment_model, args.dives, args.every, flip=True)
+    confusion_png(segf["confusion"], segf["classes"], ROOT / "docs" / "confusion.png")
     seeds = ", ".join(d.name for d in args.dives)
     manifest_path = models_dir() / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
@@ -46,7 +48,9 @@ def main(argv=None) -> None:
     if args.segment_model in manifest["models"]:
         manifest["models"][args.segment_model]["accuracy"] = {
             "test_dives": seeds, "date": stamp, "command": cmd, "pixel_accuracy": seg["pixel_accuracy"],
-            "mean_class_accuracy": seg["mean_class_accuracy"], "per_class": seg["per_class"], "pixels": seg["pixels"]}
+            "mean_class_accuracy": seg["mean_class_accuracy"], "per_class": seg["per_class"], "pixels": seg["pixels"],
+            "flip_averaged": {"pixel_accuracy": segf["pixel_accuracy"], "mean_class_accuracy": segf["mean_class_accuracy"],
+                              "per_class": segf["per_class"]}}
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     lines = [f"Held-out synthetic dives {seeds} (1280x720, HERO10 housing lens, rectified by the runtime); "
              "targets: ATE <= 2% of path, pixel accuracy >= 90%, mean class accuracy >= 80% (the paper, on real "
@@ -54,12 +58,14 @@ def main(argv=None) -> None:
              "| depth AbsRel | RMSE m | δ<1.25 | ATE % (network poses) | ATE % (refined) |", "|---|---|---|---|---|",
              f"| {dp['absrel']:.3f} | {dp['rmse_m']:.3f} | {100 * dp['delta1']:.1f}% | {dp['ate_percent_mean']:.2f}% | "
              f"{dpr['ate_percent_mean']:.2f}% |", "",
-             f"Segmentation: pixel accuracy **{100 * seg['pixel_accuracy']:.1f}%**, mean class accuracy "
-             f"**{100 * seg['mean_class_accuracy']:.1f}%** (confusion matrix: docs/confusion.png).\n",
-             "| class | accuracy | pixels |", "|---|---|---|"]
+             f"Segmentation, one pass: pixel accuracy **{100 * seg['pixel_accuracy']:.1f}%**, mean class accuracy "
+             f"**{100 * seg['mean_class_accuracy']:.1f}%**; averaged with the mirrored frame (the default preset's "
+             f"`flip`): **{100 * segf['pixel_accuracy']:.1f}%** and **{100 * segf['mean_class_accuracy']:.1f}%** "
+             "(confusion matrix of the latter: docs/confusion.png).\n",
+             "| class | accuracy, one pass | with flip | pixels |", "|---|---|---|---|"]
     for name, acc in seg["per_class"].items():
         if acc is not None:
-            lines.append(f"| {name} | {100 * acc:.1f}% | {seg['pixels'][name]:,} |")
+            lines.append(f"| {name} | {100 * acc:.1f}% | {100 * segf['per_class'][name]:.1f}% | {seg['pixels'][name]:,} |")
     from bench.common import write_section
 
     write_section("accuracy", "Accuracy of the shipped models (held-out synthetic dives)", cmd, "\n".join(lines))

@@ -34,6 +34,9 @@ class SegmentConfig:
     every: int = 2  # every k-th depth frame is a keyframe: segmented, then fused
     patch: tuple[int, int] | None = None  # source patch (W, H) in video pixels; None: the model's
     overlap: float | None = None
+    # average with the mirrored frame: +1.2 points pixel / +2.2 mean class accuracy on the
+    # camera-like validation dives for the shipped model, at twice the network time
+    flip: bool = True
 
 
 @dataclass(frozen=True)
@@ -77,12 +80,12 @@ class MapConfig:
 
 PRESETS = {
     # tracking at 5 fps, one full-frame segmentation tile every second depth frame
-    "fast": MapConfig(depth=DepthConfig(rate_fps=5.0), segment=SegmentConfig(every=2, patch=(100000, 100000)),
-                      preset="fast"),
+    "fast": MapConfig(depth=DepthConfig(rate_fps=5.0), segment=SegmentConfig(every=2, patch=(100000, 100000),
+                                                                             flip=False), preset="fast"),
     # the default: 7.5 fps tracking, fusing (and segmenting) every second depth frame
     "balanced": MapConfig(preset="balanced"),
-    # the paper's settings: SfM frames at 20 fps, 800x500 segmentation patches
-    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0), segment=SegmentConfig(every=4, patch=(800, 500)),
+    # the paper's settings: SfM frames at 20 fps, 800x500 segmentation patches (no flip averaging)
+    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
                        preset="paper"),
 }
 

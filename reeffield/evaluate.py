@@ -141,9 +141,11 @@ def gt_frames(dive: Path, size: tuple[int, int], every: int = 1):
     cap.release()
 
 
-def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device: str = "cpu") -> dict:
+def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device: str = "cpu",
+                          flip: bool = False) -> dict:
     """Pixel accuracy, mean class accuracy, per-class accuracy and the confusion matrix of a
-    segment model on GT frames, over the model's classes (truth pixels of other classes ignored)."""
+    segment model on GT frames, over the model's classes (truth pixels of other classes ignored);
+    ``flip`` averages each frame with its mirror image, as the default preset does."""
     from .models import create_session, resolve
     from .segment import Segmenter
 
@@ -159,7 +161,7 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
         truth_cam = load_truth(dive)["camera"]
         for rgb_full, _, lab, _, _, target in gt_frames(dive, (truth_cam.width, truth_cam.height), every):
             if seg is None or seg.canvas_size != _canvas(info, target):
-                seg = Segmenter(info, sess, (target.width, target.height))
+                seg = Segmenter(info, sess, (target.width, target.height), flip=flip)
             canvas = cv2.resize(rgb_full, seg.canvas_size, interpolation=cv2.INTER_AREA)
             s = seg(canvas, (target.width, target.height))
             pred_idx = lut[s.labels]

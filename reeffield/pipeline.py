@@ -145,7 +145,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     seg_sess = create_session(seg_info, cfg.device, cfg.threads)
     depth_adapter = FrameAdapter(camera, dp_info.input_size)
     K = depth_adapter.camera.K
-    segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), cfg.segment.patch, cfg.segment.overlap)
+    segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), cfg.segment.patch, cfg.segment.overlap,
+                          flip=cfg.segment.flip)
     seg_adapter = FrameAdapter(camera, segmenter.canvas_size)
     estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=K, refine=cfg.depth.refine)
     classes: ClassTable = seg_info.classes

@@ -46,8 +46,11 @@ class Segmenter:
     """
 
     def __init__(self, info: ModelInfo, session, frame_size: tuple[int, int], patch: tuple[int, int] | None = None,
-                 overlap: float | None = None, batch: int = 4):
+                 overlap: float | None = None, batch: int = 4, flip: bool = False):
         self.info = info
+        # flip: also segment each patch mirrored left-right and average the two (test-time
+        # augmentation; the network was trained with flips, so both views are in distribution)
+        self.flip = flip
         self.session = session
         self.input_size = info.input_size
         W, H = frame_size
@@ -82,13 +85,24 @@ class Segmenter:
             chunk = boxes[b0:b0 + self.batch]
             x = np.stack([cv2.resize(canvas[y:y + ph, x0:x0 + pw], (iw, ih), interpolation=cv2.INTER_LINEAR)
                           for x0, y in chunk])
-            probs = self.session.run(["probs"], {"image": x})[0]
-            self.calls += 1
+            probs = self._run(x)
             for (x0, y), p in zip(chunk, probs):
                 back = cv2.resize(p.transpose(1, 2, 0), (pw, ph), interpolation=cv2.INTER_LINEAR)
                 acc[:, y:y + ph, x0:x0 + pw] += back.reshape(ph, pw, C).transpose(2, 0, 1)
                 cnt[y:y + ph, x0:x0 + pw] += 1.0
         return acc / cnt[None]
+
+    def _run(self, x: np.ndarray) -> np.ndarray:
+        """Network inputs (B, ih, iw, 3) u1 -> probabilities (B, C, ih, iw), one session call
+        (with ``flip``, the mirrored copies ride in the same batch and are averaged back in)."""
+        B = len(x)
+        if self.flip:
+            x = np.concatenate([x, x[:, :, ::-1]])
+        probs = self.session.run(["probs"], {"image": np.ascontiguousarray(x)})[0]
+        self.calls += 1
+        if self.flip:
+            probs = 0.5 * (probs[:B] + probs[B:, :, :, ::-1])
+        return probs
 
     def __call__(self, canvas: np.ndarray, out_size: tuple[int, int]) -> Segmentation:
         """Labels and probabilities at ``out_size`` (W, H), e.g. the depth map's size."""
@@ -97,9 +111,7 @@ class Segmenter:
             # one tile (the fast and balanced presets): straight from the network's output to
             # out_size, one interpolation instead of two and no accumulation buffers
             iw, ih = self.input_size
-            x = cv2.resize(canvas, (iw, ih), interpolation=cv2.INTER_LINEAR)[None]
-            probs = self.session.run(["probs"], {"image": x})[0][0]
-            self.calls += 1
+            probs = self._run(cv2.resize(canvas, (iw, ih), interpolation=cv2.INTER_LINEAR)[None])[0]
         else:
             probs = self.probabilities(canvas)
         if probs.shape[1:] != (H, W):

@@ -39,7 +39,9 @@ def setup(tmp_path_factory):
 def _map(s, out, *extra):
     return runner.invoke(app, ["map", str(s["video"]), "--out", str(out), "--camera", str(s["camera"]),
                                "--depth-model", str(s["dp"]), "--segment-model", str(s["seg"]), "--rate", "10", "--no-refine",
-                               *extra])
+                               # the test graph's fish are its 4 leftmost columns, wherever the image
+                               # is: averaging with the mirror would put half a fish on the right too
+                               "--no-flip", *extra])
 
 
 def test_plane_and_straight_line(setup):
@@ -72,6 +74,7 @@ def test_plane_and_straight_line(setup):
     assert xyz[:, 0].min() > x_left_masked - 2 * voxel and xyz[:, 0].min() < x_left_masked + 3 * voxel
     assert xyz[:, 0].max() < x_right + 2 * voxel and xyz[:, 0].max() > x_right - 4 * voxel
     assert run["frames"]["with_pose"] == 20 and run["frames"]["fused"] == 10
+    assert run["config"]["segment"]["flip"] is False
     assert info["units"] == "model units"
     assert run["levelling"]["source"] == "dominant plane of the cloud"
     # the ortho map and cover: all sand
@@ -85,10 +88,11 @@ def test_most_uncertain_pixels_are_not_fused(setup):
     out = setup["dir"] / "unc.ply"
     r = runner.invoke(app, ["map", str(setup["video"]), "--out", str(out), "--camera", str(setup["camera"]),
                             "--depth-model", str(setup["dp_unc"]), "--segment-model", str(setup["seg"]),
-                            "--rate", "10", "--no-refine"])
+                            "--rate", "10", "--no-refine", "--no-flip"])
     assert r.exit_code == 0, r.output
     v, _ = read_ply(out)
     run = json.loads(out.with_suffix(".run.json").read_text())
+    assert run["config"]["segment"]["flip"] is False
     fx, cx = run["model_camera"]["fx"], run["model_camera"]["cx"]
     last_kept = 18 * STEP + (0.65 * 32 - 0.5 - cx) / fx * D
     assert v["x"].max() < last_kept + 2 * run["voxel"]

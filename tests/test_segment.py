@@ -1,0 +1,81 @@
+"""Segmenter: one-tile and tiled paths, and flip averaging (with stand-in sessions, no model file)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reeffield.models import ModelInfo
+from reeffield.segment import Segmenter
+
+W_IN, H_IN = 64, 32
+
+
+def _info(patch=(1920, 1080)) -> ModelInfo:
+    meta = {"reeffield.kind": "segment", "reeffield.input_size": [W_IN, H_IN], "reeffield.patch": list(patch),
+            "reeffield.overlap": 0.25,
+            "reeffield.classes": [{"id": 5, "name": "sand", "color": [194, 178, 128]},
+                                  {"id": 17, "name": "massive/meandering alive", "color": [236, 150, 21]}]}
+    return ModelInfo(Path("stand-in.onnx"), "segment", meta, {}, {}, "")
+
+
+class RedIsCoral:
+    """P(coral) = red / 255: the same whichever way round the image is (flip-equivariant)."""
+
+    def __init__(self):
+        self.batches = []
+
+    def run(self, names, feeds):
+        x = feeds["image"]
+        self.batches.append(len(x))
+        p = x[..., 0].astype(np.float32) / 255.0
+        return [np.stack([1.0 - p, p], 1)]
+
+
+class LeftIsSand:
+    """Ignores the image: P(sand) falls from 1 at the left edge to 0 at the right one."""
+
+    def run(self, names, feeds):
+        B, H, W, _ = feeds["image"].shape
+        ramp = np.broadcast_to(np.linspace(1.0, 0.0, W, dtype=np.float32), (B, H, W))
+        return [np.stack([ramp, 1.0 - ramp], 1)]
+
+
+def _frame(w, h):
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:, : w // 3, 0] = 255  # a red (coral) band on the left third only: not mirror-symmetric
+    return img
+
+
+@pytest.mark.parametrize("patch", [(1920, 1080), (48, 24)])  # one tile, and tiles
+def test_flip_averaging_maps_the_mirrored_view_back(patch):
+    frame_size = (96, 48)
+    for flip in (False, True):
+        sess = RedIsCoral()
+        seg = Segmenter(_info(patch), sess, frame_size, flip=flip)
+        canvas = _frame(*seg.canvas_size)
+        out = seg(canvas, (W_IN, H_IN))
+        # an equivariant network gives the same labels with or without flip: coral on the left only
+        assert (out.labels[:, : W_IN // 4] == 17).all() and (out.labels[:, W_IN // 2:] == 5).all()
+        # the mirrored copies ride in the same batch: one call per chunk of tiles, twice the images
+        n_tiles = len(seg.tiles())
+        assert sum(sess.batches) == n_tiles * (2 if flip else 1)
+        assert seg.calls == len(sess.batches)
+
+
+def test_flip_averaging_cancels_what_is_not_mirror_consistent():
+    plain = Segmenter(_info(), LeftIsSand(), (W_IN, H_IN))(np.zeros((H_IN, W_IN, 3), np.uint8), (W_IN, H_IN))
+    flipped = Segmenter(_info(), LeftIsSand(), (W_IN, H_IN), flip=True)(np.zeros((H_IN, W_IN, 3), np.uint8),
+                                                                         (W_IN, H_IN))
+    assert plain.prob[:, 0].min() > 0.99 and (plain.labels[:, :8] == 5).all() and (plain.labels[:, -8:] == 17).all()
+    # a position-only bias and its mirror average to 1/2 everywhere
+    assert np.allclose(flipped.prob, 0.5, atol=1e-5)
+
+
+def test_flip_averaging_is_on_in_the_default_preset_only():
+    from reeffield.config import MapConfig, preset
+
+    assert MapConfig().segment.flip and preset("balanced").segment.flip
+    assert not preset("fast").segment.flip and not preset("paper").segment.flip  # speed; the paper's settings
