@@ -26,7 +26,8 @@ def mapped(tmp_path_factory):
     lm[:, 16:] = 1  # right half massive coral alive, left half sand
     args = ["map", str(write_clip(d / "clip.mp4", frames=60)), "--out", str(d / "reef.ply"), "--camera",
             str(pinhole_json(d / "cam.json")), "--depth-model", str(depthpose_graph(d / "dp.onnx", uncertainty=False)),
-            "--segment-model", str(segment_graph(d / "seg.onnx", class_ids=(5, 17), label_map=lm)), "--rate", "10", "--no-refine"]
+            "--segment-model", str(segment_graph(d / "seg.onnx", class_ids=(5, 17), label_map=lm)), "--rate", "10", "--no-refine",
+            "--no-flip"]  # the graph's classes are image halves, whatever the image: not mirror-consistent
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     return d
