@@ -44,7 +44,8 @@ def load_init(net: torch.nn.Module, path: Path, meta: dict) -> None:
     try:
         net.load_state_dict(weights)
     except RuntimeError as e:
-        first = str(e).strip().splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
+        lines = str(e).strip().splitlines()
+        first = lines[1 if len(lines) > 1 else 0].strip()  # torch's first mismatch, below its header
         raise SystemExit(f"--init {path}: its weights do not fit this network ({first}); "
                          "use the same --backbone and classes it was trained with") from None
     before = state.get("meta", {}).get("trained_on", [])

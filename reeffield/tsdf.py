@@ -207,7 +207,7 @@ def _pixel_records(depth, valid, rgb, labels, prob, uncertainty, pix, pix_u8):
 @njit(parallel=True, cache=True)
 def _lookup_all(wanted, keys, vals, found):
     """found[i] = slot of block ``wanted[i]``, -1 if it has none yet: the read-only half of
-    allocation, in parallel (the table is far larger than the caches; each probe is a miss)."""
+    allocation, in parallel, so the serial pass only probes again for the misses."""
     for i in prange(wanted.shape[0]):
         found[i] = _find(keys, vals, wanted[i])
 
@@ -547,8 +547,9 @@ class TsdfVolume:
             if i == len(wanted):
                 break
             self._free = self._free[:n_free]
-            self._alloc(int(1.5 * self.capacity) + 256)  # grow the pool and the hash table, then go on
-            found[i:] = -1  # slots are kept by a rehash, but look the rest up in the new table
+            # grow the pool and the hash table, then go on (growth keeps every block's slot, so
+            # what _lookup_all found stays valid)
+            self._alloc(int(1.5 * self.capacity) + 256)
         self._free = self._free[:n_free]
         slots = touched[:nt]
         R_cw = R.T.copy()
