@@ -230,6 +230,10 @@ def create_session(info: ModelInfo, device: str = "auto", threads: int | None = 
     so.log_severity_level = 3
     so.intra_op_num_threads = threads or os.cpu_count() or 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # onnxruntime's pool threads otherwise spin for a while after each call, taking a core from
+    # the numba fusion and numpy refinement that run between calls (reeffield map on a 20 s dive:
+    # fusion 5.6 -> 4.4 s, whole map 31.1 -> 29.4 s, medians of 5, 2 cores)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(str(info.path), so, providers=providers)
     if device == "cuda" and "CUDAExecutionProvider" not in sess.get_providers():
         warnings.warn(f"CUDA was asked for but {info.path.name} runs on the CPU "

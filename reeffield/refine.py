@@ -8,12 +8,19 @@ so the refined motion keeps the depth's scale.
 
 Frames: gray float32 images (H, W) in [0, 1]; depth (H, W) of frame k; K 3x3;
 T_k_k1 = T_cam_k <- cam_k+1 (the contract's pose).
+
+The per-point work (transform, project, bilinear samples, Jacobian, Huber weight, the 6x6 normal
+equations) runs in one numba loop: as numpy array passes it was most of the depth/pose stage's
+Python time (bench: reeffield map profile).
 """
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+from numba import njit
 
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
@@ -36,9 +43,127 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
     return T
 
 
-def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return cv2.remap(img, u.astype(np.float32).reshape(1, -1), v.astype(np.float32).reshape(1, -1),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+@njit(cache=True, inline="always")
+def _sample(img, u, v):
+    """Bilinear sample of img (H, W) at (u, v); needs 0 <= u < W-1, 0 <= v < H-1."""
+    x0 = int(math.floor(u))
+    y0 = int(math.floor(v))
+    ax = u - x0
+    ay = v - y0
+    a = img[y0, x0]
+    b = img[y0, x0 + 1]
+    c = img[y0 + 1, x0]
+    d = img[y0 + 1, x0 + 1]
+    return (a + (b - a) * ax) * (1.0 - ay) + (c + (d - c) * ax) * ay
+
+
+@njit(cache=True, inline="always")
+def _sample_grad(img, u, v):
+    """Bilinear samples at (u, v) of img and of its central-difference gradients (as np.gradient
+    gives them inside the image); needs 1 <= u < W-2, 1 <= v < H-2."""
+    x0 = int(math.floor(u))
+    y0 = int(math.floor(v))
+    ax = u - x0
+    ay = v - y0
+    i00 = img[y0, x0]
+    i01 = img[y0, x0 + 1]
+    i10 = img[y0 + 1, x0]
+    i11 = img[y0 + 1, x0 + 1]
+    val = (i00 + (i01 - i00) * ax) * (1.0 - ay) + (i10 + (i11 - i10) * ax) * ay
+    gx00 = 0.5 * (i01 - img[y0, x0 - 1])
+    gx01 = 0.5 * (img[y0, x0 + 2] - i00)
+    gx10 = 0.5 * (i11 - img[y0 + 1, x0 - 1])
+    gx11 = 0.5 * (img[y0 + 1, x0 + 2] - i10)
+    gy00 = 0.5 * (i10 - img[y0 - 1, x0])
+    gy01 = 0.5 * (i11 - img[y0 - 1, x0 + 1])
+    gy10 = 0.5 * (img[y0 + 2, x0] - i00)
+    gy11 = 0.5 * (img[y0 + 2, x0 + 1] - i01)
+    gx = (gx00 + (gx01 - gx00) * ax) * (1.0 - ay) + (gx10 + (gx11 - gx10) * ax) * ay
+    gy = (gy00 + (gy01 - gy00) * ax) * (1.0 - ay) + (gy10 + (gy11 - gy10) * ax) * ay
+    return val, gx, gy
+
+
+@njit(cache=True, fastmath=True)
+def _normal_equations(P, ref, T, I1, fx, fy, cx, cy, huber, Hm, g):
+    """Huber-weighted Gauss-Newton system of the points P (n, 3) of frame k moved by T (4x4, k -> k+1).
+
+    Hm (6, 6) and g (6,) are filled with J^T W J and J^T W r, J = d(intensity)/d(twist) for a left
+    perturbation of T, r = I1(projection) - ref. Points behind the camera or within 1 pixel of the
+    border are left out. Returns how many points were used.
+    """
+    H, W = I1.shape
+    acc = np.zeros(27)  # 21 of the upper triangle of Hm, then g
+    n = 0
+    for k in range(P.shape[0]):
+        px, py, pz = P[k, 0], P[k, 1], P[k, 2]
+        x = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
+        y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
+        z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
+        if z <= 1e-3:
+            continue
+        iz = 1.0 / z
+        pu = fx * x * iz + cx
+        pv = fy * y * iz + cy
+        if not (pu > 1.0 and pu < W - 2 and pv > 1.0 and pv < H - 2):
+            continue
+        val, gxs, gys = _sample_grad(I1, pu, pv)
+        r = val - ref[k]
+        gxs *= fx
+        gys *= fy
+        j0 = gxs * iz
+        j1 = gys * iz
+        j2 = -(gxs * x + gys * y) * iz * iz
+        j3 = -(gxs * x * y) * iz * iz - gys * (1.0 + y * y * iz * iz)
+        j4 = gxs * (1.0 + x * x * iz * iz) + (gys * x * y) * iz * iz
+        j5 = (-gxs * y + gys * x) * iz
+        a = abs(r)
+        w = 1.0 if a < huber else huber / max(a, 1e-12)
+        J = (j0, j1, j2, j3, j4, j5)
+        q = 0
+        for i in range(6):
+            wi = w * J[i]
+            acc[21 + i] += wi * r
+            for j in range(i, 6):
+                acc[q] += wi * J[j]
+                q += 1
+        n += 1
+    q = 0
+    for i in range(6):
+        g[i] = acc[21 + i]
+        for j in range(i, 6):
+            Hm[i, j] = acc[q]
+            Hm[j, i] = acc[q]
+            q += 1
+    return n
+
+
+@njit(cache=True)
+def _mean_abs_residual(P, ref, T, I1, fx, fy, cx, cy):
+    """(mean |I1(projection of T P) - ref|, points inside the image) for points P (n, 3) of frame k."""
+    H, W = I1.shape
+    total = 0.0
+    n = 0
+    for k in range(P.shape[0]):
+        px, py, pz = P[k, 0], P[k, 1], P[k, 2]
+        z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
+        if z <= 1e-3:
+            continue
+        x = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
+        y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
+        pu = fx * x / z + cx
+        pv = fy * y / z + cy
+        if not (pu > 0.0 and pu < W - 1 and pv > 0.0 and pv < H - 1):
+            continue
+        total += abs(_sample(I1, pu, pv) - ref[k])
+        n += 1
+    return (total / n if n > 0 else np.inf), n
+
+
+def _lift(cand: np.ndarray, W: int, D0: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (flat indices into an image of width W) lifted with their depth: (n, 3) f8, frame k."""
+    v, u = np.divmod(cand, W)
+    d = D0.ravel()[cand].astype(np.float64)
+    return np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], 1)
 
 
 def _align_level(I0, I1, D0, K, T10, iters: int, max_points: int, huber: float):
@@ -48,42 +173,21 @@ def _align_level(I0, I1, D0, K, T10, iters: int, max_points: int, huber: float):
     ok = (D0 > 0) & np.isfinite(D0)
     ok[:2] = ok[-2:] = False
     ok[:, :2] = ok[:, -2:] = False
-    cand = np.flatnonzero(ok & (mag > np.quantile(mag[ok], 0.5) if ok.any() else ok))
+    cand = np.flatnonzero(ok & (mag > np.median(mag[ok])) if ok.any() else ok)
     if len(cand) < 50:
         return T10
     if len(cand) > max_points:
         cand = cand[np.linspace(0, len(cand) - 1, max_points).astype(int)]
-    v, u = np.divmod(cand, W)
-    d = D0.ravel()[cand].astype(np.float64)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    P = np.stack([(u - cx) / fx * d, (v - cy) / fy * d, d], 1)
+    P = _lift(cand, W, D0, K)
     ref = I0.ravel()[cand].astype(np.float64)
-    g1y, g1x = np.gradient(I1)
+    I1 = np.ascontiguousarray(I1, np.float32)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    Hm = np.empty((6, 6))
+    g = np.empty(6)
     T = T10.copy()
     for _ in range(iters):
-        Q = P @ T[:3, :3].T + T[:3, 3]
-        z = Q[:, 2]
-        good = z > 1e-3
-        x, y, zz = Q[good, 0], Q[good, 1], z[good]
-        pu = fx * x / zz + cx
-        pv = fy * y / zz + cy
-        inside = (pu > 1) & (pu < W - 2) & (pv > 1) & (pv < H - 2)
-        if inside.sum() < 30:
+        if _normal_equations(P, ref, T, I1, fx, fy, cx, cy, huber, Hm, g) < 30:
             break
-        x, y, zz, pu, pv = x[inside], y[inside], zz[inside], pu[inside], pv[inside]
-        r = _bilinear(I1, pu, pv) - ref[good][inside]
-        gxs = _bilinear(g1x, pu, pv) * fx
-        gys = _bilinear(g1y, pu, pv) * fy
-        iz = 1.0 / zz
-        # d(pixel)/d(twist) for a left perturbation of T (point Q in frame k+1)
-        J = np.stack([gxs * iz, gys * iz, -(gxs * x + gys * y) * iz * iz,
-                      -(gxs * x * y) * iz * iz - gys * (1 + y * y * iz * iz),
-                      gxs * (1 + x * x * iz * iz) + (gys * x * y) * iz * iz,
-                      (-gxs * y + gys * x) * iz], 1)
-        a = np.abs(r)
-        w = np.where(a < huber, 1.0, huber / np.maximum(a, 1e-12))
-        Hm = (J * w[:, None]).T @ J
-        g = (J * w[:, None]).T @ r
         try:
             step = -np.linalg.solve(Hm + 1e-6 * np.eye(6) * np.trace(Hm) / 6, g)
         except np.linalg.LinAlgError:
@@ -123,15 +227,8 @@ def photometric_error(I0, I1, D0, K, T10, max_points: int = 8000) -> float:
     idx = np.flatnonzero(D0 > 0)
     if len(idx) > max_points:
         idx = idx[np.linspace(0, len(idx) - 1, max_points).astype(int)]
-    v, u = np.divmod(idx, W)
-    d = D0.ravel()[idx].astype(np.float64)
-    P = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], 1)
-    Q = P @ T10[:3, :3].T + T10[:3, 3]
-    z = np.maximum(Q[:, 2], 1e-6)
-    pu = K[0, 0] * Q[:, 0] / z + K[0, 2]
-    pv = K[1, 1] * Q[:, 1] / z + K[1, 2]
-    inside = (Q[:, 2] > 1e-3) & (pu > 0) & (pu < W - 1) & (pv > 0) & (pv < H - 1)
-    if inside.sum() < 30:
-        return np.inf
-    r = _bilinear(I1, pu[inside], pv[inside]) - I0.ravel()[idx][inside]
-    return float(np.mean(np.abs(r)))
+    P = _lift(idx, W, D0, K)
+    ref = I0.ravel()[idx].astype(np.float64)
+    err, n = _mean_abs_residual(P, ref, np.asarray(T10, np.float64), np.ascontiguousarray(I1, np.float32),
+                                float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+    return float(err) if n >= 30 else float("inf")
