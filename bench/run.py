@@ -19,8 +19,9 @@ SECTIONS = {
     "map": ["-m", "bench.map_bench"],
     "scale": ["-m", "bench.map_bench", "--scale"],
     "colmap": ["-m", "bench.colmap_bench"],
+    "cover": ["-m", "bench.cover_bench"],
 }
-ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "accuracy"]
+ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "cover", "accuracy"]
 
 
 def assemble() -> Path:

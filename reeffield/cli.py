@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from . import __version__
+from .config import OrthoConfig
 from .errors import ReeffieldError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -157,6 +158,7 @@ def cover_cmd(
     cell: Annotated[Optional[float], typer.Option(help="Grid cell in the cloud's units x --scale (default 0.05 m when metric).")] = None,
     ignore: Annotated[Optional[str], typer.Option(help="Comma-separated class ids to leave out of cover.")] = None,
     scale: Annotated[float, typer.Option(help="Multiply the cloud by this first (model units to metres).")] = 1.0,
+    top_fraction: Annotated[float, typer.Option(help="Share of each cell's highest points that vote (the paper: 0.3).")] = OrthoConfig.top_fraction,
     force: Annotated[bool, typer.Option(help="Overwrite an existing table.")] = False,
 ) -> None:
     """Recompute the benthic cover of a cloud with another cell size, ignore list or scale."""
@@ -182,10 +184,12 @@ def cover_cmd(
             ignored = tuple(int(x) for x in ignore.split(",")) if ignore else ()
         except ValueError:
             raise InputError(f"cannot read --ignore '{ignore}'", "give class ids like 8,15") from None
+        if not 0.0 < top_fraction <= 1.0:
+            raise InputError(f"--top-fraction {top_fraction:g} is not a share of a cell's points", "give a number in (0, 1]")
         target = out or cloud.with_suffix(".cover.csv")
         check_writable(target, force)
         table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
-        grid = ortho_grid_chunked(ply_points(cloud, lambda xyz: xyz * scale), cell)
+        grid = ortho_grid_chunked(ply_points(cloud, lambda xyz: xyz * scale), cell, top_fraction)
         rows = cover(grid, table, ignored)
         write_cover(target, rows, metric)
         for r in sorted(rows, key=lambda r: -r.percent):

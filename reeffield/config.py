@@ -59,7 +59,13 @@ class ScaleConfig:
 class OrthoConfig:
     cell_m: float = 0.05  # grid cell when the map is metric
     cell_per_depth: float = 1.0 / 40.0  # otherwise: this fraction of the median scene depth
-    top_fraction: float = 0.3  # the highest fraction of each cell's points vote
+    # the highest fraction of each cell's points vote. The paper's 0.3 suits exact geometry; with a
+    # network's depth noise the very highest points of a cell are mostly the noise of taller
+    # neighbours (colonies, algal turf), and flat rock and sand lose cover. 0.7 still leaves out
+    # what lies under overhangs: on the validation dives 2100/2101 the worst major class is off by
+    # 4.5 / 5.6 points instead of 7.6 / 6.1 (bench.cover_bench); through the ground-truth path
+    # 0.26 instead of 0.56 points
+    top_fraction: float = 0.7
 
 
 @dataclass(frozen=True)
@@ -84,9 +90,10 @@ PRESETS = {
                                                                              flip=False), preset="fast"),
     # the default: 7.5 fps tracking, fusing (and segmenting) every second depth frame
     "balanced": MapConfig(preset="balanced"),
-    # the paper's settings: SfM frames at 20 fps, 800x500 segmentation patches (no flip averaging)
+    # the paper's settings: SfM frames at 20 fps, 800x500 segmentation patches (no flip averaging),
+    # the highest 30% of each ortho cell's points vote
     "paper": MapConfig(depth=DepthConfig(rate_fps=20.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
-                       preset="paper"),
+                       ortho=OrthoConfig(top_fraction=0.3), preset="paper"),
 }
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from .camera import Camera, FrameAdapter
 from .classes import CORALSCAPES, ClassTable
+from .config import OrthoConfig
 from .errors import InputError
 from .io.cover_csv import read_cover
 from .io.ply import ply_points, read_header
@@ -68,18 +69,21 @@ def surface_distance(xyz: np.ndarray, truth, sample: int = 200_000) -> dict:
     return {"median_m": float(np.median(d)), "p90_m": float(np.quantile(d, 0.9)), "points": int(len(pts))}
 
 
-def corridor_cover(chunks, truth, cell: float, table: ClassTable) -> dict[int, float]:
+def corridor_cover(chunks, truth, cell: float, table: ClassTable,
+                   top_fraction: float = OrthoConfig.top_fraction) -> dict[int, float]:
     """Cover of the surveyed corridor from a cloud in the truth frame, given as point chunks
     (see :func:`reeffield.ortho.ortho_grid_chunked`)."""
     c = truth["scene"]["corridor"]
-    grid = ortho_grid_chunked(chunks, cell, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    grid = ortho_grid_chunked(chunks, cell, top_fraction, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
     if not grid.occupied.any():
         return {}
     return {r.id: r.percent for r in cover(grid, table)}
 
 
-def evaluate_map(ply: Path, dive: Path, cell: float = 0.05) -> dict:
-    """Trajectory, cloud-to-seabed distance, corridor cover and markers of a map against a dive."""
+def evaluate_map(ply: Path, dive: Path, cell: float = 0.05, top_fraction: float | None = None) -> dict:
+    """Trajectory, cloud-to-seabed distance, corridor cover and markers of a map against a dive.
+    top_fraction: the ortho vote's share of each cell's highest points (None: what the map's
+    run.json used, else the default)."""
     ply = Path(ply)
     truth = load_truth(dive)
     stem = ply.with_suffix("")
@@ -93,7 +97,11 @@ def evaluate_map(ply: Path, dive: Path, cell: float = 0.05) -> dict:
     sample = np.concatenate([xyz[::stride] for xyz, _, _ in to_truth()] or [np.zeros((0, 3))])
     out["cloud"] = {"points": int(n), **surface_distance(sample, truth)}
     table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
-    est_cover = corridor_cover(to_truth, truth, cell, table)
+    if top_fraction is None:
+        run = Path(f"{stem}.run.json")
+        cfg = json.loads(run.read_text()).get("config", {}) if run.exists() else {}
+        top_fraction = cfg.get("ortho", {}).get("top_fraction", OrthoConfig.top_fraction)
+    est_cover = corridor_cover(to_truth, truth, cell, table, top_fraction)
     gt_rows, _ = read_cover(truth["dir"] / "gt/cover.csv")
     true_cover = {r.id: r.percent for r in gt_rows}
     errs = M.cover_error(est_cover, true_cover)

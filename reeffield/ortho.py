@@ -1,7 +1,8 @@
 """Gravity-aligned ortho grid of a levelled cloud (+z up), and benthic cover.
 
-Per cell of the grid (5 cm when metric): the 30% highest points vote — class by majority, RGB and
-height by mean — so the map shows the reef's top surface, as a photo from above would. Cover is
+Per cell of the grid (5 cm when metric): the highest points vote (70% of them by default, the
+paper's 30% in its preset; see OrthoConfig) — class by majority, RGB and height by mean — so the
+map shows the reef's top surface, as a photo from above would. Cover is
 cells per class over the occupied cells of classes that count for cover; empty cells the occupied
 map encloses are reported as holes (what the video did not see).
 
@@ -22,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from .classes import COVER_GROUPS, ClassTable
+from .config import OrthoConfig
 from .io.cover_csv import CoverRow, cover_rows
 
 # a source of point chunks: called once per pass, yields (xyz (n, 3), rgb (n, 3) u1, label (n,) u1)
@@ -51,13 +53,14 @@ class OrthoGrid:
         return self.label.shape
 
 
-def ortho_grid(xyz: np.ndarray, rgb: np.ndarray, label: np.ndarray, cell: float, top_fraction: float = 0.3,
+def ortho_grid(xyz: np.ndarray, rgb: np.ndarray, label: np.ndarray, cell: float,
+               top_fraction: float = OrthoConfig.top_fraction,
                bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
     """Grid the points (N, 3) of a levelled cloud. bounds = (x0, y0, x1, y1) crops the grid."""
     return ortho_grid_chunked(lambda: [(xyz, rgb, label)], cell, top_fraction, bounds)
 
 
-def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = 0.3,
+def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoConfig.top_fraction,
                        bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
     """:func:`ortho_grid` over a cloud given as chunks (``chunks()`` is called once per pass)."""
     if bounds is None:

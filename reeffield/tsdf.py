@@ -344,7 +344,8 @@ def _integrate(slots, block_xyz, tsdf, weight, aweight, rgb, label, vote, conf, 
 
 
 # quantised voxel storage: 13 bytes a voxel (tsdf i2, weight u1, attribute weight u1, rgb 3xu1,
-# label u1, vote i2, confidence u1, uncertainty u2: linear over [0, 4) — uncertainties are relative errors)
+# label u1, vote i2, confidence u1, uncertainty u2: linear over [0, 4) — uncertainties are errors
+# in units of the scene's depth, see depthpose.in_scene_units)
 _TSDF_SCALE = 32767.0
 _TSDF_INV = 1.0 / 32767.0
 _TSDF_ONE = np.int16(32767)

@@ -60,12 +60,19 @@ def _fuse(dive: Path, relative_scale: float | None):
     return Points.concat(parts), np.stack(poses), np.array(times), frames
 
 
-def test_cover_from_ground_truth_matches_within_1pp(dive):
-    pts, _, _, _ = _fuse(dive, None)
+@pytest.fixture(scope="module")
+def gt_cloud(dive):
+    return _fuse(dive, None)[0]
+
+
+@pytest.mark.parametrize("top_fraction", [0.3, 0.7])  # the paper's vote, and the default
+def test_cover_from_ground_truth_matches_within_1pp(dive, gt_cloud, top_fraction):
+    pts = gt_cloud
     scene = json.loads((dive / "scene.json").read_text())
     c = scene["corridor"]
     inside = (pts.xyz[:, 0] >= c["x0"]) & (pts.xyz[:, 0] < c["x1"]) & (pts.xyz[:, 1] >= c["y0"]) & (pts.xyz[:, 1] < c["y1"])
-    grid = ortho_grid(pts.xyz[inside], pts.rgb[inside], pts.label[inside], 0.05, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    grid = ortho_grid(pts.xyz[inside], pts.rgb[inside], pts.label[inside], 0.05, top_fraction,
+                      bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
     assert grid.occupied.mean() > 0.9  # the corridor was seen (its first centimetres only once)
     # enclosed holes: the lee of colonies a forward-looking camera never sees; reported, and few
     assert enclosed_holes(grid.occupied).sum() < 0.05 * grid.occupied.size
@@ -194,15 +201,15 @@ def test_chunked_grid_matches_exact_top_fraction():
     label = np.where(xyz[:, 2] > 0.0, 7, 3).astype(np.uint8)
     rgb = rng.integers(0, 256, (n, 3)).astype(np.uint8)
     parts = np.array_split(np.arange(n), 7)
-    grid = ortho_grid_chunked(lambda: ((xyz[p], rgb[p], label[p]) for p in parts), 0.05)
-    ref = _exact_top_fraction(xyz, label, 0.05)
+    grid = ortho_grid_chunked(lambda: ((xyz[p], rgb[p], label[p]) for p in parts), 0.05, 0.3)
+    ref = _exact_top_fraction(xyz, label, 0.05, 0.3)
     assert grid.occupied.sum() == len(ref)
     for (r, c), (lab, h, cnt) in ref.items():
         assert grid.count[r, c] == cnt
         assert grid.label[r, c] == lab
         assert abs(grid.height[r, c] - h) < 1e-4  # float32 storage
     # one chunk or seven: the same grid
-    whole = ortho_grid(xyz, rgb, label, 0.05)
+    whole = ortho_grid(xyz, rgb, label, 0.05, 0.3)
     assert np.array_equal(whole.label, grid.label) and np.allclose(whole.height, grid.height, equal_nan=True)
 
 
@@ -216,3 +223,10 @@ def test_chunked_grid_of_a_flat_cell_and_bounds():
     assert g.label[0, 0] == 9 and g.height[0, 0] == 1.0
     with pytest.raises(ValueError):
         ortho_grid_chunked(lambda: [], 0.1)
+
+
+def test_paper_preset_votes_with_the_papers_highest_30_percent():
+    from reeffield.config import MapConfig, preset
+
+    assert preset("paper").ortho.top_fraction == 0.3
+    assert MapConfig().ortho.top_fraction == preset("balanced").ortho.top_fraction == 0.7

@@ -53,6 +53,9 @@ def test_cover_command_recomputes(mapped, tmp_path):
     assert r.exit_code == 0 and "100.00%  sand" in r.output
     r = runner.invoke(app, ["cover", str(mapped / "reef.ply")])
     assert r.exit_code == 1 and "model units" in r.output
+    r = runner.invoke(app, ["cover", str(mapped / "reef.ply"), "--cell", "0.1", "--top-fraction", "0",
+                            "--out", str(tmp_path / "c3.csv")])
+    assert r.exit_code == 1 and "--top-fraction" in r.output and not (tmp_path / "c3.csv").exists()
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")

@@ -1,0 +1,107 @@
+"""Cover and cloud accuracy of `reeffield map` with the shipped models on synthetic dives never used
+for training: the worst major-class cover error for several ortho vote fractions, and the cloud's
+distance to the true seabed.
+
+    python -m bench.cover_bench                       # writes bench/results/cover.md
+    python -m bench.cover_bench --src /tmp/old --label "before" --no-write
+
+Dives: validation 2100-2101 (`python -m export.defaults data`), test 3001-3003
+(`python -m export.make_dataset --test`) and the bench dives 3101-3102 (made here when missing, as
+bench.colmap_bench makes them). Choices are made on the validation dives and checked on the others.
+
+``--src DIR`` maps with the reeffield of another checkout (e.g. a `git worktree` of an older
+commit), evaluated by this one, so a change is measured against its parent on the same dives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from reeffield.evaluate import evaluate_map
+
+from .colmap_bench import DIVES as BENCH_DIVES, MAJOR_PERCENT, make_dive
+from .common import write_section
+
+TOPS = (0.3, 0.5, 0.7, 1.0)
+SYNTH = [("validation", Path("data/synth/val_camera") / f"dive{s}") for s in (2100, 2101)] + \
+        [("test", Path("data/synth/test") / f"dive{s}") for s in (3001, 3002, 3003)]
+
+
+def map_dive(dive: Path, out: Path, src: Path, preset: str) -> dict:
+    side = json.loads((dive / "gt/markers.json").read_text())["side_m"]
+    env = dict(os.environ, PYTHONPATH=str(src))
+    subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str((dive / "dive.mp4").resolve()), "--out",
+                    str(out), "--preset", preset, "--threads", "2", "--markers", str(side)],
+                   check=True, capture_output=True, cwd=src, env=env)
+    return json.loads(out.with_suffix(".run.json").read_text())
+
+
+def worst_major(ev: dict) -> tuple[str, float]:
+    c = ev["cover"]
+    major = {n: e for n, e in c["per_class_pp"].items() if c["truth"].get(n, 0.0) >= MAJOR_PERCENT}
+    name = max(major, key=major.get)
+    return name, major[name]
+
+
+def measure(dives: list[tuple[str, Path]], src: Path, preset: str) -> list[dict]:
+    rows = []
+    for role, dive in dives:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "reef.ply"
+            run = map_dive(dive, out, src, preset)
+            used = run["config"]["ortho"]["top_fraction"]
+            per_top = {top: worst_major(evaluate_map(out, dive, top_fraction=top)) for top in sorted({*TOPS, used})}
+            ev = evaluate_map(out, dive)
+        rows.append({"role": role, "dive": dive.name, "cloud_cm": 100 * ev["cloud"]["median_m"],
+                     "ate": ev["trajectory"]["ate_percent"], "used": used, "per_top": per_top})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| dive | role | ATE | cloud to true seabed, median | "
+            + " | ".join(f"worst major class, top {t:g}" for t in TOPS) + " | at the preset's own fraction |")
+    lines = [head, "|" + "---|" * (5 + len(TOPS))]
+    for r in rows:
+        cells = [f"{r['per_top'][t][1]:.1f} pp" for t in TOPS]
+        name, pp = r["per_top"][r["used"]]
+        lines.append(f"| {r['dive']} | {r['role']} | {r['ate']:.2f}% | {r['cloud_cm']:.1f} cm | " + " | ".join(cells)
+                     + f" | **{pp:.1f} pp** ({name}, top {r['used']:g}) |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--src", type=Path, default=Path.cwd(), help="checkout whose reeffield makes the maps")
+    ap.add_argument("--preset", default="balanced")
+    ap.add_argument("--cache", type=Path, default=Path("bench/.cache"))
+    ap.add_argument("--label", default="")
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    args = ap.parse_args()
+    dives = [(role, d) for role, d in SYNTH if (d / "scene.json").exists()]
+    missing = [str(d) for _, d in SYNTH if not (d / "scene.json").exists()]
+    if missing:
+        print(f"skipping dives not rendered here: {', '.join(missing)}", flush=True)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    dives += [("bench", make_dive(args.cache, seed, pitch, alt, 20.0, "960x540")) for seed, pitch, alt in BENCH_DIVES]
+    rows = measure(dives, args.src.resolve(), args.preset)
+    body = table(rows)
+    print(body)
+    if args.no_write:
+        return
+    text = (f"`reeffield map --preset {args.preset} --markers 0.15` with the shipped models, then `reeffield eval` "
+            "arithmetic: Sim(3)-aligned cloud against the true seabed, corridor cover from the 5 cm ortho grid "
+            f"against gt/cover.csv; the worst error over classes with >= {MAJOR_PERCENT:g}% true cover (issue goal: "
+            "5 points), re-voted with several fractions of each cell's highest points (the paper: 0.3). "
+            f"{args.label}\n\n" + body)
+    write_section("cover", "Cover and cloud accuracy with the shipped models", "python -m bench.cover_bench", text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""Uncertainty in units of the scene depth, and which pixels it keeps out of the map."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from reeffield import classes as C
+from reeffield.config import MapConfig
+from reeffield.depthpose import DepthFrame, in_scene_units
+from reeffield.pipeline import fusion_mask
+
+
+def _oblique_depth(H=40, W=30):
+    """A seabed seen obliquely: depth grows from 2 (bottom row) to 6 (top row)."""
+    return np.repeat(np.linspace(6.0, 2.0, H, dtype=np.float32)[:, None], W, 1)
+
+
+def test_scene_units_are_relative_error_times_depth_over_the_median():
+    depth = _oblique_depth()
+    rel = np.full_like(depth, 0.1)
+    u = in_scene_units(rel, depth)
+    assert u.dtype == np.float32
+    assert np.allclose(u, 0.1 * depth / np.median(depth))
+    # free of the model's depth scale: the same map in other units gives the same uncertainty
+    assert np.allclose(in_scene_units(rel, 10.0 * depth), u)
+    # pixels without depth do not move the median
+    d0 = depth.copy()
+    d0[:5] = 0
+    assert np.allclose(in_scene_units(rel, d0)[5:], 0.1 * d0[5:] / np.median(d0[5:]))
+
+
+def test_equal_relative_error_drops_the_far_part_of_the_frame():
+    """A relative ranking would keep a frame's far, oblique rows whenever the network is as sure of
+    them as of the close rows; in scene units the farthest 35% stay out of the map."""
+    depth = _oblique_depth()
+    rel = np.full_like(depth, 0.1)
+    rel[-5:] = 0.15  # the closest rows: 1.5 times the relative error, still a smaller metric error
+    df = DepthFrame(0, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, in_scene_units(rel, depth), np.eye(4))
+    labels = np.full(depth.shape, C.SAND, np.uint8)
+    valid = fusion_mask(df, labels, C.CORALSCAPES.lut("in_point_cloud"), MapConfig())
+    kept_rows = np.flatnonzero(valid.all(1))
+    dropped_rows = np.flatnonzero(~valid.any(1))
+    assert abs(valid.mean() - 0.65) < 0.03
+    assert dropped_rows.max() < kept_rows.min()  # dropped: the top (far) rows only
+    assert valid[-5:].all()  # the close rows stay in, for all their relative error
