@@ -11,7 +11,7 @@ T_k_k1 = T_cam_k <- cam_k+1 (the contract's pose).
 
 The per-point work (transform, project, bilinear samples, Jacobian, Huber weight, the 6x6 normal
 equations) runs in one numba loop: as numpy array passes it was most of the depth/pose stage's
-Python time (bench: reeffield map profile).
+Python time (pyinstrument profile of reeffield map on a 20 s dive).
 """
 
 from __future__ import annotations
@@ -44,17 +44,17 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, inline="always")
+def _lerp2(v00, v01, v10, v11, ax, ay):
+    """Bilinear blend of a cell's corner values (row, column) at fractions (ax across, ay down)."""
+    return (v00 + (v01 - v00) * ax) * (1.0 - ay) + (v10 + (v11 - v10) * ax) * ay
+
+
+@njit(cache=True, inline="always")
 def _sample(img, u, v):
     """Bilinear sample of img (H, W) at (u, v); needs 0 <= u < W-1, 0 <= v < H-1."""
     x0 = int(math.floor(u))
     y0 = int(math.floor(v))
-    ax = u - x0
-    ay = v - y0
-    a = img[y0, x0]
-    b = img[y0, x0 + 1]
-    c = img[y0 + 1, x0]
-    d = img[y0 + 1, x0 + 1]
-    return (a + (b - a) * ax) * (1.0 - ay) + (c + (d - c) * ax) * ay
+    return _lerp2(img[y0, x0], img[y0, x0 + 1], img[y0 + 1, x0], img[y0 + 1, x0 + 1], u - x0, v - y0)
 
 
 @njit(cache=True, inline="always")
@@ -69,18 +69,11 @@ def _sample_grad(img, u, v):
     i01 = img[y0, x0 + 1]
     i10 = img[y0 + 1, x0]
     i11 = img[y0 + 1, x0 + 1]
-    val = (i00 + (i01 - i00) * ax) * (1.0 - ay) + (i10 + (i11 - i10) * ax) * ay
-    gx00 = 0.5 * (i01 - img[y0, x0 - 1])
-    gx01 = 0.5 * (img[y0, x0 + 2] - i00)
-    gx10 = 0.5 * (i11 - img[y0 + 1, x0 - 1])
-    gx11 = 0.5 * (img[y0 + 1, x0 + 2] - i10)
-    gy00 = 0.5 * (i10 - img[y0 - 1, x0])
-    gy01 = 0.5 * (i11 - img[y0 - 1, x0 + 1])
-    gy10 = 0.5 * (img[y0 + 2, x0] - i00)
-    gy11 = 0.5 * (img[y0 + 2, x0 + 1] - i01)
-    gx = (gx00 + (gx01 - gx00) * ax) * (1.0 - ay) + (gx10 + (gx11 - gx10) * ax) * ay
-    gy = (gy00 + (gy01 - gy00) * ax) * (1.0 - ay) + (gy10 + (gy11 - gy10) * ax) * ay
-    return val, gx, gy
+    gx = _lerp2(i01 - img[y0, x0 - 1], img[y0, x0 + 2] - i00, i11 - img[y0 + 1, x0 - 1], img[y0 + 1, x0 + 2] - i10,
+                ax, ay)
+    gy = _lerp2(i10 - img[y0 - 1, x0], i11 - img[y0 - 1, x0 + 1], img[y0 + 2, x0] - i00, img[y0 + 2, x0 + 1] - i01,
+                ax, ay)
+    return _lerp2(i00, i01, i10, i11, ax, ay), 0.5 * gx, 0.5 * gy
 
 
 @njit(cache=True, fastmath=True)
