@@ -43,3 +43,37 @@ def test_equal_relative_error_drops_the_far_part_of_the_frame():
     assert abs(valid.mean() - 0.65) < 0.03
     assert dropped_rows.max() < kept_rows.min()  # dropped: the top (far) rows only
     assert valid[-5:].all()  # the close rows stay in, for all their relative error
+
+
+class ObliqueSeabed:
+    """Stand-in depthpose session: every frame sees the oblique seabed, the camera steps 0.1 along
+    x, and the network claims the same relative error (0.1) for every pixel."""
+
+    def run(self, names, feeds):
+        B, N, H, W, _ = feeds["frames"].shape
+        depth = np.broadcast_to(_oblique_depth(H, W), (B, N, H, W)).copy()
+        pose = np.broadcast_to(np.eye(4, dtype=np.float32), (B, N - 1, 4, 4)).copy()
+        pose[..., 0, 3] = 0.1
+        out = {"depth": depth, "pose": pose, "uncertainty": np.full_like(depth, 0.1)}
+        return [out[n] for n in names]
+
+
+def test_estimator_emits_uncertainty_in_scene_units():
+    from pathlib import Path
+
+    from reeffield.depthpose import DepthPoseEstimator
+    from reeffield.models import ModelInfo
+
+    H, W = 40, 30
+    meta = {"reeffield.kind": "depthpose", "reeffield.window": 3, "reeffield.input_size": [W, H],
+            "reeffield.depth_units": "relative"}
+    info = ModelInfo(Path("stand-in.onnx"), "depthpose", meta, {}, {"depth": 0, "pose": 0, "uncertainty": 0}, "")
+    K = np.array([[30.0, 0, 15], [0, 30.0, 20], [0, 0, 1]])
+    est = DepthPoseEstimator(info, ObliqueSeabed(), K=K)
+    frames = [(i, i / 10, np.zeros((H, W, 3), np.uint8), None) for i in range(5)]
+    out = list(est.run(frames))
+    assert len(out) == 5
+    depth = _oblique_depth(H, W)
+    for df in out:
+        # the repeated estimates agree (no spread): what is left is the network's 0.1, in scene units
+        assert np.allclose(df.uncertainty, 0.1 * depth / np.median(depth), atol=1e-6)
