@@ -136,11 +136,25 @@ def map_(
             "device": device, "threads": threads})
         import warnings
 
-        with warnings.catch_warnings(record=True) as caught, progress_bar("mapping") as bar:
+        bar = progress_bar("mapping")
+        tasks: dict[str, int] = {}
+
+        def on_progress(stage: str, k: int, n: int | None) -> None:
+            # the bar starts with the first frame, so input that is refused before any work
+            # starts gets its one error line and nothing else
+            if not tasks:
+                bar.start()
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=n)
+            bar.update(tasks[stage], completed=k, total=n)
+
+        with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", RuntimeWarning)
-            task = bar.add_task("frames", total=None)
-            result = run(cfg, videos, out, force=force,
-                         progress=lambda stage, k, n: bar.update(task, completed=k, total=n))
+            try:
+                result = run(cfg, videos, out, force=force, progress=on_progress)
+            finally:
+                if tasks:
+                    bar.stop()
         for w in caught:
             if issubclass(w.category, RuntimeWarning) and "CUDA" in str(w.message):
                 console.print(f"[yellow]warning:[/] {w.message}", highlight=False)

@@ -35,6 +35,8 @@ def _one_error(r, *needles):
     assert r.exit_code == 1, r.output
     errs = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(errs) == 1 and "Traceback" not in r.output, r.output
+    # the one line is all there is: no empty progress bar of a map that never started
+    assert [ln for ln in r.output.splitlines() if ln.strip()] == errs, r.output
     for n in needles:
         assert n in r.output, r.output
 
