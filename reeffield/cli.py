@@ -53,10 +53,28 @@ def user_errors():
         raise typer.Exit(130) from None
 
 
-def progress_bar(description: str):
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=console,
-                    transient=False)
+@contextmanager
+def progress_bars():
+    """A progress callback ``(stage, done, total)``; each stage gets a bar with ETA. The display
+    starts with the first call, so input refused before any work starts gets its one error line
+    and nothing else."""
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=console,
+                   transient=False)
+    tasks: dict[str, int] = {}
+
+    def update(stage: str, done: int, total: int | None) -> None:
+        if not tasks:
+            bar.start()
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(stage, total=total)
+        bar.update(tasks[stage], completed=done, total=total)
+
+    try:
+        yield update
+    finally:
+        if tasks:
+            bar.stop()
 
 
 @app.command()
@@ -95,9 +113,8 @@ def synth(
                         corridor_width_m=width, lens=lens, gt_every=gt_every, fish_per_10m=fish, markers=markers,
                         marker_side_m=marker_size, codec=codec,
                         path=PathParams(speed_mps=speed, altitude_m=altitude, pitch_deg=pitch), optics=optics)
-        with progress_bar("rendering") as bar:
-            task = bar.add_task("rendering", total=None)
-            write_dive(spec, out, force=force, progress=lambda k, n: bar.update(task, completed=k, total=n))
+        with progress_bars() as progress:
+            write_dive(spec, out, force=force, progress=lambda k, n: progress("rendering", k, n))
         console.print(f"wrote {out}/dive.mp4 and its ground truth in {out}/gt", highlight=False)
 
 
@@ -136,25 +153,9 @@ def map_(
             "device": device, "threads": threads})
         import warnings
 
-        bar = progress_bar("mapping")
-        tasks: dict[str, int] = {}
-
-        def on_progress(stage: str, k: int, n: int | None) -> None:
-            # the bar starts with the first frame, so input that is refused before any work
-            # starts gets its one error line and nothing else
-            if not tasks:
-                bar.start()
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=n)
-            bar.update(tasks[stage], completed=k, total=n)
-
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, progress_bars() as progress:
             warnings.simplefilter("always", RuntimeWarning)
-            try:
-                result = run(cfg, videos, out, force=force, progress=on_progress)
-            finally:
-                if tasks:
-                    bar.stop()
+            result = run(cfg, videos, out, force=force, progress=progress)
         for w in caught:
             if issubclass(w.category, RuntimeWarning) and "CUDA" in str(w.message):
                 console.print(f"[yellow]warning:[/] {w.message}", highlight=False)

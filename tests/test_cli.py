@@ -32,6 +32,7 @@ def _one_error_line(result, *needles):
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
     errors = [ln for ln in lines if ln.startswith("error:")]
     assert len(errors) == 1, result.output
+    assert lines == errors, result.output  # nothing else: no empty progress bar above it
     assert "Traceback" not in result.output
     for n in needles:
         assert n in errors[0], errors[0]
