@@ -3,7 +3,7 @@ for training: the worst major-class cover error for several ortho vote fractions
 distance to the true seabed.
 
     python -m bench.cover_bench                       # writes bench/results/cover.md
-    python -m bench.cover_bench --src /tmp/old --label "before" --no-write
+    python -m bench.cover_bench --src /tmp/old --no-write       # maps by an older checkout
 
 Dives: validation 2100-2101 (`python -m export.defaults data`), test 3001-3003
 (`python -m export.make_dataset --test`) and the bench dives 3101-3102 (made here when missing, as
@@ -56,8 +56,9 @@ def measure(dives: list[tuple[str, Path]], src: Path, preset: str) -> list[dict]
             out = Path(tmp) / "reef.ply"
             run = map_dive(dive, out, src, preset)
             used = run["config"]["ortho"]["top_fraction"]
-            per_top = {top: worst_major(evaluate_map(out, dive, top_fraction=top)) for top in sorted({*TOPS, used})}
-            ev = evaluate_map(out, dive)
+            evs = {top: evaluate_map(out, dive, top_fraction=top) for top in sorted({*TOPS, used})}
+        ev = evs[used]  # trajectory and cloud do not depend on the vote
+        per_top = {top: worst_major(e) for top, e in evs.items()}
         rows.append({"role": role, "dive": dive.name, "cloud_cm": 100 * ev["cloud"]["median_m"],
                      "ate": ev["trajectory"]["ate_percent"], "used": used, "per_top": per_top})
         print(rows[-1], flush=True)

@@ -160,7 +160,7 @@ def _lift(cand: np.ndarray, W: int, D0: np.ndarray, K: np.ndarray) -> np.ndarray
 
 
 def _align_level(I0, I1, D0, K, T10, iters: int, max_points: int, huber: float):
-    H, W = I0.shape
+    W = I0.shape[1]
     gy, gx = np.gradient(I0)
     mag = np.hypot(gx, gy)
     ok = (D0 > 0) & np.isfinite(D0)
@@ -216,7 +216,7 @@ def refine_pose(gray_k: np.ndarray, gray_k1: np.ndarray, depth_k: np.ndarray, K:
 
 def photometric_error(I0, I1, D0, K, T10, max_points: int = 8000) -> float:
     """Mean absolute intensity difference of frame k's pixels moved into frame k+1 by T10."""
-    H, W = I0.shape
+    W = I0.shape[1]
     idx = np.flatnonzero(D0 > 0)
     if len(idx) > max_points:
         idx = idx[np.linspace(0, len(idx) - 1, max_points).astype(int)]

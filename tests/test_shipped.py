@@ -66,3 +66,20 @@ def test_real_reef_clip_maps_end_to_end(tmp_path):
     assert any("no GoPro telemetry" in w for w in run["warnings"])
     assert run["points"] > 10_000
     assert (tmp_path / "reef.cover.csv").read_text().startswith("id,name,group,cells,area_units2,percent")
+
+
+def test_eval_votes_cover_with_the_maps_own_fraction(mapped, tmp_path):
+    """`reeffield eval` re-votes the ortho grid with the fraction the map was made with (run.json)."""
+    from reeffield.evaluate import evaluate_map
+
+    for suffix in (".ply", ".trajectory.txt", ".run.json"):
+        shutil.copy(mapped / f"reef{suffix}", tmp_path / f"reef{suffix}")
+    run_path = tmp_path / "reef.run.json"
+    run = json.loads(run_path.read_text())
+    assert run["config"]["ortho"]["top_fraction"] == 0.7  # the default preset
+    run["config"]["ortho"]["top_fraction"] = 0.3  # as if mapped with --preset paper
+    run_path.write_text(json.dumps(run))
+    cover = lambda **kw: evaluate_map(tmp_path / "reef.ply", mapped / "dive", **kw)["cover"]["estimate"]  # noqa: E731
+    own = cover()
+    assert own == cover(top_fraction=0.3)
+    assert own != cover(top_fraction=1.0)
