@@ -71,8 +71,9 @@ def read_frames(video: Path, size: tuple[int, int], every: int = 1, camera: Came
 
 
 def load_synth_dive(folder: Path, size: tuple[int, int], cache: Path) -> Clip:
-    """A ``reeffield synth`` dive at its GT frames, resized to ``size`` (pinhole lens only, so the
-    GT maps need no undistortion)."""
+    """A ``reeffield synth`` dive at its GT frames, resized to ``size``. A dive with lens
+    distortion (``--lens hero10``) is rectified as the runtime rectifies it, its GT maps remapped
+    with nearest neighbours (``reeffield.evaluate.gt_frames``), so K is the rectified pinhole's."""
     folder = Path(folder)
     scene = json.loads((folder / "scene.json").read_text())
     key = f"synth:{folder.resolve()}:{size}:{scene['spec']['seed']}:{scene['frames']}"
@@ -81,8 +82,29 @@ def load_synth_dive(folder: Path, size: tuple[int, int], cache: Path) -> Clip:
         z = np.load(path)
         return Clip(z["frames"], z["K"], z["times"], z["depth"], z["labels"], z["poses"], folder.name)
     cam = Camera.from_dict(json.loads((folder / "gt/intrinsics.json").read_text()))
-    if not cam.is_pinhole:
-        raise ValueError(f"{folder}: train on dives rendered with --lens pinhole")
+    clip = _read_synth(folder, size, scene, cam) if cam.is_pinhole else _read_synth_rectified(folder, size)
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(path, frames=clip.frames, K=clip.K, times=clip.times, depth=clip.depth, labels=clip.labels,
+             poses=clip.poses)
+    return clip
+
+
+def _read_synth_rectified(folder: Path, size: tuple[int, int]) -> Clip:
+    from reeffield.evaluate import gt_frames
+
+    frames, depth, labels, poses, times = [], [], [], [], []
+    target = None
+    for rgb, d, lab, T, t, target in gt_frames(folder, size):
+        frames.append(rgb)
+        depth.append(d.astype(np.float32))
+        labels.append(lab.astype(np.uint8))
+        poses.append(T)
+        times.append(t)
+    return Clip(np.stack(frames), target.K, np.array(times), np.stack(depth), np.stack(labels), np.stack(poses),
+                folder.name)
+
+
+def _read_synth(folder: Path, size: tuple[int, int], scene: dict, cam: Camera) -> Clip:
     every = scene["spec"]["gt_every"]
     frames, kept, fps, _ = read_frames(folder / "dive.mp4", size, every, cam)
     times, poses = read_tum(folder / "gt/trajectory.txt")
@@ -94,11 +116,7 @@ def load_synth_dive(folder: Path, size: tuple[int, int], cache: Path) -> Clip:
         lab = cv2.imread(str(folder / f"gt/labels/{k:06d}.png"), cv2.IMREAD_UNCHANGED)
         depth[i] = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
         labels[i] = cv2.resize(lab, size, interpolation=cv2.INTER_NEAREST)
-    K = cam.scaled(W, H).K
-    clip = Clip(frames, K, times[kept], depth, labels, poses[kept], folder.name)
-    cache.mkdir(parents=True, exist_ok=True)
-    np.savez(path, frames=clip.frames, K=K, times=clip.times, depth=depth, labels=labels, poses=clip.poses)
-    return clip
+    return Clip(frames, cam.scaled(W, H).K, times[kept], depth, labels, poses[kept], folder.name)
 
 
 def load_video(video: Path, size: tuple[int, int], fps: float, cache: Path, camera: Camera | None = None) -> Clip:

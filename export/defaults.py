@@ -1,7 +1,8 @@
 """The exact commands behind the shipped default models (models/), in one place.
 
     python -m export.defaults data      # render the synthetic training, validation and test dives
-    python -m export.defaults train     # train both networks (concurrently, one thread each)
+    python -m export.defaults train     # train both networks (concurrently, one thread each), then
+                                        # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
 
 Each training command is recorded verbatim in models/manifest.json.
@@ -16,22 +17,29 @@ import sys
 
 TRAIN = "data/synth/train/*"
 VAL = "data/synth/val/*"
+# the fine-tune's data: six pinhole training dives and the eight recorded like the camera (HERO10
+# lens, rectified), about as many labelled frames of each; chosen on the camera-like validation dives
+TRAIN_FT = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)), "data/synth/train_camera/*"])
+VAL_FT = "data/synth/val_camera/*"
 
 DEPTHPOSE = ("python -m export.train_depthpose --dives {train} --val {val} --out runs/depthpose --window 5 "
              "--size 320x192 --backbone light --batch 4 --lr 5e-4 --steps 1500 --sup-depth 1 --sup-pose 10 "
              "--threads 1 --save-every 250")
 SEGMENT = ("python -m export.train_segment --dives {train} --val {val} --out runs/segment --size 384x224 "
            "--backbone light --batch 8 --lr 1e-3 --steps 4000 --balance 0.5 --threads 1 --save-every 500")
+SEGMENT_FT = ("python -m export.train_segment --dives {train_ft} --val {val_ft} --out runs/segment_cam "
+              "--size 384x224 --backbone light --batch 8 --lr 5e-4 --steps 3000 --balance 0.5 --threads 2 "
+              "--save-every 250 --init runs/segment/best.pt --minutes 80")
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
-EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/segment/best.pt --out models/segment.onnx "
+EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/segment_cam/best.pt --out models/segment.onnx "
                   "--patch 1920x1080 --overlap 0.1 --calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 "
                   "--manifest models/manifest.json --name segment")
 
 
 def shown(cmd: str) -> str:
-    return cmd.format(train=TRAIN, val=VAL)
+    return cmd.format(train=TRAIN, val=VAL, train_ft=TRAIN_FT, val_ft=VAL_FT)
 
 
 def argv(cmd: str) -> list[str]:
@@ -48,13 +56,16 @@ def main() -> None:
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--n-train", "12"], check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-val"], check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--test"], check=True)
+        subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-train"],
+                       check=True)
     elif what == "train":
         procs = [subprocess.Popen(argv(c)) for c in (DEPTHPOSE, SEGMENT)]
         if any(p.wait() for p in procs):
             sys.exit("training failed")
+        subprocess.run(argv(SEGMENT_FT), check=True)
     elif what == "ship":
         subprocess.run(argv(EXPORT_DEPTHPOSE) + ["--command", shown(DEPTHPOSE)], check=True)
-        subprocess.run(argv(EXPORT_SEGMENT) + ["--command", shown(SEGMENT)], check=True)
+        subprocess.run(argv(EXPORT_SEGMENT) + ["--command", f"{shown(SEGMENT)} && {shown(SEGMENT_FT)}"], check=True)
         subprocess.run([sys.executable, "-c", _SAVE_TORCH], check=True)
         subprocess.run([sys.executable, "-m", "export.accuracy", "--dives", *sorted(glob.glob("data/synth/test/*"))],
                        check=True)
@@ -66,8 +77,8 @@ def main() -> None:
 _SAVE_TORCH = """
 import pathlib, torch
 pathlib.Path("models/torch").mkdir(exist_ok=True)
-for name in ("depthpose", "segment"):
-    s = torch.load(f"runs/{name}/best.pt", map_location="cpu", weights_only=False)
+for name, run in (("depthpose", "depthpose"), ("segment", "segment_cam")):
+    s = torch.load(f"runs/{run}/best.pt", map_location="cpu", weights_only=False)
     torch.save({"model": s["model"], "meta": s["meta"], "step": s["step"], "val": s.get("val", {})},
                f"models/torch/{name}.pt")
 """

@@ -3,11 +3,14 @@
     python -m export.make_dataset --out data/synth            # 16 training + 4 validation dives
     python -m export.make_dataset --out data/synth --camera-val   # 2 validation dives as a camera records
     python -m export.make_dataset --out data/synth --test     # the 3 held-out test dives
+    python -m export.make_dataset --out data/synth --camera-train # 8 training dives as a camera records
 
 Each dive is one `reeffield synth` call with parameters drawn from its seed (altitude, pitch,
 turbidity, speed, fish), pinhole lens (the runtime feeds the networks rectified frames), ground
-truth every 3rd frame (10 fps at 30 fps). Seeds: training 1000+, validation 2000+; evaluation and
-benchmarks use seeds below 1000 or from 3000 on, which no model has seen.
+truth every 3rd frame (10 fps at 30 fps); the camera-like dives (--camera-val, --camera-train, --test)
+are recorded at 1280x720 through the HERO10 housing lens, as the runtime sees a GoPro. Seeds: training
+1000+, validation 2000+; evaluation and benchmarks use seeds below 1000 or from 3000 on, which no model
+has seen.
 """
 
 from __future__ import annotations
@@ -27,12 +30,16 @@ TEST_SEEDS = range(3001, 3004)  # held out: the accuracy reported in the manifes
 # runtime): the pinhole validation dives show objects larger than the wider HERO10 lens does, so
 # choices about the deployed model (input size, which fine-tune) are made on these instead
 CAMERA_VAL_SEEDS = range(2100, 2102)
+# training dives recorded like the camera too (HERO10 lens, 1280x720), so the segmentation net sees
+# objects at the size the deployed lens shows them; rendered at 10 fps with GT on every frame (the
+# same 10 labelled frames a second as the 30 fps dives, a third of the rendering)
+CAMERA_TRAIN_SEEDS = range(1100, 1108)
 
 
-def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole") -> list[str]:
+def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps: float = 30.0) -> list[str]:
     rng = np.random.default_rng([seed, 42])
-    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", lens,
-            "--gt-every", "3", "--altitude", f"{rng.uniform(1.2, 4.0):.2f}", "--pitch", f"{rng.uniform(-40, -10):.1f}",
+    timing = ["--gt-every", "3"] if fps == 30.0 else ["--fps", f"{fps:g}", "--gt-every", str(max(1, round(fps / 10)))]
+    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", lens, *timing, "--altitude", f"{rng.uniform(1.2, 4.0):.2f}", "--pitch", f"{rng.uniform(-40, -10):.1f}",
             "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
             "--fish", f"{rng.uniform(2, 8):.1f}"]
 
@@ -48,26 +55,31 @@ def main() -> None:
                                                         "HERO10 housing lens, as a camera would record them)")
     ap.add_argument("--camera-val", action="store_true", help="render the validation dives recorded like the test "
                                                               "ones (seeds 2100-2101, 12 s, 1280x720, HERO10 lens)")
+    ap.add_argument("--camera-train", action="store_true", help="render training dives recorded like the test ones "
+                                                                "(seeds 1100-1107, 30 s at 10 fps, 1280x720, HERO10 lens)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.test:
-        plan = [("test", s, 20.0, "1280x720", "hero10") for s in TEST_SEEDS]
+        plan = [("test", s, 20.0, "1280x720", "hero10", 30.0) for s in TEST_SEEDS]
     elif args.camera_val:
-        plan = [("val_camera", s, 12.0, "1280x720", "hero10") for s in CAMERA_VAL_SEEDS]
+        plan = [("val_camera", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_VAL_SEEDS]
+    elif args.camera_train:
+        plan = [("train_camera", s, 30.0, "1280x720", "hero10", 10.0) for s in CAMERA_TRAIN_SEEDS]
     else:
-        plan = [("train", s, args.train_duration, args.size, "pinhole") for s in list(TRAIN_SEEDS)[:args.n_train]]
-        plan += [("val", s, args.val_duration, args.size, "pinhole") for s in VAL_SEEDS]
+        plan = [("train", s, args.train_duration, args.size, "pinhole", 30.0) for s in list(TRAIN_SEEDS)[:args.n_train]]
+        plan += [("val", s, args.val_duration, args.size, "pinhole", 30.0) for s in VAL_SEEDS]
     commands = []
-    for split, seed, duration, size, lens in plan:
+    for split, seed, duration, size, lens, fps in plan:
         out = args.out / split / f"dive{seed}"
         cmd = [sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out),
-               *dive_args(seed, duration, size, lens)]
+               *dive_args(seed, duration, size, lens, fps)]
         commands.append(" ".join(["reeffield", *cmd[3:]]))
         if (out / "scene.json").exists():
             continue
         print(commands[-1], flush=True)
         subprocess.run(cmd, check=True)
-    name = "commands_test.json" if args.test else "commands_camera_val.json" if args.camera_val else "commands.json"
+    name = ("commands_test.json" if args.test else "commands_camera_val.json" if args.camera_val
+            else "commands_camera_train.json" if args.camera_train else "commands.json")
     (args.out / name).write_text(json.dumps(commands, indent=2))
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -324,3 +325,32 @@ def test_training_steps_do_not_grow_memory():
         step()
     # the leak grew 60 MB a step (720 MB here); allocator noise after other tests is a few tens of MB
     assert rss_mb() - before < 150
+
+
+def test_distorted_dives_train_rectified_like_the_runtime_sees_them(tmp_path):
+    """A HERO10-lens dive loads rectified: frames, labels and K as reeffield.evaluate.gt_frames
+    gives them (the runtime's rectification), so the labels stay on their pixels; the cache returns
+    the same arrays."""
+    import shutil
+
+    from export.data import load_synth_dive
+    from reeffield.evaluate import gt_frames
+    from reeffield.synth import DiveSpec, write_dive
+
+    dive = tmp_path / "dive"
+    write_dive(DiveSpec(seed=4, width=256, height=144, duration_s=0.5, gt_every=3, lens="hero10",
+                        codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
+    size = (128, 72)
+    clip = load_synth_dive(dive, size, tmp_path / "cache")
+    ref = list(gt_frames(dive, size))
+    assert clip.frames.shape == (len(ref), 72, 128, 3) and clip.labels.shape == (len(ref), 72, 128)
+    for i, (rgb, d, lab, T, t, target) in enumerate(ref):
+        assert np.array_equal(clip.frames[i], rgb) and np.array_equal(clip.labels[i], lab)
+        assert np.array_equal(clip.depth[i], d) and np.allclose(clip.poses[i], T)
+    np.testing.assert_allclose(clip.K, ref[0][5].K)
+    # the rectified labels are not the distorted ones resized: the lens moved them
+    raw = cv2.resize(cv2.imread(str(dive / "gt/labels/000000.png"), cv2.IMREAD_UNCHANGED), size,
+                     interpolation=cv2.INTER_NEAREST)
+    assert (raw != clip.labels[0]).mean() > 0.02
+    again = load_synth_dive(dive, size, tmp_path / "cache")
+    assert np.array_equal(again.labels, clip.labels) and np.array_equal(again.frames, clip.frames)
