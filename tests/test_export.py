@@ -354,3 +354,21 @@ def test_distorted_dives_train_rectified_like_the_runtime_sees_them(tmp_path):
     assert (raw != clip.labels[0]).mean() > 0.02
     again = load_synth_dive(dive, size, tmp_path / "cache")
     assert np.array_equal(again.labels, clip.labels) and np.array_equal(again.frames, clip.frames)
+
+
+def test_seg_choice_scores_each_model_in_one_pass_and_flipped(tmp_path, capsys):
+    """The model choice table: a row per model and pass, accuracies from the runtime's path."""
+    import shutil
+
+    from export import seg_choice
+    from reeffield.synth import DiveSpec, write_dive
+
+    dive = tmp_path / "dive"
+    write_dive(DiveSpec(seed=5, width=320, height=180, duration_s=0.2, gt_every=3, lens="hero10",
+                        codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
+    seg_choice.main(["segment", "--dives", str(dive)])
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| segment")]
+    assert [r.split("|")[2].strip() for r in rows] == ["one", "flip"]
+    for r in rows:
+        pixel, mean_class = (float(c.strip().rstrip("%")) for c in r.split("|")[3:5])
+        assert 30.0 < pixel <= 100.0 and 0.0 < mean_class <= 100.0
