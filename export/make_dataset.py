@@ -38,9 +38,11 @@ CAMERA_TRAIN_SEEDS = range(1100, 1108)
 
 def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps: float = 30.0) -> list[str]:
     rng = np.random.default_rng([seed, 42])
-    timing = ["--gt-every", "3"] if fps == 30.0 else ["--fps", f"{fps:g}", "--gt-every", str(max(1, round(fps / 10)))]
-    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", lens, *timing, "--altitude", f"{rng.uniform(1.2, 4.0):.2f}", "--pitch", f"{rng.uniform(-40, -10):.1f}",
-            "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
+    # GT at 10 frames a second whatever the frame rate (30 fps is synth's default, left implicit)
+    fps_arg = [] if fps == 30.0 else ["--fps", f"{fps:g}"]
+    return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", lens, *fps_arg,
+            "--gt-every", str(max(1, round(fps / 10))), "--altitude", f"{rng.uniform(1.2, 4.0):.2f}",
+            "--pitch", f"{rng.uniform(-40, -10):.1f}", "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
             "--fish", f"{rng.uniform(2, 8):.1f}"]
 
 
