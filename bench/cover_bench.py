@@ -4,10 +4,11 @@ distance to the true seabed.
 
     python -m bench.cover_bench                       # writes bench/results/cover.md
     python -m bench.cover_bench --src /tmp/old --no-write       # maps by an older checkout
+    python -m bench.cover_bench --roles validation --no-write --map-args "--seg-zoom 1.9"  # a candidate
 
 Dives: validation 2100-2101 (`python -m export.defaults data`), test 3001-3003
-(`python -m export.make_dataset --test`) and the bench dives 3101-3102 (made here when missing, as
-bench.colmap_bench makes them). Choices are made on the validation dives and checked on the others.
+(`python -m export.make_dataset --test`) and 3004-3005 (filmed 10-20 degrees down; `--test-oblique`),
+and the bench dives 3101-3102 (made here when missing, as bench.colmap_bench makes them). Choices are made on the validation dives and checked on the others.
 
 ``--src DIR`` maps with the reeffield of another checkout (e.g. a `git worktree` of an older
 commit), evaluated by this one, so a change is measured against its parent on the same dives.
@@ -30,14 +31,15 @@ from .common import write_section
 
 TOPS = (0.3, 0.5, 0.7, 1.0)
 SYNTH = [("validation", Path("data/synth/val_camera") / f"dive{s}") for s in (2100, 2101)] + \
-        [("test", Path("data/synth/test") / f"dive{s}") for s in (3001, 3002, 3003)]
+        [("test", Path("data/synth/test") / f"dive{s}") for s in (3001, 3002, 3003)] + \
+        [("test", Path("data/synth/test_oblique") / f"dive{s}") for s in (3004, 3005)]
 
 
-def map_dive(dive: Path, out: Path, src: Path, preset: str) -> dict:
+def map_dive(dive: Path, out: Path, src: Path, preset: str, extra: list[str] = ()) -> dict:
     side = json.loads((dive / "gt/markers.json").read_text())["side_m"]
     env = dict(os.environ, PYTHONPATH=str(src))
     subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str((dive / "dive.mp4").resolve()), "--out",
-                    str(out), "--preset", preset, "--threads", "2", "--markers", str(side)],
+                    str(out), "--preset", preset, "--threads", "2", "--markers", str(side), *extra],
                    check=True, capture_output=True, cwd=src, env=env)
     return json.loads(out.with_suffix(".run.json").read_text())
 
@@ -49,12 +51,12 @@ def worst_major(ev: dict) -> tuple[str, float]:
     return name, major[name]
 
 
-def measure(dives: list[tuple[str, Path]], src: Path, preset: str) -> list[dict]:
+def measure(dives: list[tuple[str, Path]], src: Path, preset: str, extra: list[str] = ()) -> list[dict]:
     rows = []
     for role, dive in dives:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "reef.ply"
-            run = map_dive(dive, out, src, preset)
+            run = map_dive(dive, out, src, preset, extra)
             used = run["config"]["ortho"]["top_fraction"]
             evs = {top: evaluate_map(out, dive, top_fraction=top) for top in sorted({*TOPS, used})}
         ev = evs[used]  # trajectory and cloud do not depend on the vote
@@ -84,19 +86,26 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("bench/.cache"))
     ap.add_argument("--label", default="")
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--roles", default="validation,test,bench",
+                    help="which dives: validation (to choose with), test, bench (comma-separated)")
+    ap.add_argument("--map-args", default="", help="more `reeffield map` options, e.g. '--seg-zoom 1.9' (a candidate)")
     args = ap.parse_args()
-    dives = [(role, d) for role, d in SYNTH if (d / "scene.json").exists()]
-    missing = [str(d) for _, d in SYNTH if not (d / "scene.json").exists()]
+    roles = set(args.roles.split(","))
+    synth = [(role, d) for role, d in SYNTH if role in roles]
+    dives = [(role, d) for role, d in synth if (d / "scene.json").exists()]
+    missing = [str(d) for _, d in synth if not (d / "scene.json").exists()]
     if missing:
         print(f"skipping dives not rendered here: {', '.join(missing)}", flush=True)
     args.cache.mkdir(parents=True, exist_ok=True)
-    dives += [("bench", make_dive(args.cache, seed, pitch, alt, 20.0, "960x540")) for seed, pitch, alt in BENCH_DIVES]
-    rows = measure(dives, args.src.resolve(), args.preset)
+    if "bench" in roles:
+        dives += [("bench", make_dive(args.cache, seed, pitch, alt, 20.0, "960x540")) for seed, pitch, alt in BENCH_DIVES]
+    rows = measure(dives, args.src.resolve(), args.preset, args.map_args.split())
     body = table(rows)
     print(body)
     if args.no_write:
         return
-    text = (f"`reeffield map --preset {args.preset} --markers 0.15` with the shipped models, then `reeffield eval` "
+    more = f" {args.map_args}" if args.map_args else ""
+    text = (f"`reeffield map --preset {args.preset} --markers 0.15{more}` with the shipped models, then `reeffield eval` "
             "arithmetic: Sim(3)-aligned cloud against the true seabed, corridor cover from the 5 cm ortho grid "
             f"against gt/cover.csv; the worst error over classes with >= {MAJOR_PERCENT:g}% true cover (issue goal: "
             "5 points), re-voted with several fractions of each cell's highest points (the paper: 0.3). "

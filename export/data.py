@@ -233,8 +233,8 @@ def folder_pairs(images: Path, masks: Path) -> list[tuple[Path, Path]]:
 
 
 class SegDataset(Dataset):
-    """Image + class-id mask samples with flips and random resized crops (scale 0.5–1.4 of the
-    output size, aspect 0.7–1.4). Sources: in-memory arrays (synthetic dives) and file pairs.
+    """Image + class-id mask samples with flips and random resized crops (scale ``scale_range``,
+    default 0.5–1.4, of a full-frame fit; aspect 0.7–1.4). Sources: in-memory arrays (synthetic dives) and file pairs.
     Item: image uint8 [H, W, 3], target int64 [H, W] (channel index, 255 = ignore).
 
     A crop cannot be larger than the frame: scales below 1 show the whole frame, unless
@@ -242,9 +242,10 @@ class SegDataset(Dataset):
     model was trained without it)."""
 
     def __init__(self, size: tuple[int, int], class_ids: list[int], arrays=(), files=(), augment=True, seed=0,
-                 zoom_out: bool = False):
+                 zoom_out: bool = False, scale_range: tuple[float, float] = (0.5, 1.4)):
         self.size = size
         self.zoom_out = zoom_out
+        self.scale_range = scale_range
         self.lut = label_lut(class_ids)
         self.arrays = list(arrays)  # (images [F, H, W, 3], labels [F, H, W])
         self.items = [("a", a, f) for a, (imgs, _) in enumerate(self.arrays) for f in range(len(imgs))]
@@ -270,7 +271,7 @@ class SegDataset(Dataset):
         W, H = self.size
         if self.augment:
             rng = np.random.default_rng((self.seed, i, np.random.randint(1 << 30)))
-            scale = rng.uniform(0.5, 1.4)
+            scale = rng.uniform(*self.scale_range)
             aspect = math.exp(rng.uniform(math.log(0.7), math.log(1.4)))
             h0, w0 = img.shape[:2]
             # crop of (scale x output size) in source pixels relative to a full-frame fit

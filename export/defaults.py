@@ -56,6 +56,8 @@ def main() -> None:
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--n-train", "12"], check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-val"], check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--test"], check=True)
+        subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--test-oblique"],
+                       check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-train"],
                        check=True)
     elif what == "train":

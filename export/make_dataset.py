@@ -4,6 +4,7 @@
     python -m export.make_dataset --out data/synth --camera-val   # 2 validation dives as a camera records
     python -m export.make_dataset --out data/synth --test     # the 3 held-out test dives
     python -m export.make_dataset --out data/synth --camera-train # 8 training dives as a camera records
+    python -m export.make_dataset --out data/synth --test-oblique # 2 held-out dives filmed 10-20 degrees down
 
 Each dive is one `reeffield synth` call with parameters drawn from its seed (altitude, pitch,
 turbidity, speed, fish), pinhole lens (the runtime feeds the networks rectified frames), ground
@@ -34,15 +35,20 @@ CAMERA_VAL_SEEDS = range(2100, 2102)
 # objects at the size the deployed lens shows them; rendered at 10 fps with GT on every frame (the
 # same 10 labelled frames a second as the 30 fps dives, a third of the rendering)
 CAMERA_TRAIN_SEEDS = range(1100, 1108)
+# held-out dives filmed obliquely (10-20 degrees below the horizon, where `reeffield map` warns and
+# segments in zoomed tiles): the test dives above were all drawn steeper than 28 degrees
+TEST_OBLIQUE_SEEDS = range(3004, 3006)
+OBLIQUE_PITCH = (-20.0, -10.0)
 
 
-def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps: float = 30.0) -> list[str]:
+def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps: float = 30.0,
+              pitch: tuple[float, float] = (-40.0, -10.0)) -> list[str]:
     rng = np.random.default_rng([seed, 42])
     # GT at 10 frames a second whatever the frame rate (30 fps is synth's default, left implicit)
     fps_arg = [] if fps == 30.0 else ["--fps", f"{fps:g}"]
     return ["--seed", str(seed), "--size", size, "--duration", f"{duration:g}", "--lens", lens, *fps_arg,
             "--gt-every", str(max(1, round(fps / 10))), "--altitude", f"{rng.uniform(1.2, 4.0):.2f}",
-            "--pitch", f"{rng.uniform(-40, -10):.1f}", "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
+            "--pitch", f"{rng.uniform(*pitch):.1f}", "--turbidity", f"{rng.uniform(0.5, 1.8):.2f}", "--speed", f"{rng.uniform(0.25, 0.5):.2f}",
             "--fish", f"{rng.uniform(2, 8):.1f}"]
 
 
@@ -59,10 +65,16 @@ def main() -> None:
                                                               "ones (seeds 2100-2101, 12 s, 1280x720, HERO10 lens)")
     ap.add_argument("--camera-train", action="store_true", help="render training dives recorded like the test ones "
                                                                 "(seeds 1100-1107, 30 s at 10 fps, 1280x720, HERO10 lens)")
+    ap.add_argument("--test-oblique", action="store_true", help="render the held-out dives filmed obliquely "
+                                                                "(seeds 3004-3005, 10-20 degrees down, 1280x720, HERO10 lens)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    pitch = (-40.0, -10.0)
     if args.test:
         plan = [("test", s, 20.0, "1280x720", "hero10", 30.0) for s in TEST_SEEDS]
+    elif args.test_oblique:
+        plan = [("test_oblique", s, 20.0, "1280x720", "hero10", 30.0) for s in TEST_OBLIQUE_SEEDS]
+        pitch = OBLIQUE_PITCH
     elif args.camera_val:
         plan = [("val_camera", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_VAL_SEEDS]
     elif args.camera_train:
@@ -74,13 +86,14 @@ def main() -> None:
     for split, seed, duration, size, lens, fps in plan:
         out = args.out / split / f"dive{seed}"
         cmd = [sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out),
-               *dive_args(seed, duration, size, lens, fps)]
+               *dive_args(seed, duration, size, lens, fps, pitch)]
         commands.append(" ".join(["reeffield", *cmd[3:]]))
         if (out / "scene.json").exists():
             continue
         print(commands[-1], flush=True)
         subprocess.run(cmd, check=True)
-    name = ("commands_test.json" if args.test else "commands_camera_val.json" if args.camera_val
+    name = ("commands_test.json" if args.test else "commands_test_oblique.json" if args.test_oblique
+            else "commands_camera_val.json" if args.camera_val
             else "commands_camera_train.json" if args.camera_train else "commands.json")
     (args.out / name).write_text(json.dumps(commands, indent=2))
 

@@ -76,6 +76,12 @@ def main(argv=None) -> None:
                     help="weight classes by frequency^-balance in the cross-entropy (0 = plain, 0.5 = inverse sqrt)")
     ap.add_argument("--zoom-out", action="store_true",
                     help="crops below scale 1 zoom out past the frame (mirrored) instead of showing the whole frame")
+    ap.add_argument("--source-size", default="512x288",
+                    help="synthetic dives are decoded (rectified) at this W x H, and crops are cut from it")
+    ap.add_argument("--zoom", default="0.5,1.4",
+                    help="range of the random crops' zoom, relative to the whole frame fitted to the input "
+                         "(below 1: the whole frame, unless --zoom-out). A zoom z shows what the runtime's "
+                         "tiles of 1/z of the frame show, if the source size has the pixels for it")
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
     args = ap.parse_args(argv)
 
@@ -88,15 +94,19 @@ def main(argv=None) -> None:
         class_ids = [c.id for c in C.CORALSCAPES if c.id != 0]
     else:
         class_ids = SYNTH_CLASSES
-    # synthetic dives are decoded at 512x288; random resized crops are cut from those
-    arrays = [(clip.frames, clip.labels) for clip in (load_synth_dive(Path(d), (512, 288), args.cache)
+    source = parse_size(args.source_size)
+    zoom = tuple(float(z) for z in args.zoom.split(","))
+    if len(zoom) != 2 or not 0 < zoom[0] <= zoom[1]:
+        ap.error("--zoom takes two numbers LOW,HIGH with 0 < LOW <= HIGH")
+    arrays = [(clip.frames, clip.labels) for clip in (load_synth_dive(Path(d), source, args.cache)
                                                       for d in args.dives)]
     files = []
     if args.cityscapes:
         files += cityscapes_pairs(args.cityscapes)
     if args.images and args.masks:
         files += folder_pairs(args.images, args.masks)
-    train = SegDataset(size, class_ids, arrays, files, augment=True, seed=args.seed, zoom_out=args.zoom_out)
+    train = SegDataset(size, class_ids, arrays, files, augment=True, seed=args.seed, zoom_out=args.zoom_out,
+                       scale_range=zoom)
     if not len(train):
         ap.error("no training samples: give --dives, --cityscapes or --images/--masks")
     loader = DataLoader(train, batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)
@@ -104,7 +114,7 @@ def main(argv=None) -> None:
     if args.val:
         val_arrays = []
         for d in args.val:
-            clip = load_synth_dive(Path(d), (512, 288), args.cache)
+            clip = load_synth_dive(Path(d), source, args.cache)
             val_arrays.append((clip.frames[::3], clip.labels[::3]))
         val_loader = DataLoader(SegDataset(size, class_ids, val_arrays, augment=False), batch_size=args.batch)
 

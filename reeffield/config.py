@@ -33,6 +33,9 @@ class SegmentConfig:
     model: str = "segment"
     every: int = 2  # every k-th depth frame is a keyframe: segmented, then fused
     patch: tuple[int, int] | None = None  # source patch (W, H) in video pixels; None: the model's
+    # or tiles of 1/zoom of the frame's width and height, whatever the video's resolution (wins over
+    # patch): far colonies reach the network larger, at the cost of more tiles
+    zoom: float | None = None
     overlap: float | None = None
     # average with the mirrored frame: +1.2 points pixel / +2.2 mean class accuracy on the
     # camera-like validation dives for the shipped model, at twice the network time
@@ -66,6 +69,11 @@ class OrthoConfig:
     # 4.5 / 5.6 points instead of 7.6 / 6.1 (bench.cover_bench); through the ground-truth path
     # 0.26 instead of 0.56 points
     top_fraction: float = 0.7
+    # a map whose camera looked less steeply down than this (median over the dive, degrees below
+    # the horizon) gets a warning: seen that obliquely, depth errors run along the seabed and
+    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench: the dives
+    # filmed 11-15 degrees down are 5.6-17.6 points off, those filmed 25-40 degrees down within 4.5)
+    oblique_deg: float = 20.0
 
 
 @dataclass(frozen=True)

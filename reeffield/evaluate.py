@@ -150,12 +150,15 @@ def gt_frames(dive: Path, size: tuple[int, int], every: int = 1):
 
 
 def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device: str = "cpu",
-                          flip: bool = False) -> dict:
+                          flip: bool = False, patch: tuple[int, int] | None = None,
+                          zoom: float | None = None) -> dict:
     """Pixel accuracy, mean class accuracy, per-class accuracy and the confusion matrix of a
     segment model on GT frames, over the model's classes (truth pixels of other classes ignored);
-    ``flip`` averages each frame with its mirror image, as the default preset does."""
+    ``flip`` averages each frame with its mirror image, as the default preset does; ``patch`` is
+    the tile size in video pixels (``segment.patch``; None: the model's own, one tile), ``zoom``
+    tiles of 1/zoom of the frame instead (``segment.zoom``)."""
     from .models import create_session, resolve
-    from .segment import Segmenter
+    from .segment import Segmenter, zoom_patch
 
     info = resolve(model, "segment")
     sess = create_session(info, device)
@@ -168,8 +171,9 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
     for dive in dives:
         truth_cam = load_truth(dive)["camera"]
         for rgb_full, _, lab, _, _, target in gt_frames(dive, (truth_cam.width, truth_cam.height), every):
-            if seg is None or seg.canvas_size != _canvas(info, target):
-                seg = Segmenter(info, sess, (target.width, target.height), flip=flip)
+            tile = zoom_patch((target.width, target.height), zoom, patch)
+            if seg is None or seg.canvas_size != _canvas(info, target, tile):
+                seg = Segmenter(info, sess, (target.width, target.height), tile, flip=flip)
             canvas = cv2.resize(rgb_full, seg.canvas_size, interpolation=cv2.INTER_AREA)
             s = seg(canvas, (target.width, target.height))
             pred_idx = lut[s.labels]
@@ -181,10 +185,10 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
             "pixels": {n: int(p) for n, p in zip(names, scores.pixels)}, "confusion": conf.tolist(), "classes": names}
 
 
-def _canvas(info, target):
+def _canvas(info, target, patch=None):
     from .segment import Segmenter
 
-    return Segmenter(info, None, (target.width, target.height)).canvas_size
+    return Segmenter(info, None, (target.width, target.height), patch).canvas_size
 
 
 def evaluate_depthpose(model: str, dives: list[Path], device: str = "cpu", refine: bool = False) -> dict:

@@ -90,3 +90,11 @@ def heading(R: np.ndarray, camera_centres: np.ndarray) -> np.ndarray:
         d = -d
     a = -np.arctan2(d[1], d[0])
     return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def view_elevation_deg(poses: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Angle of each camera's optical axis above the horizontal of the levelled world, degrees
+    (negative: looking down; -90: straight down). poses (N, 4, 4) T_world_cam, R the levelling."""
+    axis = np.einsum("ij,njk->nik", R, poses[:, :3, :3])[:, :, 2]
+    return np.degrees(np.arcsin(np.clip(axis[:, 2] / np.linalg.norm(axis, axis=1), -1.0, 1.0)))
+

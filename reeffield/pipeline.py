@@ -33,9 +33,9 @@ from .io.atomic import check_writable, write_text_atomic
 from .io.ply import PlyStreamWriter
 from .io.trajectory import format_tum
 from .models import create_session, resolve
-from .segment import Segmenter
+from .segment import Segmenter, zoom_patch
 from .classes import TRANSECT_LINE
-from .gravity import Levelling, from_gravity, from_plane, heading
+from .gravity import Levelling, from_gravity, from_plane, heading, view_elevation_deg
 from .io.cover_csv import write_cover
 from .io.ply import ply_points
 from .io.report import ortho_panels, report_html, write_png
@@ -145,7 +145,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     seg_sess = create_session(seg_info, cfg.device, cfg.threads)
     depth_adapter = FrameAdapter(camera, dp_info.input_size)
     K = depth_adapter.camera.K
-    segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), cfg.segment.patch, cfg.segment.overlap,
+    seg_patch = zoom_patch((dive.width, dive.height), cfg.segment.zoom, cfg.segment.patch)
+    segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), seg_patch, cfg.segment.overlap,
                           flip=cfg.segment.flip)
     seg_adapter = FrameAdapter(camera, segmenter.canvas_size)
     estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=K, refine=cfg.depth.refine)
@@ -240,6 +241,11 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             level = level_map(poses, times, telemetry, writer.sample_xyz)
             log.info("levelled by %s", level.source)
             R = level.R
+            elevation = float(np.median(view_elevation_deg(poses, R)))
+            if elevation > -cfg.ortho.oblique_deg:
+                warnings_.append(f"the camera looked {-elevation:.0f}° below the horizon (median): cover from such "
+                                 f"oblique views over-counts tall colonies; film at least {cfg.ortho.oblique_deg:.0f}° "
+                                 "down for cover")
             scale, scale_source = find_scale(cfg, writer.class_points(TRANSECT_LINE) @ R.T, observations)
             metric = metric or scale_source is not None
             log.info("scale %.6g (%s)", scale, scale_source or "none: model units")
@@ -282,7 +288,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         "models": {"depthpose": {"path": str(dp_info.path), "sha256": dp_info.sha256},
                    "segment": {"path": str(seg_info.path), "sha256": seg_info.sha256}},
         "units": units, "voxel": volume.voxel * scale, "frame_step": step,
-        "levelling": {"source": level.source, "spread_deg": level.spread_deg, "R": R.tolist()},
+        "levelling": {"source": level.source, "spread_deg": level.spread_deg, "R": R.tolist(),
+                      "view_elevation_deg": elevation},
         "scale": {"factor": scale, "source": scale_source},
         "telemetry": {"camera": telemetry.camera, "firmware": telemetry.firmware, "lens": telemetry.lens,
                       "stabilization": telemetry.stabilization, "streams": telemetry.summary()},
@@ -301,7 +308,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
              "preset": cfg.preset, "frames with a pose": len(trajectory), "frames fused": fused,
              "points": kept, "units": units, "levelled by": level.source,
              "scale": f"{scale:.4g} ({scale_source or 'none'})", "ortho cell": f"{cell:.3g} {units}",
-             "holes (cells)": int(holes.sum()), "wall time": f"{wall:.1f} s ({record['realtime_factor']:.2f}x real time)",
+             "holes (cells)": int(holes.sum()),
+             "wall time": f"{wall:.1f} s ({record['realtime_factor']:.2f}x real time)",
              "reeffield": __version__}
     area_units = "m²" if metric else "model units²"
     ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))

@@ -15,7 +15,20 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .errors import InputError
 from .models import ModelInfo
+
+
+def zoom_patch(frame_size: tuple[int, int], zoom: float | None,
+               patch: tuple[int, int] | None = None) -> tuple[int, int] | None:
+    """The source patch (W, H) of tiles of 1/zoom of the frame (``segment.zoom``); without a zoom,
+    ``patch`` as given (None: the model's own)."""
+    if zoom is None:
+        return patch
+    if not zoom >= 1:
+        raise InputError(f"segmentation zoom {zoom} is below 1", "give --seg-zoom 1 (the whole frame in one tile) or more")
+    W, H = frame_size
+    return max(1, int(round(W / zoom))), max(1, int(round(H / zoom)))
 
 
 def tile_starts(length: int, patch: int, overlap: float) -> list[int]:

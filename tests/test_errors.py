@@ -134,6 +134,8 @@ def test_bad_preset_and_camera(kit, tmp_path):
     r = runner.invoke(app, ["map", str(kit["video"]), "--out", str(tmp_path / "reef.ply"), "--camera", "gopro-13",
                             "--depth-model", str(kit["dp"]), "--segment-model", str(kit["seg"])])
     _one_error(r, "unknown camera profile")
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply", "--seg-zoom", "0.5"), "zoom 0.5 is below 1")
+    assert not list(tmp_path.glob("reef.*"))
 
 
 def test_interrupt_leaves_no_partial_outputs(kit, tmp_path):

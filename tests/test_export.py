@@ -357,7 +357,8 @@ def test_distorted_dives_train_rectified_like_the_runtime_sees_them(tmp_path):
 
 
 def test_seg_choice_scores_each_model_in_one_pass_and_flipped(tmp_path, capsys):
-    """The model choice table: a row per model and pass, accuracies from the runtime's path."""
+    """The model choice table: a row per model, zoom and pass, accuracies from the runtime's path;
+    zoom 2 (tiles of half the frame's width and height) is another Segmenter, so another score."""
     import shutil
 
     from export import seg_choice
@@ -366,9 +367,29 @@ def test_seg_choice_scores_each_model_in_one_pass_and_flipped(tmp_path, capsys):
     dive = tmp_path / "dive"
     write_dive(DiveSpec(seed=5, width=320, height=180, duration_s=0.2, gt_every=3, lens="hero10",
                         codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
-    seg_choice.main(["segment", "--dives", str(dive)])
+    seg_choice.main(["segment", "--dives", str(dive), "--zooms", "1,2"])
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| segment")]
-    assert [r.split("|")[2].strip() for r in rows] == ["one", "flip"]
-    for r in rows:
-        pixel, mean_class = (float(c.strip().rstrip("%")) for c in r.split("|")[3:5])
+    cells = [[c.strip() for c in r.split("|")[2:6]] for r in rows]
+    assert [c[:2] for c in cells] == [["1", "one"], ["1", "flip"], ["2", "one"], ["2", "flip"]]
+    for c in cells:
+        pixel, mean_class = (float(v.rstrip("%")) for v in c[2:4])
         assert 30.0 < pixel <= 100.0 and 0.0 < mean_class <= 100.0
+    assert cells[0][2:] != cells[2][2:]
+
+
+def test_dataset_draws_are_reproducible_and_oblique_dives_stay_oblique():
+    """The dive parameters are drawn from the seed alone: the recorded test dive 3001 comes out as
+    it was rendered (data/synth/commands_test.json), and the oblique held-out dives are drawn with
+    the same draws but a pitch 10-20 degrees down."""
+    from export.make_dataset import OBLIQUE_PITCH, TEST_OBLIQUE_SEEDS, dive_args
+
+    a = dive_args(3001, 20.0, "1280x720", "hero10")
+    assert a[a.index("--pitch") + 1] == "-28.2" and a[a.index("--altitude") + 1] == "2.40"
+    for seed in TEST_OBLIQUE_SEEDS:
+        steep = dive_args(seed, 20.0, "1280x720", "hero10")
+        oblique = dive_args(seed, 20.0, "1280x720", "hero10", pitch=OBLIQUE_PITCH)
+        pitch = float(oblique[oblique.index("--pitch") + 1])
+        assert -20.0 <= pitch <= -10.0
+        # only the pitch differs
+        assert [x for i, x in enumerate(oblique) if i != oblique.index("--pitch") + 1] == \
+               [x for i, x in enumerate(steep) if i != steep.index("--pitch") + 1]

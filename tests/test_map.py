@@ -149,3 +149,34 @@ def test_no_partial_outputs_after_a_failure(setup, tmp_path):
                             "--depth-model", str(bad), "--segment-model", str(setup["seg"])])
     assert r.exit_code == 1 and "contract" in r.output
     assert list(tmp_path.iterdir()) == [bad]
+
+
+@pytest.mark.parametrize("pitch, oblique", [(-12.0, True), (-35.0, False)])
+def test_oblique_dives_are_warned_about_and_tiles_follow_the_zoom(setup, tmp_path, pitch, oblique):
+    """A dive filmed less than 20 degrees down (levelled by its GRAV) gets the oblique-view warning;
+    run.json records the camera's median elevation; --seg-zoom 3 cuts each keyframe into 3 x 3 tiles."""
+    import shutil
+
+    from reeffield.synth import DiveSpec, write_dive
+    from reeffield.synth.path import PathParams
+
+    dive = tmp_path / "dive"
+    write_dive(DiveSpec(seed=8, width=96, height=54, duration_s=1.0, gt_every=30, lens="pinhole",
+                        codec="h264" if shutil.which("ffmpeg") else "mp4v",
+                        path=PathParams(pitch_deg=pitch, altitude_m=2.0, pitch_wobble_deg=0.0)), dive)
+    common = ["map", str(dive / "dive.mp4"), "--camera", str(dive / "gt/intrinsics.json"), "--depth-model",
+              str(setup["dp"]), "--segment-model", str(setup["seg"]), "--rate", "10", "--no-refine", "--no-flip"]
+    calls = {}
+    for zoom in ("1", "3"):
+        out = tmp_path / f"zoom{zoom}.ply"
+        r = runner.invoke(app, [*common, "--out", str(out), "--seg-zoom", zoom])
+        assert r.exit_code == 0, r.output
+        run = json.loads(out.with_suffix(".run.json").read_text())
+        assert run["frames"]["fused"] >= 4 and run["config"]["segment"]["zoom"] == float(zoom)
+        assert abs(run["levelling"]["view_elevation_deg"] - pitch) < 3.0
+        assert any("below the horizon" in w for w in run["warnings"]) == oblique
+        assert ("below the horizon" in r.output) == oblique
+        calls[zoom] = run["frames"]["segmentation_calls"]
+    # 3 x 3 tiles at zoom 3 (the test graph's tiles do not overlap) go to the network in batches of
+    # 4: 3 calls a keyframe instead of 1
+    assert calls["3"] == 3 * calls["1"]

@@ -15,7 +15,7 @@ from reeffield import classes as C
 from reeffield.camera import Camera
 from reeffield.config import FusionConfig
 from reeffield.evaluate import gt_frames
-from reeffield.gravity import from_gravity, from_plane, heading, rotation_between
+from reeffield.gravity import from_gravity, from_plane, heading, rotation_between, view_elevation_deg
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import cover, enclosed_holes, group_cover, ortho_grid, ortho_grid_chunked
 from reeffield.pipeline import Fuser
@@ -95,6 +95,20 @@ def test_gravity_from_grav_within_2_degrees(dive):
     angle = np.degrees(np.arccos(np.clip(up_true @ up_est, -1, 1)))
     assert angle < 2.0
     assert level.spread_deg < 1.0  # true poses: per-frame gravity agrees
+
+
+def test_view_elevation_is_the_dives_pitch(dive):
+    """Levelled by GRAV, the optical axes point as far below the horizon as the path was filmed
+    (pitch -35 degrees, +-3 degrees of wobble): what the oblique-view warning of a map reads."""
+    _, poses, times, _ = _fuse(dive, UNKNOWN_SCALE)
+    level = from_gravity(poses, read_telemetry([dive / "dive.mp4"]).gravity_at(times), times)
+    elevation = view_elevation_deg(poses, level.R)
+    assert abs(np.median(elevation) + 35.0) < 2.0
+    assert np.all(np.abs(elevation + 35.0) < 6.0)
+    # straight down and level, by construction
+    down = np.eye(4)[None].repeat(2, 0)
+    down[1, :3, :3] = rotation_between(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    assert np.allclose(view_elevation_deg(down, np.diag([1.0, -1.0, -1.0])), [-90.0, 0.0], atol=1e-9)
 
 
 def test_dominant_plane_levelling_is_close(dive):

@@ -79,3 +79,22 @@ def test_flip_averaging_is_on_in_the_default_preset_only():
 
     assert MapConfig().segment.flip and preset("balanced").segment.flip
     assert not preset("fast").segment.flip and not preset("paper").segment.flip  # speed; the paper's settings
+
+
+def test_zoom_cuts_tiles_of_a_fraction_of_the_frame_at_any_resolution():
+    from reeffield.errors import InputError
+    from reeffield.segment import zoom_patch
+
+    assert zoom_patch((1280, 720), None, (800, 500)) == (800, 500)  # no zoom: the patch as given
+    for size in ((1280, 720), (3840, 2160)):
+        # the same zoom tiles a 4K frame as it tiles a 720p one: 2 x 2 tiles of 1/1.7 of it (with the
+        # stand-in's 25% overlap, the most a 2 x 2 tiling can zoom is 1.75)
+        seg = Segmenter(_info(), RedIsCoral(), size, zoom_patch(size, 1.7))
+        assert len(seg.tiles()) == 4
+        # a tile fits the network's input (its height is the limit: 16:9 tiles, a 2:1 input), so
+        # the canvas is 1.7 inputs high
+        assert seg.patch[1] == pytest.approx(H_IN, abs=1) and seg.patch[0] <= W_IN
+        assert seg.canvas_size[1] == pytest.approx(1.7 * H_IN, abs=1)
+    assert len(Segmenter(_info(), RedIsCoral(), (1280, 720), zoom_patch((1280, 720), 1.0)).tiles()) == 1
+    with pytest.raises(InputError, match="below 1"):
+        zoom_patch((1280, 720), 0.5)
