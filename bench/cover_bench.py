@@ -8,7 +8,8 @@ distance to the true seabed.
 
 Dives: validation 2100-2101 (`python -m export.defaults data`), test 3001-3003
 (`python -m export.make_dataset --test`) and 3004-3005 (filmed 10-20 degrees down; `--test-oblique`),
-and the bench dives 3101-3102 (made here when missing, as bench.colmap_bench makes them). Choices are made on the validation dives and checked on the others.
+and the bench dives 3101-3102 (made here when missing, as bench.colmap_bench makes them). Choices
+are made on the validation dives and checked on the others.
 
 ``--src DIR`` maps with the reeffield of another checkout (e.g. a `git worktree` of an older
 commit), evaluated by this one, so a change is measured against its parent on the same dives.

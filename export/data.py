@@ -234,7 +234,8 @@ def folder_pairs(images: Path, masks: Path) -> list[tuple[Path, Path]]:
 
 class SegDataset(Dataset):
     """Image + class-id mask samples with flips and random resized crops (scale ``scale_range``,
-    default 0.5–1.4, of a full-frame fit; aspect 0.7–1.4). Sources: in-memory arrays (synthetic dives) and file pairs.
+    default 0.5–1.4, of a full-frame fit; aspect 0.7–1.4). Sources: in-memory arrays (synthetic
+    dives) and file pairs.
     Item: image uint8 [H, W, 3], target int64 [H, W] (channel index, 255 = ignore).
 
     A crop cannot be larger than the frame: scales below 1 show the whole frame, unless

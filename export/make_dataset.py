@@ -35,8 +35,8 @@ CAMERA_VAL_SEEDS = range(2100, 2102)
 # objects at the size the deployed lens shows them; rendered at 10 fps with GT on every frame (the
 # same 10 labelled frames a second as the 30 fps dives, a third of the rendering)
 CAMERA_TRAIN_SEEDS = range(1100, 1108)
-# held-out dives filmed obliquely (10-20 degrees below the horizon, where `reeffield map` warns and
-# segments in zoomed tiles): the test dives above were all drawn steeper than 28 degrees
+# held-out dives filmed obliquely (10-20 degrees below the horizon, where `reeffield map` warns that
+# cover is biased): the test dives above were all drawn steeper than 28 degrees
 TEST_OBLIQUE_SEEDS = range(3004, 3006)
 OBLIQUE_PITCH = (-20.0, -10.0)
 

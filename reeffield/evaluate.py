@@ -150,13 +150,11 @@ def gt_frames(dive: Path, size: tuple[int, int], every: int = 1):
 
 
 def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device: str = "cpu",
-                          flip: bool = False, patch: tuple[int, int] | None = None,
-                          zoom: float | None = None) -> dict:
+                          flip: bool = False, zoom: float | None = None) -> dict:
     """Pixel accuracy, mean class accuracy, per-class accuracy and the confusion matrix of a
     segment model on GT frames, over the model's classes (truth pixels of other classes ignored);
-    ``flip`` averages each frame with its mirror image, as the default preset does; ``patch`` is
-    the tile size in video pixels (``segment.patch``; None: the model's own, one tile), ``zoom``
-    tiles of 1/zoom of the frame instead (``segment.zoom``)."""
+    ``flip`` averages each frame with its mirror image, as the default preset does; ``zoom`` cuts
+    tiles of 1/zoom of the frame (``segment.zoom``; None: the model's own patch, one tile)."""
     from .models import create_session, resolve
     from .segment import Segmenter, zoom_patch
 
@@ -171,7 +169,7 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
     for dive in dives:
         truth_cam = load_truth(dive)["camera"]
         for rgb_full, _, lab, _, _, target in gt_frames(dive, (truth_cam.width, truth_cam.height), every):
-            tile = zoom_patch((target.width, target.height), zoom, patch)
+            tile = zoom_patch((target.width, target.height), zoom)
             if seg is None or seg.canvas_size != _canvas(info, target, tile):
                 seg = Segmenter(info, sess, (target.width, target.height), tile, flip=flip)
             canvas = cv2.resize(rgb_full, seg.canvas_size, interpolation=cv2.INTER_AREA)

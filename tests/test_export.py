@@ -118,6 +118,10 @@ def test_seg_crops_zoom_out_and_keep_labels_on_their_pixels():
         fractions.append(square.mean())
     assert min(fractions) < 0.6 * full  # zoomed out: the square covers less of the crop
     assert max(fractions) > 1.2 * full  # and zoomed in
+    # scale_range (train_segment --zoom): crops zoomed 2x show the square 4x larger, about
+    zoomed = SegDataset((160, 96), [1, 2], [(img, lab)], augment=True, seed=3, scale_range=(2.0, 2.0))
+    shares = [(zoomed[0]["target"].numpy() == 1).mean() for _ in range(40)]
+    assert 2.5 * full < np.median(shares) < 5.5 * full
 
 def test_segnet_few_steps_reduce_cross_entropy():
     torch.manual_seed(0)
