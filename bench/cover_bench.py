@@ -60,23 +60,28 @@ def measure(dives: list[tuple[str, Path]], src: Path, preset: str, extra: list[s
             run = map_dive(dive, out, src, preset, extra)
             used = run["config"]["ortho"]["top_fraction"]
             evs = {top: evaluate_map(out, dive, top_fraction=top) for top in sorted({*TOPS, used})}
+            # the same map moved by the Sim(3) of the camera centres alone: how much the registration decides
+            centres = evaluate_map(out, dive, top_fraction=used, views=False)
         ev = evs[used]  # trajectory and cloud do not depend on the vote
         per_top = {top: worst_major(e) for top, e in evs.items()}
         rows.append({"role": role, "dive": dive.name, "cloud_cm": 100 * ev["cloud"]["median_m"],
-                     "ate": ev["trajectory"]["ate_percent"], "used": used, "per_top": per_top})
+                     "ate": ev["trajectory"]["ate_percent"], "used": used, "per_top": per_top,
+                     "centres": worst_major(centres), "centres_cloud_cm": 100 * centres["cloud"]["median_m"]})
         print(rows[-1], flush=True)
     return rows
 
 
 def table(rows: list[dict]) -> str:
     head = ("| dive | role | ATE | cloud to true seabed, median | "
-            + " | ".join(f"worst major class, top {t:g}" for t in TOPS) + " | at the preset's own fraction |")
-    lines = [head, "|" + "---|" * (5 + len(TOPS))]
+            + " | ".join(f"worst major class, top {t:g}" for t in TOPS) + " | at the preset's own fraction | "
+            "registered by the camera centres alone: cloud, worst major class |")
+    lines = [head, "|" + "---|" * (6 + len(TOPS))]
     for r in rows:
         cells = [f"{r['per_top'][t][1]:.1f} pp" for t in TOPS]
         name, pp = r["per_top"][r["used"]]
         lines.append(f"| {r['dive']} | {r['role']} | {r['ate']:.2f}% | {r['cloud_cm']:.1f} cm | " + " | ".join(cells)
-                     + f" | **{pp:.1f} pp** ({name}, top {r['used']:g}) |")
+                     + f" | **{pp:.1f} pp** ({name}, top {r['used']:g}) | {r['centres_cloud_cm']:.1f} cm, "
+                     f"{r['centres'][1]:.1f} pp ({r['centres'][0]}) |")
     return "\n".join(lines)
 
 
@@ -107,7 +112,9 @@ def main() -> None:
         return
     more = f" {args.map_args}" if args.map_args else ""
     text = (f"`reeffield map --preset {args.preset} --markers 0.15{more}` with the shipped models, then `reeffield eval` "
-            "arithmetic: Sim(3)-aligned cloud against the true seabed, corridor cover from the 5 cm ortho grid "
+            "arithmetic: the cloud moved into the truth by the Sim(3) of the camera poses (centres, and points "
+            "the median true depth along each optical axis: centres alone leave the roll about a straight "
+            "transect free) against the true seabed, corridor cover from the 5 cm ortho grid "
             f"against gt/cover.csv; the worst error over classes with >= {MAJOR_PERCENT:g}% true cover (issue goal: "
             "5 points), re-voted with several fractions of each cell's highest points (the paper: 0.3). "
             f"{args.label}\n\n" + body)

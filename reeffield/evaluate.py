@@ -1,8 +1,11 @@
 """``reeffield eval``: a map (and optionally the models) against a dive's ground truth.
 
 Everything that compares a map to the truth first aligns the map's trajectory to the true one by
-Sim(3) (Umeyama on the camera centres, frames matched by time), then moves the cloud with the same
-similarity — so the cloud is judged in the truth's metric, gravity-aligned frame.
+Sim(3) (frames matched by time), then moves the cloud with the same similarity — so the cloud is
+judged in the truth's metric, gravity-aligned frame. ATE is the usual Umeyama fit of the camera
+centres; the cloud's similarity also fits the viewing directions (metrics.umeyama_views), because
+centres along a nearly straight transect leave the roll about the path free, and a few degrees
+there put a cloud seen from 8 m a metre off and crop the wrong corridor for cover.
 """
 
 from __future__ import annotations
@@ -40,14 +43,40 @@ def load_truth(dive: Path) -> dict:
             "camera": Camera.from_dict(json.loads((dive / "gt/intrinsics.json").read_text()))}
 
 
-def align(est_times, est_poses, truth) -> tuple[M.TrajectoryError, tuple[float, np.ndarray, np.ndarray]]:
+def viewing_distance(truth, frames: np.ndarray, samples: int = 24) -> float:
+    """Median true depth (metres) over up to ``samples`` of the given frames that have a GT depth
+    map (open water excluded)."""
+    folder = Path(truth["dir"]) / "gt" / "depth"
+    have = [k for k in np.unique(frames) if (folder / f"{k:06d}.tiff").exists()]
+    if not have:
+        raise InputError(f"no ground-truth depth maps in {folder} for the map's frames",
+                         "evaluate against the dive folder reeffield synth wrote")
+    pick = [have[i] for i in np.linspace(0, len(have) - 1, min(samples, len(have))).round().astype(int)]
+    meds = []
+    for k in pick:
+        d = cv2.imread(str(folder / f"{k:06d}.tiff"), cv2.IMREAD_UNCHANGED)
+        d = d[d > 0]
+        if d.size:
+            meds.append(float(np.median(d)))
+    if not meds:
+        raise InputError(f"the ground-truth depth maps in {folder} see only open water", "check the dive")
+    return float(np.median(meds))
+
+
+def align(est_times, est_poses, truth, views: bool = True) -> tuple[M.TrajectoryError, tuple, float | None]:
+    """(ATE of the camera centres, the similarity that moves the map into the truth, the viewing
+    distance in metres that weighted the orientations in it). ``views=False``: the similarity of
+    the centres alone (what the ATE uses; the roll about a straight path is then arbitrary)."""
     ig, ie = M.associate(truth["times"], est_times, max_dt=0.5 / max(truth["scene"]["spec"]["fps"], 1))
     if len(ig) < 3:
         raise InputError("fewer than 3 frames of the map match the truth in time",
                          "was the map made from this dive's video?")
     err = M.trajectory_error(truth["poses"][ig], est_poses[ie])
-    sim = M.umeyama(est_poses[ie][:, :3, 3], truth["poses"][ig][:, :3, 3])
-    return err, sim
+    if not views:
+        return err, M.umeyama(est_poses[ie][:, :3, 3], truth["poses"][ig][:, :3, 3]), None
+    distance = viewing_distance(truth, ig)
+    sim = M.umeyama_views(est_poses[ie], truth["poses"][ig], distance)
+    return err, sim, distance
 
 
 def apply_sim3(xyz: np.ndarray, sim) -> np.ndarray:
@@ -80,16 +109,18 @@ def corridor_cover(chunks, truth, cell: float, table: ClassTable,
     return {r.id: r.percent for r in cover(grid, table)}
 
 
-def evaluate_map(ply: Path, dive: Path, cell: float = 0.05, top_fraction: float | None = None) -> dict:
+def evaluate_map(ply: Path, dive: Path, cell: float = 0.05, top_fraction: float | None = None,
+                 views: bool = True) -> dict:
     """Trajectory, cloud-to-seabed distance, corridor cover and markers of a map against a dive.
     top_fraction: the ortho vote's share of each cell's highest points (None: what the map's
-    run.json used, else the default)."""
+    run.json used, else the default); views: move the cloud by the Sim(3) of whole poses (see
+    :func:`align`)."""
     ply = Path(ply)
     truth = load_truth(dive)
     stem = ply.with_suffix("")
     t, poses = read_tum(_require(Path(f"{stem}.trajectory.txt"), "map trajectory"))
-    err, sim = align(t, poses, truth)
-    out = {"trajectory": asdict(err)}
+    err, sim, distance = align(t, poses, truth, views)
+    out = {"trajectory": asdict(err), "alignment": {"viewing_distance_m": distance, "scale": sim[0]}}
     _, n, info = read_header(ply)
     to_truth = ply_points(ply, lambda xyz: apply_sim3(xyz, sim))
     # a strided sample of the cloud for the seabed distance (the cloud itself may not fit in memory)

@@ -1,7 +1,8 @@
 """Error metrics, measured the way the field measures them — written once, used by ``reeffield eval``,
 ``export/`` and ``bench/``.
 
-- trajectory: ATE RMSE after Sim(3) Umeyama alignment (absolute and % of path length), RPE;
+- trajectory: ATE RMSE after Sim(3) Umeyama alignment (absolute and % of path length), RPE; a
+  Sim(3) from whole camera poses (centres and viewing directions) to move clouds into the truth;
 - depth: AbsRel, RMSE, δ<1.25 (after median scaling for relative depth);
 - segmentation: pixel accuracy, mean class accuracy, per-class accuracy, confusion matrix;
 - spatial accuracy: mean absolute relative error of marker distances after scaling the estimate by
@@ -32,6 +33,24 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     s = float(np.trace(np.diag(D) @ S) / var) if with_scale and var > 0 else 1.0
     t = mu_d - s * R @ mu_s
     return s, R, t
+
+
+def umeyama_views(est: np.ndarray, gt: np.ndarray, distance: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """Sim(3) (s, R, t) taking estimated camera poses onto the true ones, with their orientations.
+
+    est, gt (N, 4, 4) T_world_cam of the same frames; distance: how far the cameras look (GT units,
+    e.g. the median true depth). Camera centres alone leave the rotation about a straight path free
+    (a transect is nearly a line), and at a viewing distance D an error of θ there moves the whole
+    cloud by about D·θ. So each camera adds a second point, a distance D along its optical axis
+    (D / s in the estimate's units, s from the centres first), and Umeyama fits centres and those
+    points together: a rotation that turns the views away costs what it would cost the cloud.
+    """
+    est = np.asarray(est, np.float64)
+    gt = np.asarray(gt, np.float64)
+    s0, _, _ = umeyama(est[:, :3, 3], gt[:, :3, 3])
+    src = np.concatenate([est[:, :3, 3], est[:, :3, 3] + (distance / s0) * est[:, :3, 2]])
+    dst = np.concatenate([gt[:, :3, 3], gt[:, :3, 3] + distance * gt[:, :3, 2]])
+    return umeyama(src, dst)
 
 
 def path_length(positions: np.ndarray) -> float:
