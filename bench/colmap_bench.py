@@ -159,7 +159,8 @@ def main() -> None:
             "shipped models and `--markers 0.15`, wall time of the whole command (decode, depth/pose, segmentation, fusion, "
             "ortho).\n\n" + "\n".join(lines) + "\n\nThe same reeffield maps against the truth: the paper's spatial "
             "error (mean absolute relative error of the 12 measured marker distances after scaling by "
-            "mean(d̂)/mean(d)), the cloud's distance to the true seabed after Sim(3) alignment of the trajectory, and "
+            "mean(d̂)/mean(d)), the cloud's distance to the true seabed after registering the map by the Sim(3) of "
+            "its camera poses (centres and viewing directions), and "
             f"the largest cover error over classes with >= {MAJOR_PERCENT:g}% true cover (percentage points, corridor "
             "cover from the 5 cm ortho grid).\n\n" + "\n".join(quality))
     write_section("colmap", "reeffield vs COLMAP on the same frames", "python -m bench.colmap_bench", body)
