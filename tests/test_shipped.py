@@ -48,6 +48,19 @@ def test_cloud_on_the_true_seabed(mapped):
     # frame, axis or scale in the pipeline puts the cloud metres away
     assert ev["cloud"]["median_m"] < 0.40
     assert ev["trajectory"]["ate_percent"] < 3.0  # 0.83% measured
+    # the cloud's registration weighted the views at the dive's median true depth (default dive:
+    # 2.5 m up, 30 degrees down)
+    assert 2.0 < ev["alignment"]["viewing_distance_m"] < 8.0
+
+
+def test_eval_without_true_depth_maps_says_so(mapped, tmp_path):
+    dive = tmp_path / "dive"
+    shutil.copytree(mapped / "dive", dive)
+    shutil.rmtree(dive / "gt" / "depth")
+    r = runner.invoke(app, ["eval", "--gt", str(dive), "--map", str(mapped / "reef.ply")])
+    assert r.exit_code == 1, r.output
+    errs = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(errs) == 1 and "no ground-truth depth maps" in errs[0] and "Traceback" not in r.output, r.output
 
 
 REEF = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data" / "reef" / "demo_input.mp4"
