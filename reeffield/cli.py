@@ -239,8 +239,10 @@ def eval_cmd(
             t = r["trajectory"]
             typer.echo(f"trajectory: ATE {t['ate_rmse']:.3f} m = {t['ate_percent']:.2f}% of {t['path_length']:.1f} m, "
                        f"RPE {t['rpe_trans']:.4f} m / {t['rpe_rot_deg']:.3f} deg per frame, Sim(3) scale {t['scale']:.4f}")
+            a = r["alignment"]
             typer.echo(f"cloud: moved into the truth by the Sim(3) of the poses, centres and views (at "
-                       f"{r['alignment']['viewing_distance_m']:.2f} m, the median true depth)")
+                       f"{a['viewing_distance_m']:.2f} m, the median true depth); the centres alone would turn it "
+                       f"{a['centres_alone_differ_deg']:.1f} deg")
             c = r["cloud"]
             typer.echo(f"cloud: {c['points']:,} points, distance to the true seabed median {100 * c['median_m']:.1f} cm, "
                        f"90th percentile {100 * c['p90_m']:.1f} cm")

@@ -79,6 +79,7 @@ def align(est_times, est_poses, truth, views: bool = True) -> tuple[M.Trajectory
     return err, sim, distance
 
 
+
 def apply_sim3(xyz: np.ndarray, sim) -> np.ndarray:
     s, R, t = sim
     return s * xyz @ R.T + t
@@ -120,7 +121,11 @@ def evaluate_map(ply: Path, dive: Path, cell: float = 0.05, top_fraction: float 
     stem = ply.with_suffix("")
     t, poses = read_tum(_require(Path(f"{stem}.trajectory.txt"), "map trajectory"))
     err, sim, distance = align(t, poses, truth, views)
-    out = {"trajectory": asdict(err), "alignment": {"viewing_distance_m": distance, "scale": sim[0]}}
+    _, centres, _ = align(t, poses, truth, views=False)
+    out = {"trajectory": asdict(err),
+           "alignment": {"viewing_distance_m": distance, "scale": sim[0],
+                         # how far the old fit (camera centres only) would turn the cloud from this one
+                         "centres_alone_differ_deg": M.rotation_angle_deg(sim[1] @ centres[1].T)}}
     _, n, info = read_header(ply)
     to_truth = ply_points(ply, lambda xyz: apply_sim3(xyz, sim))
     # a strided sample of the cloud for the seabed distance (the cloud itself may not fit in memory)

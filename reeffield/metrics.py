@@ -53,6 +53,11 @@ def umeyama_views(est: np.ndarray, gt: np.ndarray, distance: float) -> tuple[flo
     return umeyama(src, dst)
 
 
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle (degrees) of a rotation matrix."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def path_length(positions: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
 
@@ -89,7 +94,7 @@ def trajectory_error(gt: np.ndarray, est: np.ndarray, delta: int = 1, with_scale
         de = np.linalg.inv(est_al[i]) @ est_al[i + delta]
         e = np.linalg.inv(dg) @ de
         te.append(np.linalg.norm(e[:3, 3]))
-        re.append(np.degrees(np.arccos(np.clip((np.trace(e[:3, :3]) - 1) / 2, -1, 1))))
+        re.append(rotation_angle_deg(e[:3, :3]))
     return TrajectoryError(ate, 100.0 * ate / L if L > 0 else float("nan"), float(np.sqrt(np.mean(np.square(te)))),
                            float(np.sqrt(np.mean(np.square(re)))), s, L, len(gt))
 

@@ -87,7 +87,7 @@ def test_view_alignment_fixes_the_roll_about_a_straight_path():
     # centres a few millimetres off the line (as any estimate is) now decide the roll about it
     rng = np.random.default_rng(3)
     est[:, 1:3, 3] += 0.005 * rng.standard_normal((len(est), 2))
-    roll = lambda R: np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))  # noqa: E731
+    roll = M.rotation_angle_deg
     _, R_pos, _ = M.umeyama(est[:, :3, 3], gt[:, :3, 3])
     s, R_view, t = M.umeyama_views(est, gt, distance=8.0)
     assert roll(R_pos) > 5.0  # centres alone: an arbitrary roll about the x axis
@@ -96,6 +96,7 @@ def test_view_alignment_fixes_the_roll_about_a_straight_path():
     R_true = _rot_x(7.0)
     s, R_view, _ = M.umeyama_views(_sim3(est, 1.0, R_true, np.zeros(3)), gt, distance=8.0)
     assert roll(R_view @ R_true) < 0.2
+    assert abs(roll(R_true) - 7.0) < 1e-9
 
 
 def test_depth_metrics():
