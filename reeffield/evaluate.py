@@ -63,21 +63,18 @@ def viewing_distance(truth, frames: np.ndarray, samples: int = 24) -> float:
     return float(np.median(meds))
 
 
-def align(est_times, est_poses, truth, views: bool = True) -> tuple[M.TrajectoryError, tuple, float | None]:
-    """(ATE of the camera centres, the similarity that moves the map into the truth, the viewing
-    distance in metres that weighted the orientations in it). ``views=False``: the similarity of
-    the centres alone (what the ATE uses; the roll about a straight path is then arbitrary)."""
+def align(est_times, est_poses, truth) -> tuple[M.TrajectoryError, tuple, tuple, float]:
+    """(ATE of the camera centres, the similarity of the whole poses that moves the map into the
+    truth, the similarity of the centres alone (what the ATE uses; it leaves the roll about a
+    straight path arbitrary), the viewing distance in metres that weighted the orientations)."""
     ig, ie = M.associate(truth["times"], est_times, max_dt=0.5 / max(truth["scene"]["spec"]["fps"], 1))
     if len(ig) < 3:
         raise InputError("fewer than 3 frames of the map match the truth in time",
                          "was the map made from this dive's video?")
-    err = M.trajectory_error(truth["poses"][ig], est_poses[ie])
-    if not views:
-        return err, M.umeyama(est_poses[ie][:, :3, 3], truth["poses"][ig][:, :3, 3]), None
+    est, gt = est_poses[ie], truth["poses"][ig]
+    err = M.trajectory_error(gt, est)
     distance = viewing_distance(truth, ig)
-    sim = M.umeyama_views(est_poses[ie], truth["poses"][ig], distance)
-    return err, sim, distance
-
+    return err, M.umeyama_views(est, gt, distance), M.umeyama(est[:, :3, 3], gt[:, :3, 3]), distance
 
 
 def apply_sim3(xyz: np.ndarray, sim) -> np.ndarray:
@@ -114,18 +111,18 @@ def evaluate_map(ply: Path, dive: Path, cell: float = 0.05, top_fraction: float 
                  views: bool = True) -> dict:
     """Trajectory, cloud-to-seabed distance, corridor cover and markers of a map against a dive.
     top_fraction: the ortho vote's share of each cell's highest points (None: what the map's
-    run.json used, else the default); views: move the cloud by the Sim(3) of whole poses (see
-    :func:`align`)."""
+    run.json used, else the default); views: move the cloud by the Sim(3) of the whole poses, else
+    by that of the camera centres alone (see :func:`align`)."""
     ply = Path(ply)
     truth = load_truth(dive)
     stem = ply.with_suffix("")
     t, poses = read_tum(_require(Path(f"{stem}.trajectory.txt"), "map trajectory"))
-    err, sim, distance = align(t, poses, truth, views)
-    _, centres, _ = align(t, poses, truth, views=False)
+    err, whole, centres, distance = align(t, poses, truth)
+    sim = whole if views else centres
     out = {"trajectory": asdict(err),
            "alignment": {"viewing_distance_m": distance, "scale": sim[0],
-                         # how far the old fit (camera centres only) would turn the cloud from this one
-                         "centres_alone_differ_deg": M.rotation_angle_deg(sim[1] @ centres[1].T)}}
+                         # how far the old fit (camera centres only) turns the cloud from the whole poses' fit
+                         "centres_alone_differ_deg": M.rotation_angle_deg(whole[1] @ centres[1].T)}}
     _, n, info = read_header(ply)
     to_truth = ply_points(ply, lambda xyz: apply_sim3(xyz, sim))
     # a strided sample of the cloud for the seabed distance (the cloud itself may not fit in memory)

@@ -63,7 +63,7 @@ def test_umeyama_recovers_a_similarity():
     assert abs(s - 2.5) < 1e-9 and np.allclose(R2, R) and np.allclose(t, [1, 2, 3])
 
 
-def _transect(n=60, pitch_deg=-11.0, seed=0):
+def _transect(n=60, pitch_deg=-11.0):
     """A straight 10 m transect 3 m up, the camera looking along +x and ``pitch_deg`` below the
     horizon (camera frame: x right, y down, z forward)."""
     T = np.tile(np.eye(4), (n, 1, 1))
@@ -84,12 +84,12 @@ def _rot_x(deg):
 def test_view_alignment_fixes_the_roll_about_a_straight_path():
     gt = _transect()
     est = _sim3(gt, 0.5, np.eye(3), np.zeros(3))  # the map: same poses, half the scale
-    # centres a few millimetres off the line (as any estimate is) now decide the roll about it
+    # centres a few millimetres off the line (as any estimate's are) decide the roll about it
     rng = np.random.default_rng(3)
     est[:, 1:3, 3] += 0.005 * rng.standard_normal((len(est), 2))
     roll = M.rotation_angle_deg
     _, R_pos, _ = M.umeyama(est[:, :3, 3], gt[:, :3, 3])
-    s, R_view, t = M.umeyama_views(est, gt, distance=8.0)
+    s, R_view, _ = M.umeyama_views(est, gt, distance=8.0)
     assert roll(R_pos) > 5.0  # centres alone: an arbitrary roll about the x axis
     assert roll(R_view) < 0.2 and abs(s - 2.0) < 0.01
     # and a map rolled by a known 7 degrees about the path is rolled back
