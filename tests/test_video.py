@@ -4,6 +4,7 @@ map stops early."""
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 import time
 
 import pytest
@@ -122,3 +123,20 @@ def test_an_unknown_decoder_is_one_clear_error(tmp_path):
     clip = _h264_clip(tmp_path / "c.mp4", 10)
     with pytest.raises(InputError, match="unknown decoder"):
         _frames([clip], 1, "gstreamer")
+
+
+REAL = [Path(__file__).resolve().parents[2] / "shared/data" / p for p in ("reef/demo_input.mp4", "gopro/max-heromode.mp4")]
+
+
+@pytest.mark.parametrize("clip", REAL, ids=lambda p: p.name)
+def test_pyav_matches_opencv_on_real_camera_files(clip):
+    """The real reef transect (re-encoded, with B-frames) and a GoPro MAX file (no B-frames)."""
+    pytest.importorskip("av")
+    if not clip.exists():
+        pytest.skip(f"{clip} is not here")
+    import numpy as np
+
+    ref, _ = _frames([clip], 4, "opencv")
+    got, _ = _frames([clip], 4, "pyav")
+    assert [f[0] for f in got] == [f[0] for f in ref] and len(ref) > 50
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(got, ref))
