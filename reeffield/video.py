@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import re
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, TypeVar
-
-import os
+from typing import Generator, Iterable, Iterator, TypeVar
 
 import cv2
 import numpy as np
@@ -187,57 +186,46 @@ class Dive:
                 k += chapter.frames  # the window starts in a later chapter
                 continue
             read = _chapter_pyav if use_pyav else _chapter_opencv
-            # wanted: index i in the chapter with k + i in [first, last) on the step's grid
-            counted = read(chapter, k, first, last, step, self.stats)
-            for i, rgb in counted:
-                yield Frame(k + i, (k + i) / self.fps, rgb)
-            k += counted.frames
+            # the chapter's length as read from the stream, not trusted from the container's header
+            k += yield from read(chapter, k, first, last, step, self.fps, self.stats)
             if last is not None and k >= last:
                 return
 
 
-class _Counted:
-    """An iterator of (index in chapter, rgb) that knows, once exhausted, how many frames the
-    chapter held (read from the stream, not trusted from the container's header)."""
-
-    def __init__(self, gen):
-        self.frames = 0
-        self._gen = gen(self)
-
-    def __iter__(self):
-        return self._gen
+# a chapter's wanted frames, then (as the generator's value) how many frames it was read to hold
+Chapter = Generator[Frame, None, int]
 
 
 def _wanted(g: int, first: int, last: int | None, step: int) -> bool:
     return g >= first and (last is None or g < last) and (g - first) % step == 0
 
 
-def _chapter_opencv(chapter: VideoInfo, k: int, first: int, last: int | None, step: int, stats: dict) -> _Counted:
-    def gen(counter):
-        cap = cv2.VideoCapture(str(chapter.path))
-        i = 0
-        if first - k > 150:
-            # one seek to the start of the window (skipping by seeking is what we never do)
-            cap.set(cv2.CAP_PROP_POS_FRAMES, first - k)
-            i = int(cap.get(cv2.CAP_PROP_POS_FRAMES))
-        try:
-            while last is None or k + i < last:
-                if not cap.grab():
+def _chapter_opencv(chapter: VideoInfo, k: int, first: int, last: int | None, step: int, fps: float,
+                    stats: dict) -> Chapter:
+    """Wanted frames of one chapter whose first frame is frame k of the dive: index g = k + i in
+    [first, last) on the step's grid."""
+    cap = cv2.VideoCapture(str(chapter.path))
+    i = 0
+    if first - k > 150:
+        # one seek to the start of the window (skipping by seeking is what we never do)
+        cap.set(cv2.CAP_PROP_POS_FRAMES, first - k)
+        i = int(cap.get(cv2.CAP_PROP_POS_FRAMES))
+    try:
+        while last is None or k + i < last:
+            if not cap.grab():
+                break
+            if _wanted(k + i, first, last, step):
+                ok, bgr = cap.retrieve()
+                if not ok:
                     break
-                if _wanted(k + i, first, last, step):
-                    ok, bgr = cap.retrieve()
-                    if not ok:
-                        break
-                    stats["decoded"] += 1
-                    yield i, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                else:
-                    stats["passed"] += 1
-                i += 1
-        finally:
-            cap.release()
-            counter.frames = i
-
-    return _Counted(gen)
+                stats["decoded"] += 1
+                yield Frame(k + i, (k + i) / fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            else:
+                stats["passed"] += 1
+            i += 1
+    finally:
+        cap.release()
+    return i
 
 
 # B-frames reorder at most a few frames (H.264 and HEVC allow 16): packets this far past the
@@ -245,54 +233,52 @@ def _chapter_opencv(chapter: VideoInfo, k: int, first: int, last: int | None, st
 _REORDER = 32
 
 
-def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step: int, stats: dict) -> _Counted:
-    def gen(counter):
-        container = av.open(str(chapter.path))
-        seen = -1
+def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step: int, fps: float,
+                  stats: dict) -> Chapter:
+    """:func:`_chapter_opencv` by PyAV: frames are placed by their timestamps."""
+    container = av.open(str(chapter.path))
+    seen = -1  # highest frame index met in the chapter
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"  # frame threads (single-threaded decoding starves the pipeline at 1080p)
+        tb = float(stream.time_base)
+        t0 = stream.start_time or 0
+        cc = stream.codec_context
+
+        def index(pts):
+            return int(round((pts - t0) * tb * chapter.fps))
+
+        if first - k > 150:
+            # one seek, to the keyframe before the window (frames are placed by their timestamps,
+            # so the seek's landing point does not shift any index)
+            container.seek(int(t0 + (first - k) / chapter.fps / tb), stream=stream, backward=True, any_frame=False)
+        n_out = 0
         try:
-            stream = container.streams.video[0]
-            stream.thread_type = "AUTO"  # frame threads (single-threaded decoding starves the pipeline at 1080p)
-            tb = float(stream.time_base)
-            t0 = stream.start_time or 0
-            fps = chapter.fps
-            cc = stream.codec_context
-
-            def index(pts):
-                return int(round((pts - t0) * tb * fps))
-
-            if first - k > 150:
-                # one seek, to the keyframe before the window (frames are placed by their
-                # timestamps, so the seek's landing point does not shift any index)
-                container.seek(int(t0 + (first - k) / fps / tb), stream=stream, backward=True, any_frame=False)
-            n_out = 0
-            try:
-                for packet in container.demux(stream):
-                    if packet.pts is not None:
-                        i = index(packet.pts)
-                        seen = max(seen, i)
-                        if last is not None and k + i >= last + _REORDER:
-                            break
-                        # a frame nobody wants and nothing references is not decoded at all
-                        cc.skip_frame = "DEFAULT" if _wanted(k + i, first, last, step) else "NONREF"
-                    for frame in packet.decode():
-                        i = index(frame.pts) if frame.pts is not None else n_out
-                        n_out += 1
-                        seen = max(seen, i)
-                        if last is not None and k + i >= last:
-                            return
-                        if _wanted(k + i, first, last, step):
-                            stats["decoded"] += 1
-                            yield i, frame.to_ndarray(format="rgb24")
-                        else:
-                            stats["passed"] += 1
-            except av.FFmpegError as e:
-                # a damaged or truncated file ends where it can no longer be read, as with OpenCV
-                log.warning("%s: video unreadable after frame %d (%s)", chapter.path.name, k + seen, e)
-        finally:
-            container.close()
-            counter.frames = seen + 1
-
-    return _Counted(gen)
+            for packet in container.demux(stream):
+                if packet.pts is not None:
+                    i = index(packet.pts)
+                    seen = max(seen, i)
+                    if last is not None and k + i >= last + _REORDER:
+                        break
+                    # a frame nobody wants and nothing references is not decoded at all
+                    cc.skip_frame = "DEFAULT" if _wanted(k + i, first, last, step) else "NONREF"
+                for frame in packet.decode():
+                    i = index(frame.pts) if frame.pts is not None else n_out
+                    n_out += 1
+                    seen = max(seen, i)
+                    if last is not None and k + i >= last:
+                        return seen + 1
+                    if _wanted(k + i, first, last, step):
+                        stats["decoded"] += 1
+                        yield Frame(k + i, (k + i) / fps, frame.to_ndarray(format="rgb24"))
+                    else:
+                        stats["passed"] += 1
+        except av.FFmpegError as e:
+            # a damaged or truncated file ends where it can no longer be read, as with OpenCV
+            log.warning("%s: video unreadable after frame %d (%s)", chapter.path.name, k + seen, e)
+    finally:
+        container.close()
+    return seen + 1
 
 
 T = TypeVar("T")
