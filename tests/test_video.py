@@ -140,3 +140,14 @@ def test_pyav_matches_opencv_on_real_camera_files(clip):
     got, _ = _frames([clip], 4, "pyav")
     assert [f[0] for f in got] == [f[0] for f in ref] and len(ref) > 50
     assert all(np.array_equal(a[2], b[2]) for a, b in zip(got, ref))
+
+
+def test_without_pyav_auto_falls_back_to_opencv_and_pyav_is_one_clear_error(tmp_path, monkeypatch):
+    import reeffield.video as video
+
+    clip = _h264_clip(tmp_path / "c.mp4", 20)
+    monkeypatch.setattr(video, "av", None)
+    got, stats = _frames([clip], 2, "auto")
+    assert len(got) == 10 and stats["decoder"] == "opencv"
+    with pytest.raises(InputError, match="PyAV decoder was asked for but is not installed"):
+        _frames([clip], 2, "pyav")
