@@ -64,7 +64,8 @@ def realtime(args) -> None:
     body = (f"A {rows[0][1]:.0f} s synthetic dive at 1920x1080, 30 fps (H.264), mapped by `reeffield map --preset P "
             "--threads 2` with the shipped models; real-time factor = video seconds / wall seconds of the whole "
             "command (start-up included), median of "
-            f"{args.repeat}. Per stage: video seconds per second spent in that stage (higher is faster).\n\n"
+            f"{args.repeat}. Per stage: video seconds per second spent in that stage (higher is faster); decoding and "
+            "segmentation run in threads of their own, so theirs is the time the main thread waited for them.\n\n"
             + "\n".join(lines))
     write_section("map", "`reeffield map` real-time factor per preset and stage", "python -m bench.map_bench", body)
 

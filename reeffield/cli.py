@@ -137,7 +137,7 @@ def map_(
     flip: Annotated[Optional[bool], typer.Option("--flip/--no-flip", help="Average each segmentation with the mirrored frame's (default: on in balanced).")] = None,
     seg_zoom: Annotated[Optional[float], typer.Option(help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads for inference (default: all cores).")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
     force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
 ) -> None:
     """Turn a dive video into a semantic 3D point cloud (PLY), a trajectory and a run record."""

@@ -85,7 +85,7 @@ class MapConfig:
     scale: ScaleConfig = field(default_factory=ScaleConfig)
     ortho: OrthoConfig = field(default_factory=OrthoConfig)
     device: str = "auto"
-    threads: int | None = None
+    threads: int | None = None  # CPU threads of the two networks together (None: all cores)
     preset: str = "balanced"
 
     def to_dict(self) -> dict:

@@ -4,6 +4,13 @@
                                         │                                                  │
                                         └────────────── trajectory              finalised points ─► PLY
 
+Three threads: the decoder (video.prefetch), the segmentation of keyframes (a worker thread, fed
+as frames are decoded) and this one (depth/pose, masks, fusion, outputs). Each network session gets
+half the CPU threads, one each on 2 cores: on 2 cores the stages running side by side on one
+thread each use less CPU than each network in turn on both (the 60 s 1080p bench dive, balanced:
+105.3 s instead of 112.7 s, interleaved runs, README). Masks are joined to their frames in order,
+so the map is the one a serial run makes.
+
 Outputs (all next to ``out``, written atomically; existing ones are refused without ``force``):
 reef.ply, reef.trajectory.txt, reef.run.json.
 """
@@ -14,7 +21,9 @@ import json
 import logging
 import math
 import platform
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,8 +150,9 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     dp_info = resolve(cfg.depth.model, "depthpose")
     seg_info = resolve(cfg.segment.model, "segment")
     timer = StageTimer()
-    dp_sess = create_session(dp_info, cfg.device, cfg.threads)
-    seg_sess = create_session(seg_info, cfg.device, cfg.threads)
+    session_threads = network_threads(cfg.threads)
+    dp_sess = create_session(dp_info, cfg.device, session_threads)
+    seg_sess = create_session(seg_info, cfg.device, session_threads)
     depth_adapter = FrameAdapter(camera, dp_info.input_size)
     K = depth_adapter.camera.K
     seg_patch = zoom_patch((dive.width, dive.height), cfg.segment.zoom, cfg.segment.patch)
@@ -169,11 +179,16 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
 
     memory: list[tuple[float, float]] = []  # (video seconds, resident MiB) every 10 s of video
 
+    seg_worker = ThreadPoolExecutor(1, thread_name_prefix="reeffield-segment")
+
     def decoded():
-        """(frame, network image, keyframe payload) — run ahead in a thread by prefetch()."""
+        """(frame, network image, keyframe payload) — run ahead in a thread by prefetch(); a
+        keyframe's payload is (its segmentation, as a Future of the worker, full frame for markers)."""
         for n, f in enumerate(dive.frames(step)):
-            keyframe = n % cfg.segment.every == 0
-            payload = (seg_adapter(f.rgb), f.rgb if markers is not None else None) if keyframe else None
+            payload = None
+            if n % cfg.segment.every == 0:
+                mask = seg_worker.submit(segmenter, seg_adapter(f.rgb), dp_info.input_size)
+                payload = (mask, f.rgb if markers is not None else None)
             yield f, depth_adapter(f.rgb), payload
 
     def frames():
@@ -204,8 +219,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     # so memory does not grow with the length of the dive
     trajectory: list[tuple[float, np.ndarray]] = []
     skipped_empty = 0
+    stream = estimator.run(frames())
     try:
-        stream = estimator.run(frames())
         while True:
             # the frame generator decodes inside next(): book that time to decode, not depth_pose
             decode_before = timer.seconds["decode"]
@@ -217,9 +232,9 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             trajectory.append((df.t, df.T_world_cam))
             if df.payload is None:
                 continue
-            canvas, full = df.payload
-            with timer("segmentation"):
-                seg = segmenter(canvas, dp_info.input_size)
+            mask, full = df.payload
+            with timer("segmentation"):  # what this thread waits for the worker
+                seg = mask.result()
             if markers is not None:
                 with timer("scale"):
                     markers(full, df.depth, df.T_world_cam, observations)
@@ -262,6 +277,11 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     except BaseException:
         writer.abort()
         raise
+    finally:
+        # stop the decoder first (closing the stream releases the frame generator, whose end
+        # stops its thread), so nothing is submitted to the worker while it shuts down
+        stream.close()
+        seg_worker.shutdown(wait=True, cancel_futures=True)
     with timer("ortho"):
         cell = cfg.ortho.cell_m if metric else float(np.median(depths_seen)) * cfg.ortho.cell_per_depth
         # streamed from the written cloud: memory follows the map's area, not its point count
@@ -316,6 +336,12 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))
     write_text_atomic(paths["report"], report_html(png.tobytes(), rows, classes, facts, warnings_, area_units))
     return RunResult(paths, record)
+
+
+def network_threads(threads: int | None) -> int:
+    """Intra-op threads of each network session: half the CPU threads (all cores when None), at
+    least one — the depth-pose and segmentation networks run at the same time."""
+    return max(1, (threads or os.cpu_count() or 1) // 2)
 
 
 def _rss_mb() -> float:

@@ -156,6 +156,34 @@ def test_interrupt_leaves_no_partial_outputs(kit, tmp_path):
     _nothing_written(tmp_path, [])
 
 
+def test_a_failing_segmentation_worker_stops_the_map_cleanly(kit, tmp_path, monkeypatch):
+    """Keyframes are segmented in a worker thread: its error reaches the caller, nothing is
+    written, and neither the worker nor the decoder thread outlives the map."""
+    import threading
+
+    from reeffield import pipeline
+    from reeffield.segment import Segmenter
+
+    real = Segmenter.__call__
+    calls = []
+
+    def failing(self, canvas, out_size):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("segmentation broke")
+        return real(self, canvas, out_size)
+
+    monkeypatch.setattr(Segmenter, "__call__", failing)
+    cfg = with_overrides(preset("balanced"), **{"video.camera": str(kit["camera"]), "depth.model": str(kit["dp"]),
+                                                "segment.model": str(kit["seg"]), "depth.rate_fps": 10.0,
+                                                "depth.refine": False})
+    with pytest.raises(RuntimeError, match="segmentation broke"):
+        pipeline.run(cfg, [kit["video"]], tmp_path / "reef.ply")
+    _nothing_written(tmp_path, [])
+    alive = [t.name for t in threading.enumerate() if t.name.startswith(("reeffield-segment", "reeffield-decode"))]
+    assert alive == [], alive
+
+
 def test_chapters_play_as_one_dive(kit, tmp_path):
     r = runner.invoke(app, ["map", str(kit["video"]), str(kit["video"]), "--out", str(tmp_path / "reef.ply"),
                             "--camera", str(kit["camera"]), "--depth-model", str(kit["dp"]),
