@@ -20,8 +20,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import platform
 import os
+import platform
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager

@@ -181,3 +181,14 @@ def test_oblique_dives_are_warned_about_and_tiles_follow_the_zoom(setup, tmp_pat
     # 3 x 3 tiles at zoom 3 (the test graph's tiles do not overlap) go to the network in batches of
     # 4: 3 calls a keyframe instead of 1
     assert calls["3"] == 3 * calls["1"]
+
+
+def test_the_two_networks_share_the_cpu_threads(monkeypatch):
+    """Depth-pose and segmentation run at the same time, so each session gets half the threads."""
+    from reeffield.pipeline import network_threads
+
+    assert [network_threads(n) for n in (1, 2, 3, 8)] == [1, 1, 1, 4]
+    monkeypatch.setattr("os.cpu_count", lambda: 6)
+    assert network_threads(None) == 3
+    monkeypatch.setattr("os.cpu_count", lambda: None)
+    assert network_threads(None) == 1
