@@ -19,10 +19,18 @@ image; ``T_world_cam`` 4x4.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
 from numba import get_num_threads, njit, prange
+
+# numba runs these kernels on OpenMP (libgomp), whose threads by default spin for a while after
+# each parallel region; in a map that takes a core from the segmentation and decoder threads that
+# run beside fusion (first 30 s of the 1080p bench dive, balanced: 49.6 instead of 55.5 s wall,
+# medians of 5 interleaved pairs; fusion 4.7-5.8 instead of 6.5-7.6 s). libgomp reads this when it
+# loads, at the first parallel kernel; a policy the user set stays.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 B = 4  # voxels per block side (a power of two)
 _LOG2B = B.bit_length() - 1

@@ -190,3 +190,18 @@ def test_attributes_come_from_frames_that_saw_the_voxel_near_their_surface():
 def test_max_weight_must_fit_the_uint8_weights(max_weight):
     with pytest.raises(ValueError, match="max_weight"):
         TsdfVolume(voxel=0.05, max_weight=max_weight)
+
+
+@pytest.mark.parametrize("given, expected", [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
+def test_openmp_threads_wait_passively_unless_the_user_chose(given, expected):
+    """numba's OpenMP threads must not spin beside the map's other threads; a user's policy stays."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given:
+        env["OMP_WAIT_POLICY"] = given
+    out = subprocess.run([sys.executable, "-c", "import os, reeffield.tsdf; print(os.environ['OMP_WAIT_POLICY'])"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == expected
