@@ -202,6 +202,11 @@ def test_openmp_threads_wait_passively_unless_the_user_chose(given, expected):
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if given:
         env["OMP_WAIT_POLICY"] = given
-    out = subprocess.run([sys.executable, "-c", "import os, reeffield.tsdf; print(os.environ['OMP_WAIT_POLICY'])"],
-                         env=env, capture_output=True, text=True, check=True).stdout.strip()
-    assert out == expected
+    # libgomp reads the policy once, when it loads: importing the map's pipeline must set it
+    # without having loaded libgomp already (where /proc shows what is loaded)
+    code = ("import os, reeffield.pipeline; maps = '/proc/self/maps'; "
+            "loaded = os.path.exists(maps) and 'libgomp' in open(maps).read(); "
+            "print(os.environ['OMP_WAIT_POLICY'], loaded)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == [expected, "False"]
