@@ -197,6 +197,37 @@ def test_rendered_markers_are_detected_where_the_truth_says():
     assert max(found.values()) < 1.5
 
 
+def test_marker_plates_show_their_modules_where_the_layout_puts_them():
+    """Every pixel well inside a module of a plate has that module's colour, for plates close enough
+    to share cells of the kernel's marker grid (a reference in numpy from GT depth and pose)."""
+
+    class CloseMarkers(Dive):
+        def _layout(self):
+            return replace(super()._layout(), markers=np.array([[1, 1.6, 0.0, 0.3], [2, 1.85, 0.06, 1.0],
+                                                                [3, 2.3, -0.25, 0.0]]))
+
+    dive = CloseMarkers(tiny_spec(width=320, height=180, lens="pinhole", optics=CLEAN, fish_per_10m=0.0,
+                                  path=PathParams(pitch_deg=-50.0, altitude_m=1.5)))
+    rgb, depth, _, T = dive.render(0)
+    gray = rgb.reshape(-1, 3).mean(axis=1)
+    p = (dive.rays * depth[..., None]).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    module = dive.layout.marker_side_m / 6.0  # a plate is 8 modules: the 6x6 marker and a white border
+    for k, (_, mx, my, yaw) in enumerate(dive.layout.marker_array()):
+        dx, dy = p[:, 0] - mx, p[:, 1] - my
+        u = dx * np.cos(yaw) + dy * np.sin(yaw)
+        v = -dx * np.sin(yaw) + dy * np.cos(yaw)
+        fu, fv = (u + 4 * module) / module, (4 * module - v) / module  # 0..8 across the plate
+        away = lambda f: (f > 0) & (f < 8) & (np.minimum(f % 1, 1 - f % 1) > 0.2)  # noqa: E731
+        clear = (depth.ravel() > 0) & away(fu) & away(fv)
+        col, row = np.floor(fu).astype(int) - 1, np.floor(fv).astype(int) - 1
+        inner = clear & (col >= 0) & (col < 6) & (row >= 0) & (row < 6)
+        black = np.zeros(len(p), bool)
+        black[inner] = dive.marker_bits[k][row[inner], col[inner]] == 0
+        white = clear & ~black
+        assert black.sum() > 20 and white.sum() > 20, f"marker {k} is not in view"
+        assert gray[black].max() < 120 and gray[white].min() > 200, f"marker {k}"
+
+
 def test_pool_memory_is_bounded_over_a_long_dive():
     dive = Dive(DiveSpec(width=48, height=32, fps=1.0, duration_s=1800.0, markers=0))
     assert dive.path.x(1800.0) > 400

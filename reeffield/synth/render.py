@@ -22,6 +22,9 @@ from .. import classes as C
 from .noise import hash_u32, smoothstep, value_noise
 from .world import DETAIL, tape_y
 
+# The kernels use numba's error_model="numpy": no ZeroDivisionError check (and branch) on every
+# division. Every divisor below is guarded or positive; a zero would give inf/nan, not an exception.
+
 
 @dataclass(frozen=True)
 class Optics:
@@ -72,28 +75,39 @@ FISH_COLORS = np.array([
 _GAMMA = np.round(255.0 * np.linspace(0.0, 1.0, 4096) ** (1 / 2.2)).astype(np.uint8)
 
 
-@njit(cache=True, inline="always")
-def _lookup(x, y, lut, tx0, ty0, T, cell):
-    """Slot and local node coordinates of the cell containing (x, y); slot -1 if not resident."""
+@njit(cache=True, inline="always", error_model="numpy")
+def _lookup(x, y, lut, tx0, ty0, LT, cell):
+    """Slot and local node coordinates of the cell containing (x, y); slot -1 if not resident.
+    Tiles are 2**LT nodes a side: shifts and masks, not integer divisions (floor for negative too)."""
     gx = x / cell
     gy = y / cell
     fx = math.floor(gx)
     fy = math.floor(gy)
     ix = int(fx)
     iy = int(fy)
-    tx = ix // T
-    ty = iy // T
+    tx = ix >> LT
+    ty = iy >> LT
     lx = tx - tx0
     ly = ty - ty0
     if lx < 0 or ly < 0 or ly >= lut.shape[0] or lx >= lut.shape[1]:
         return -1, 0, 0, 0.0, 0.0
-    return lut[ly, lx], ix - tx * T, iy - ty * T, gx - fx, gy - fy
+    mask = (1 << LT) - 1
+    return lut[ly, lx], ix & mask, iy & mask, gx - fx, gy - fy
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _log2(T):
+    """log2 of a power of two."""
+    n = 0
+    while (1 << n) < T:
+        n += 1
+    return n
+
+
+@njit(cache=True, error_model="numpy")
 def height_at(x, y, lut, tx0, ty0, heights, T, cell):
-    """Bilinear seabed height at (x, y); -1e9 where no tile is resident."""
-    s, j, i, fx, fy = _lookup(x, y, lut, tx0, ty0, T, cell)
+    """Bilinear seabed height at (x, y); -1e9 where no tile is resident. T: nodes per tile side."""
+    s, j, i, fx, fy = _lookup(x, y, lut, tx0, ty0, _log2(T), cell)
     if s < 0:
         return -1e9
     h00 = heights[s, i, j]
@@ -103,7 +117,7 @@ def height_at(x, y, lut, tx0, ty0, heights, T, cell):
     return (h00 + (h01 - h00) * fx) * (1.0 - fy) + (h10 + (h11 - h10) * fx) * fy
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def heights_at(xs, ys, lut, tx0, ty0, heights, T, cell):
     """height_at for arrays of points (NaN where no tile is resident)."""
     out = np.empty(xs.shape[0], np.float64)
@@ -113,7 +127,7 @@ def heights_at(xs, ys, lut, tx0, ty0, heights, T, cell):
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _cell_hit(ox, oy, oz, dx, dy, dz, ta, tb, x0, y0, cell, h00, h01, h10, h11):
     """Smallest t in [ta, tb] where the ray meets the bilinear patch of one cell, or -1.
 
@@ -155,7 +169,7 @@ def _cell_hit(ox, oy, oz, dx, dy, dz, ta, tb, x0, y0, cell, h00, h01, h10, h11):
     return -1.0
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, error_model="numpy")
 def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell,
           t_start=0.0, level0=-1):
     """First t in [t_start, tmax] where o + t d meets the seabed, or -1 (nothing before t_start
@@ -206,7 +220,6 @@ def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips
             while level < LT and ((gx >> (level + 1)) != (gx_old >> (level + 1)) or
                                   (gy >> (level + 1)) != (gy_old >> (level + 1))):
                 level += 1
-            climb = False
         tx = gx >> LT
         ty = gy >> LT
         if tx != tx_c or ty != ty_c:
@@ -219,25 +232,27 @@ def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips
                 slot = lut[ly, lx]
         if slot < 0:
             level = LT  # no tile here: skip it whole
-        nx = gx >> level
-        ny = gy >> level
-        cl = cell * (1 << level)
-        tex = ((nx + sx) * cl - ox) * idx if idx != 0.0 else 1e30
-        tey = ((ny + sy) * cl - oy) * idy if idy != 0.0 else 1e30
-        t_exit = min(tex, tey, t1)
-        if slot >= 0:
-            z_low = min(oz + t * dz, oz + t_exit * dz)
-            node_max = mips[slot, offs[level] + ((gy & mask) >> level) * (T >> level) + ((gx & mask) >> level)]
-            if z_low <= node_max:
-                if level > 0:
-                    level -= 1
-                    continue
+        z_t = oz + t * dz
+        # descend while the node under o + t d is not skippable: t (and so gx, gy) stay put
+        while True:
+            cl = cell * (1 << level)
+            tex = (((gx >> level) + sx) * cl - ox) * idx if idx != 0.0 else 1e30
+            tey = (((gy >> level) + sy) * cl - oy) * idy if idy != 0.0 else 1e30
+            t_exit = min(tex, tey, t1)
+            if slot < 0:
+                break
+            z_low = min(z_t, oz + t_exit * dz)
+            if z_low > mips[slot, offs[level] + ((gy & mask) >> level) * (T >> level) + ((gx & mask) >> level)]:
+                break
+            if level == 0:
                 j = gx & mask
                 i = gy & mask
                 th = _cell_hit(ox, oy, oz, dx, dy, dz, t, t_exit, gx * cell, gy * cell, cell, heights[slot, i, j],
                                heights[slot, i, j + 1], heights[slot, i + 1, j], heights[slot, i + 1, j + 1])
                 if th >= 0.0:
                     return th
+                break
+            level -= 1
         t = t_exit + eps
         gx_old = gx
         gy_old = gy
@@ -245,7 +260,7 @@ def march(ox, oy, oz, dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips
     return -1.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _node_max(nx, ny, level, lut, tx0, ty0, mips, offs, T, LT):
     """Max-mip value of global node (nx, ny) at ``level``; -1e30 where no tile is resident."""
     shift = LT - level
@@ -260,7 +275,7 @@ def _node_max(nx, ny, level, lut, tx0, ty0, mips, offs, T, LT):
     return mips[s, offs[level] + (ny & (side - 1)) * side + (nx & (side - 1))]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, error_model="numpy")
 def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, offs, T, LT, cell):
     """How far a cone of rays (apex o, unit axis a, half-angle atan(tan_theta)) is provably clear.
 
@@ -317,7 +332,7 @@ def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, off
     return s, level
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _caustic(x, y, depth_below_surface, time, strength, seed):
     if strength <= 0.0:
         return 0.0
@@ -330,14 +345,14 @@ def _caustic(x, y, depth_below_surface, time, strength, seed):
     return 2.0 * strength * ra4 * ra4 * math.exp(-0.12 * depth_below_surface)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _gauss(seed, frame, u, v, c):
     # sum of two 16-bit uniforms from one hash, scaled to unit variance: cheap, deterministic
     h = hash_u32(u * 3 + c, v, seed * 7919 + frame)
     return ((h & 0xFFFF) + (h >> 16) - 65535.0) * (2.449489742783178 / 65536.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _fish_hit(f, ox, oy, oz, dx, dy, dz):
     """Nearest positive t where the ray meets fish ellipsoid f (row of the fish table), or -1."""
     px = ox - f[0]
@@ -363,7 +378,7 @@ def _fish_hit(f, ox, oy, oz, dx, dy, dz):
     return t if t > 1e-6 else -1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _marker_at(x, y, markers, bits, half_plate):
     """(index, is_black) of the marker plate under (x, y), or (-1, False)."""
     for m in range(markers.shape[0]):
@@ -389,7 +404,7 @@ def _marker_at(x, y, markers, bits, half_plate):
 BLOCK = 8  # pixels per side of the blocks that share a cone pre-pass
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, mips, offs, T, cell, zmin, zmax,
                  opt, fish, fish_box, markers, marker_bits, half_plate, tape, seed, time, frame,
                  out_rgb, out_depth, out_label):
@@ -446,6 +461,15 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
             cone_s[bv, bu], cone_level[bv, bu] = cone_start(o[0], o[1], o[2], wx, wy, wz, math.tan(theta), vis, lut,
                                                            tx0, ty0, mips, offs, T, LT, cell)
     surf = opt[_SURF]
+    # the optics as scalars: loads from opt inside the pixel loop would be repeated after every
+    # store to the output images (numba cannot tell LLVM that the arrays do not alias)
+    beta_r, beta_g, beta_b = opt[_BETA], opt[_BETA + 1], opt[_BETA + 2]
+    back_r, back_g, back_b = opt[_BACK], opt[_BACK + 1], opt[_BACK + 2]
+    sun_x, sun_y, sun_z = opt[_SUN], opt[_SUN + 1], opt[_SUN + 2]
+    ambient = opt[_AMB]
+    caustics = opt[_CAUS]
+    sigma = opt[_NOISE]
+    gain_r, gain_g, gain_b = opt[_GAIN], opt[_GAIN + 1], opt[_GAIN + 2]
     # per row, the fish whose screen box spans it
     F = fish.shape[0]
     row_fish = np.empty((H, max(F, 1)), np.int64)
@@ -454,14 +478,28 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
         for v in range(max(0, fish_box[f, 1]), min(H - 1, fish_box[f, 3]) + 1):
             row_fish[v, row_nfish[v]] = f
             row_nfish[v] += 1
-    # one box around all marker plates: most hits need not look at the markers at all
+    # one box around all marker plates, and over it a grid of cells one half-plate wide holding
+    # the plate that may reach into each (-1 none, -2 several): a seabed hit inside the box tests
+    # at most that one plate instead of all of them
     mk_box = np.array([1e30, -1e30, 1e30, -1e30])
-    for m in range(markers.shape[0]):
-        r = 1.5 * half_plate
-        mk_box[0] = min(mk_box[0], markers[m, 1] - r)
-        mk_box[1] = max(mk_box[1], markers[m, 1] + r)
-        mk_box[2] = min(mk_box[2], markers[m, 2] - r)
-        mk_box[3] = max(mk_box[3], markers[m, 2] + r)
+    reach = 1.5 * half_plate  # > the plate's half-diagonal, the radius _marker_at tests first
+    M = markers.shape[0]
+    for m in range(M):
+        mk_box[0] = min(mk_box[0], markers[m, 1] - reach)
+        mk_box[1] = max(mk_box[1], markers[m, 1] + reach)
+        mk_box[2] = min(mk_box[2], markers[m, 2] - reach)
+        mk_box[3] = max(mk_box[3], markers[m, 2] + reach)
+    mk_nx = int((mk_box[1] - mk_box[0]) / half_plate) + 1 if M > 0 else 1
+    mk_ny = int((mk_box[3] - mk_box[2]) / half_plate) + 1 if M > 0 else 1
+    mk_grid = np.full((mk_ny, mk_nx), -1, np.int64)
+    for m in range(M):
+        cx0 = int((markers[m, 1] - reach - mk_box[0]) / half_plate)
+        cx1 = min(mk_nx - 1, int((markers[m, 1] + reach - mk_box[0]) / half_plate))
+        cy0 = int((markers[m, 2] - reach - mk_box[2]) / half_plate)
+        cy1 = min(mk_ny - 1, int((markers[m, 2] + reach - mk_box[2]) / half_plate))
+        for cy in range(max(0, cy0), cy1 + 1):
+            for cx in range(max(0, cx0), cx1 + 1):
+                mk_grid[cy, cx] = m if mk_grid[cy, cx] == -1 else -2
     half_rows = (H + 1) // 2
     for row in prange(H):
         v = 2 * row if row < half_rows else 2 * (row - half_rows) + 1
@@ -485,9 +523,9 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                 if tf > 0.0 and tf < tmax and (t < 0.0 or tf < t):
                     t = tf
                     fi = f
-            wr = opt[_BACK] * (0.75 + 0.5 * max(0.0, dz / norm))
-            wg = opt[_BACK + 1] * (0.75 + 0.5 * max(0.0, dz / norm))
-            wb = opt[_BACK + 2] * (0.75 + 0.5 * max(0.0, dz / norm))
+            wr = back_r * (0.75 + 0.5 * max(0.0, dz / norm))
+            wg = back_g * (0.75 + 0.5 * max(0.0, dz / norm))
+            wb = back_b * (0.75 + 0.5 * max(0.0, dz / norm))
             if t < 0.0:
                 r, g, b = wr, wg, wb
                 out_depth[v, u] = 0.0
@@ -521,7 +559,7 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                     label = C.FISH
                     caus = 0.0
                 else:
-                    s, j, i, fx, fy = _lookup(px, py, lut, tx0, ty0, T, cell)
+                    s, j, i, fx, fy = _lookup(px, py, lut, tx0, ty0, LT, cell)
                     jn = j + (1 if fx >= 0.5 else 0)
                     i_n = i + (1 if fy >= 0.5 else 0)
                     label = classes[s, i_n, jn]
@@ -544,7 +582,12 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                         ab *= k
                     mi, black = -1, False
                     if mk_box[0] <= px <= mk_box[1] and mk_box[2] <= py <= mk_box[3]:
-                        mi, black = _marker_at(px, py, markers, marker_bits, half_plate)
+                        g = mk_grid[min(mk_ny - 1, int((py - mk_box[2]) / half_plate)),
+                                    min(mk_nx - 1, int((px - mk_box[0]) / half_plate))]
+                        if g == -2:
+                            mi, black = _marker_at(px, py, markers, marker_bits, half_plate)
+                        elif g >= 0:
+                            mi, black = _marker_at(px, py, markers[g:g + 1], marker_bits[g:g + 1], half_plate)
                     if mi >= 0:
                         label = C.TRANSECT_TOOLS
                         ar = ag = ab = 0.04 if black else 0.85
@@ -562,29 +605,28 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                     nx = -(w00 * grad[s, i, j, 0] + w01 * grad[s, i, j + 1, 0] + w10 * grad[s, i + 1, j, 0] + w11 * grad[s, i + 1, j + 1, 0])
                     ny = -(w00 * grad[s, i, j, 1] + w01 * grad[s, i, j + 1, 1] + w10 * grad[s, i + 1, j, 1] + w11 * grad[s, i + 1, j + 1, 1])
                     nz = 1.0
-                    caus = _caustic(px, py, surf - pz, time, opt[_CAUS], seed)
+                    caus = _caustic(px, py, surf - pz, time, caustics, seed)
                 nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-                ndl = max(0.0, (nx * opt[_SUN] + ny * opt[_SUN + 1] + nz * opt[_SUN + 2]) / nn)
-                light = (opt[_AMB] + (1.0 - opt[_AMB]) * ndl * (1.0 + caus)) * occ
+                ndl = max(0.0, (nx * sun_x + ny * sun_y + nz * sun_z) / nn)
+                light = (ambient + (1.0 - ambient) * ndl * (1.0 + caus)) * occ
                 dist = t * norm
                 down = max(0.0, surf - pz)
                 # sunlight down to the point (E), then the view path: one exp for both is exp(-b(d+z))
-                tr = math.exp(-opt[_BETA] * dist)
-                tg = math.exp(-opt[_BETA + 1] * dist)
-                tb = math.exp(-opt[_BETA + 2] * dist)
-                r = ar * light * math.exp(-opt[_BETA] * (down + dist)) + wr * (1.0 - tr)
-                g = ag * light * math.exp(-opt[_BETA + 1] * (down + dist)) + wg * (1.0 - tg)
-                b = ab * light * math.exp(-opt[_BETA + 2] * (down + dist)) + wb * (1.0 - tb)
+                tr = math.exp(-beta_r * dist)
+                tg = math.exp(-beta_g * dist)
+                tb = math.exp(-beta_b * dist)
+                r = ar * light * math.exp(-beta_r * (down + dist)) + wr * (1.0 - tr)
+                g = ag * light * math.exp(-beta_g * (down + dist)) + wg * (1.0 - tg)
+                b = ab * light * math.exp(-beta_b * (down + dist)) + wb * (1.0 - tb)
                 fade = smoothstep(0.7 * vis, vis, dist)
                 r += (wr - r) * fade
                 g += (wg - g) * fade
                 b += (wb - b) * fade
                 out_depth[v, u] = t
                 out_label[v, u] = C.BACKGROUND if fade > 0.5 else label
-            sigma = opt[_NOISE]
-            r *= opt[_GAIN]
-            g *= opt[_GAIN + 1]
-            b *= opt[_GAIN + 2]
+            r *= gain_r
+            g *= gain_g
+            b *= gain_b
             if sigma > 0.0:
                 # read noise plus a little shot noise
                 r += (sigma + 0.02 * math.sqrt(max(r, 0.0))) * _gauss(seed, frame, u, v, 0)
