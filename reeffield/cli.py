@@ -7,6 +7,8 @@ Every user-facing failure is a :class:`~reeffield.errors.ReeffieldError`; it bec
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -40,17 +42,69 @@ def main(
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(name)s: %(message)s")
 
 
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived (kill, a closed terminal, a laptop shutting down): unwind like
+    Ctrl-C, so every atomic writer removes its temporary file or folder on the way out."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+_terminating: list[int] = []  # the signal that asked this command to stop, until it unwinds
+
+
+def _terminate(signum, frame) -> None:
+    # Python runs the handler between any two bytecodes, also inside callbacks from compiled code
+    # (numba, onnxruntime) that cannot pass an exception on. So the first signal only asks; the
+    # next progress update raises (see stop_if_terminated). A second signal raises at once.
+    if _terminating:
+        raise Terminated(signum)
+    _terminating.append(signum)
+
+
+def stop_if_terminated() -> None:
+    """Raise Terminated if SIGTERM or SIGHUP arrived; called at safe points (progress updates)."""
+    if _terminating:
+        raise Terminated(_terminating[0])
+
+
 @contextmanager
-def user_errors():
-    """Turn a ReeffieldError into one red line and exit 1; Ctrl-C into exit 130."""
+def _unwind_on_termination():
+    """While a command runs, SIGTERM and SIGHUP stop it at the next progress update instead of
+    killing the process where it stands (which would leave .partial outputs behind). Only the
+    main thread can set signal handlers; elsewhere (an embedding program) nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    wanted = [signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    _terminating.clear()
+    previous = {sig: signal.signal(sig, _terminate) for sig in wanted}
     try:
         yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        _terminating.clear()
+
+
+@contextmanager
+def user_errors():
+    """Turn a ReeffieldError into one red line and exit 1; Ctrl-C into exit 130; SIGTERM or
+    SIGHUP into exit 128 + the signal number, after the partial outputs are removed."""
+    try:
+        with _unwind_on_termination():
+            yield
     except ReeffieldError as e:
         console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
     except KeyboardInterrupt:
         console.print("[bold red]interrupted[/] — nothing was written", highlight=False)
         raise typer.Exit(130) from None
+    except Terminated as t:
+        name = signal.Signals(t.signum).name
+        console.print(f"[bold red]terminated[/] ({name}) — nothing was written", highlight=False)
+        raise typer.Exit(128 + t.signum) from None
 
 
 @contextmanager
@@ -64,6 +118,7 @@ def progress_bars():
     tasks: dict[str, int] = {}
 
     def update(stage: str, done: int, total: int | None) -> None:
+        stop_if_terminated()
         if not tasks:
             bar.start()
         if stage not in tasks:

@@ -219,7 +219,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     # so memory does not grow with the length of the dive
     trajectory: list[tuple[float, np.ndarray]] = []
     skipped_empty = 0
-    stream = estimator.run(frames())
+    frame_stream = frames()
+    stream = estimator.run(frame_stream)
     try:
         while True:
             # the frame generator decodes inside next(): book that time to decode, not depth_pose
@@ -278,9 +279,12 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         writer.abort()
         raise
     finally:
-        # stop the decoder first (closing the stream releases the frame generator, whose end
-        # stops its thread), so nothing is submitted to the worker while it shuts down
+        # stop the decoder first, so nothing is submitted to the worker while it shuts down. The
+        # frame generator is closed itself: an error (or Ctrl-C, SIGTERM) raised inside the
+        # estimator ends that generator without closing the one it reads, and the traceback keeps
+        # it, and the decoder thread, alive
         stream.close()
+        frame_stream.close()
         seg_worker.shutdown(wait=True, cancel_futures=True)
     with timer("ortho"):
         cell = cfg.ortho.cell_m if metric else float(np.median(depths_seen)) * cfg.ortho.cell_per_depth

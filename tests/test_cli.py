@@ -27,6 +27,28 @@ def test_importing_reeffield_never_imports_torch():
     assert out.stdout.strip() == "False"
 
 
+def test_sigterm_asks_first_and_stops_at_the_next_safe_point():
+    """The first SIGTERM only asks (Python may run the handler inside a callback from compiled
+    code, which cannot pass an exception on); the next progress update raises; a second signal
+    raises at once. Outside a command the process's own handler is back."""
+    import signal
+
+    from reeffield import cli
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(cli.Terminated):
+        with cli._unwind_on_termination():
+            os.kill(os.getpid(), signal.SIGTERM)
+            cli.stop_if_terminated()
+    assert signal.getsignal(signal.SIGTERM) == before
+    with cli._unwind_on_termination():
+        cli.stop_if_terminated()  # nothing asked: nothing raised
+        os.kill(os.getpid(), signal.SIGTERM)
+        with pytest.raises(cli.Terminated):
+            os.kill(os.getpid(), signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) == before
+
+
 def _one_error_line(result, *needles):
     assert result.exit_code == 1, result.output
     lines = [ln for ln in result.output.splitlines() if ln.strip()]

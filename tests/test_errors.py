@@ -184,6 +184,61 @@ def test_a_failing_segmentation_worker_stops_the_map_cleanly(kit, tmp_path, monk
     assert alive == [], alive
 
 
+def test_sigterm_during_a_map_unwinds_like_ctrl_c(kit, tmp_path, monkeypatch):
+    """kill (SIGTERM) arriving mid-map, here from the segmentation worker thread: exit 143, one
+    line, no partial output, no thread left, and the handler the process had is back."""
+    import os
+    import signal
+    import threading
+
+    from reeffield.segment import Segmenter
+
+    real = Segmenter.__call__
+    calls = []
+
+    def killed(self, canvas, out_size):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(self, canvas, out_size)
+
+    monkeypatch.setattr(Segmenter, "__call__", killed)
+    before = signal.getsignal(signal.SIGTERM)
+    r = _map(kit, kit["video"], tmp_path / "reef.ply", "--rate", "10", "--no-refine")
+    assert r.exit_code == 128 + signal.SIGTERM, r.output
+    assert "terminated (SIGTERM) — nothing was written" in r.output and "Traceback" not in r.output, r.output
+    _nothing_written(tmp_path, [])
+    assert signal.getsignal(signal.SIGTERM) == before
+    alive = [t.name for t in threading.enumerate() if t.name.startswith(("reeffield-segment", "reeffield-decode"))]
+    assert alive == [], alive
+
+
+def test_sigterm_to_synth_leaves_no_partial_folder(tmp_path):
+    """A real process killed while it renders: its .partial folder goes with it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "dive"
+    proc = subprocess.Popen([sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out), "--size", "64x48",
+                             "--duration", "600", "--codec", "mp4v"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob(".dive.*.partial")) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert list(tmp_path.glob(".dive.*.partial")), "synth never started writing"
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "terminated (SIGTERM)" in err, err
+    _nothing_written(tmp_path, [])
+
+
 def test_chapters_play_as_one_dive(kit, tmp_path):
     r = runner.invoke(app, ["map", str(kit["video"]), str(kit["video"]), "--out", str(tmp_path / "reef.ply"),
                             "--camera", str(kit["camera"]), "--depth-model", str(kit["dp"]),
