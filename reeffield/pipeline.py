@@ -280,9 +280,9 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         raise
     finally:
         # stop the decoder first, so nothing is submitted to the worker while it shuts down. The
-        # frame generator is closed itself: an error (or Ctrl-C, SIGTERM) raised inside the
-        # estimator ends that generator without closing the one it reads, and the traceback keeps
-        # it, and the decoder thread, alive
+        # frame generator is closed here too, not only through the stream: Ctrl-C raises wherever
+        # the main thread is, and from some places it ends the stream without closing the frame
+        # generator, which then kept the decoder thread running (test_a_signal_during_a_map_unwinds_it)
         stream.close()
         frame_stream.close()
         seg_worker.shutdown(wait=True, cancel_futures=True)

@@ -184,31 +184,36 @@ def test_a_failing_segmentation_worker_stops_the_map_cleanly(kit, tmp_path, monk
     assert alive == [], alive
 
 
-def test_sigterm_during_a_map_unwinds_like_ctrl_c(kit, tmp_path, monkeypatch):
-    """kill (SIGTERM) arriving mid-map, here from the segmentation worker thread: exit 143, one
-    line, no partial output, no thread left, and the handler the process had is back."""
+@pytest.mark.parametrize("signame, code, line", [("SIGTERM", 143, "terminated (SIGTERM) — nothing was written"),
+                                                 ("SIGINT", 130, "interrupted — nothing was written")])
+def test_a_signal_during_a_map_unwinds_it(kit, tmp_path, monkeypatch, signame, code, line):
+    """kill (SIGTERM) or Ctrl-C (SIGINT) arriving mid-map, here from the segmentation worker
+    thread: the right exit code, one line, no partial output, no thread left, and the handler the
+    process had is back. Ctrl-C raises wherever the main thread happens to be (often inside the
+    depth/pose estimator, whose generator then ends without closing the frames it reads)."""
     import os
     import signal
     import threading
 
     from reeffield.segment import Segmenter
 
+    sig = getattr(signal, signame)
     real = Segmenter.__call__
     calls = []
 
     def killed(self, canvas, out_size):
         calls.append(1)
         if len(calls) == 3:
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), sig)
         return real(self, canvas, out_size)
 
     monkeypatch.setattr(Segmenter, "__call__", killed)
-    before = signal.getsignal(signal.SIGTERM)
+    before = signal.getsignal(sig)
     r = _map(kit, kit["video"], tmp_path / "reef.ply", "--rate", "10", "--no-refine")
-    assert r.exit_code == 128 + signal.SIGTERM, r.output
-    assert "terminated (SIGTERM) — nothing was written" in r.output and "Traceback" not in r.output, r.output
+    assert r.exit_code == code, r.output
+    assert line in r.output and "Traceback" not in r.output, r.output
     _nothing_written(tmp_path, [])
-    assert signal.getsignal(signal.SIGTERM) == before
+    assert signal.getsignal(sig) == before
     alive = [t.name for t in threading.enumerate() if t.name.startswith(("reeffield-segment", "reeffield-decode"))]
     assert alive == [], alive
 
