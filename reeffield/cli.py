@@ -54,32 +54,39 @@ class Terminated(BaseException):
 _terminating: list[int] = []  # the signal that asked this command to stop, until it unwinds
 
 
-def _terminate(signum, frame) -> None:
+def _stop(signum: int) -> BaseException:
+    return KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
+
+
+def _ask_to_stop(signum, frame) -> None:
     # Python runs the handler between any two bytecodes, also inside callbacks from compiled code
-    # (numba, onnxruntime) that cannot pass an exception on. So the first signal only asks; the
-    # next progress update raises (see stop_if_terminated). A second signal raises at once.
+    # (numba, onnxruntime) that cannot pass an exception on: raised there, Ctrl-C became a
+    # SystemError with a traceback. So the first signal only asks, and the next progress update
+    # raises (stop_if_terminated); a second signal raises at once.
     if _terminating:
-        raise Terminated(signum)
+        raise _stop(signum)
     _terminating.append(signum)
 
 
 def stop_if_terminated() -> None:
-    """Raise Terminated if SIGTERM or SIGHUP arrived; called at safe points (progress updates)."""
+    """Raise KeyboardInterrupt (Ctrl-C) or Terminated (SIGTERM, SIGHUP) if one arrived; called at
+    safe points (progress updates)."""
     if _terminating:
-        raise Terminated(_terminating[0])
+        raise _stop(_terminating[0])
 
 
 @contextmanager
 def _unwind_on_termination():
-    """While a command runs, SIGTERM and SIGHUP stop it at the next progress update instead of
-    killing the process where it stands (which would leave .partial outputs behind). Only the
-    main thread can set signal handlers; elsewhere (an embedding program) nothing changes."""
+    """While a command runs, Ctrl-C, SIGTERM and SIGHUP stop it at the next progress update (every
+    frame of synth and map) instead of wherever Python happens to be, or, for SIGTERM and SIGHUP,
+    instead of killing the process where it stands (which would leave .partial outputs behind).
+    Only the main thread can set signal handlers; elsewhere (an embedding program) nothing changes."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    wanted = [signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    wanted = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
     _terminating.clear()
-    previous = {sig: signal.signal(sig, _terminate) for sig in wanted}
+    previous = {sig: signal.signal(sig, _ask_to_stop) for sig in wanted}
     try:
         yield
     finally:
@@ -91,7 +98,7 @@ def _unwind_on_termination():
 @contextmanager
 def user_errors():
     """Turn a ReeffieldError into one red line and exit 1; Ctrl-C into exit 130; SIGTERM or
-    SIGHUP into exit 128 + the signal number, after the partial outputs are removed."""
+    SIGHUP into exit 128 + the signal number; each after the partial outputs are removed."""
     try:
         with _unwind_on_termination():
             yield

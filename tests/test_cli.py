@@ -27,8 +27,8 @@ def test_importing_reeffield_never_imports_torch():
     assert out.stdout.strip() == "False"
 
 
-def test_sigterm_asks_first_and_stops_at_the_next_safe_point():
-    """The first SIGTERM only asks (Python may run the handler inside a callback from compiled
+def test_a_signal_asks_first_and_stops_at_the_next_safe_point():
+    """The first SIGTERM (or Ctrl-C) only asks (Python may run the handler inside a callback from compiled
     code, which cannot pass an exception on); the next progress update raises; a second signal
     raises at once. Outside a command the process's own handler is back."""
     import signal
@@ -47,6 +47,11 @@ def test_sigterm_asks_first_and_stops_at_the_next_safe_point():
         with pytest.raises(cli.Terminated):
             os.kill(os.getpid(), signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) == before
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C the same way, as the KeyboardInterrupt it was
+        with cli._unwind_on_termination():
+            os.kill(os.getpid(), signal.SIGINT)
+            cli.stop_if_terminated()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 def _one_error_line(result, *needles):
