@@ -52,6 +52,7 @@ class Terminated(BaseException):
 
 
 _terminating: list[int] = []  # the signal that asked this command to stop, until it unwinds
+_progress_shown: list[bool] = []  # non-empty while a command reports progress (synth, map)
 
 
 def _stop(signum: int) -> BaseException:
@@ -62,8 +63,9 @@ def _ask_to_stop(signum, frame) -> None:
     # Python runs the handler between any two bytecodes, also inside callbacks from compiled code
     # (numba, onnxruntime) that cannot pass an exception on: raised there, Ctrl-C became a
     # SystemError with a traceback. So the first signal only asks, and the next progress update
-    # raises (stop_if_terminated); a second signal raises at once.
-    if _terminating:
+    # raises (stop_if_terminated); a second signal raises at once. Commands without progress
+    # updates (cover, eval, ...) have no safe point to wait for: there it raises at once.
+    if _terminating or not _progress_shown:
         raise _stop(signum)
     _terminating.append(signum)
 
@@ -132,9 +134,11 @@ def progress_bars():
             tasks[stage] = bar.add_task(stage, total=total)
         bar.update(tasks[stage], completed=done, total=total)
 
+    _progress_shown.append(True)
     try:
         yield update
     finally:
+        _progress_shown.clear()
         if tasks:
             bar.stop()
 

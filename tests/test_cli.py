@@ -28,30 +28,34 @@ def test_importing_reeffield_never_imports_torch():
 
 
 def test_a_signal_asks_first_and_stops_at_the_next_safe_point():
-    """The first SIGTERM (or Ctrl-C) only asks (Python may run the handler inside a callback from compiled
-    code, which cannot pass an exception on); the next progress update raises; a second signal
-    raises at once. Outside a command the process's own handler is back."""
+    """While progress is shown, the first SIGTERM (or Ctrl-C) only asks (Python may run the handler
+    inside a callback from compiled code, which cannot pass an exception on); the next progress
+    update raises; a second signal raises at once. Without progress updates it raises at once.
+    Outside a command the process's own handler is back."""
     import signal
 
     from reeffield import cli
 
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(cli.Terminated):
-        with cli._unwind_on_termination():
+        with cli._unwind_on_termination(), cli.progress_bars():
             os.kill(os.getpid(), signal.SIGTERM)
             cli.stop_if_terminated()
     assert signal.getsignal(signal.SIGTERM) == before
-    with cli._unwind_on_termination():
+    with cli._unwind_on_termination(), cli.progress_bars():
         cli.stop_if_terminated()  # nothing asked: nothing raised
         os.kill(os.getpid(), signal.SIGTERM)
         with pytest.raises(cli.Terminated):
             os.kill(os.getpid(), signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) == before
     with pytest.raises(KeyboardInterrupt):  # Ctrl-C the same way, as the KeyboardInterrupt it was
-        with cli._unwind_on_termination():
+        with cli._unwind_on_termination(), cli.progress_bars():
             os.kill(os.getpid(), signal.SIGINT)
             cli.stop_if_terminated()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with pytest.raises(KeyboardInterrupt):  # a command without progress updates: at once
+        with cli._unwind_on_termination():
+            os.kill(os.getpid(), signal.SIGINT)
 
 
 def _one_error_line(result, *needles):
