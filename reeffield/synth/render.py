@@ -95,19 +95,10 @@ def _lookup(x, y, lut, tx0, ty0, LT, cell):
     return lut[ly, lx], ix & mask, iy & mask, gx - fx, gy - fy
 
 
-@njit(cache=True, inline="always")
-def _log2(T):
-    """log2 of a power of two."""
-    n = 0
-    while (1 << n) < T:
-        n += 1
-    return n
-
-
 @njit(cache=True, error_model="numpy")
 def height_at(x, y, lut, tx0, ty0, heights, T, cell):
     """Bilinear seabed height at (x, y); -1e9 where no tile is resident. T: nodes per tile side."""
-    s, j, i, fx, fy = _lookup(x, y, lut, tx0, ty0, _log2(T), cell)
+    s, j, i, fx, fy = _lookup(x, y, lut, tx0, ty0, int(round(math.log2(T))), cell)
     if s < 0:
         return -1e9
     h00 = heights[s, i, j]
@@ -461,15 +452,6 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
             cone_s[bv, bu], cone_level[bv, bu] = cone_start(o[0], o[1], o[2], wx, wy, wz, math.tan(theta), vis, lut,
                                                            tx0, ty0, mips, offs, T, LT, cell)
     surf = opt[_SURF]
-    # the optics as scalars: loads from opt inside the pixel loop would be repeated after every
-    # store to the output images (numba cannot tell LLVM that the arrays do not alias)
-    beta_r, beta_g, beta_b = opt[_BETA], opt[_BETA + 1], opt[_BETA + 2]
-    back_r, back_g, back_b = opt[_BACK], opt[_BACK + 1], opt[_BACK + 2]
-    sun_x, sun_y, sun_z = opt[_SUN], opt[_SUN + 1], opt[_SUN + 2]
-    ambient = opt[_AMB]
-    caustics = opt[_CAUS]
-    sigma = opt[_NOISE]
-    gain_r, gain_g, gain_b = opt[_GAIN], opt[_GAIN + 1], opt[_GAIN + 2]
     # per row, the fish whose screen box spans it
     F = fish.shape[0]
     row_fish = np.empty((H, max(F, 1)), np.int64)
@@ -523,9 +505,9 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                 if tf > 0.0 and tf < tmax and (t < 0.0 or tf < t):
                     t = tf
                     fi = f
-            wr = back_r * (0.75 + 0.5 * max(0.0, dz / norm))
-            wg = back_g * (0.75 + 0.5 * max(0.0, dz / norm))
-            wb = back_b * (0.75 + 0.5 * max(0.0, dz / norm))
+            wr = opt[_BACK] * (0.75 + 0.5 * max(0.0, dz / norm))
+            wg = opt[_BACK + 1] * (0.75 + 0.5 * max(0.0, dz / norm))
+            wb = opt[_BACK + 2] * (0.75 + 0.5 * max(0.0, dz / norm))
             if t < 0.0:
                 r, g, b = wr, wg, wb
                 out_depth[v, u] = 0.0
@@ -605,28 +587,29 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                     nx = -(w00 * grad[s, i, j, 0] + w01 * grad[s, i, j + 1, 0] + w10 * grad[s, i + 1, j, 0] + w11 * grad[s, i + 1, j + 1, 0])
                     ny = -(w00 * grad[s, i, j, 1] + w01 * grad[s, i, j + 1, 1] + w10 * grad[s, i + 1, j, 1] + w11 * grad[s, i + 1, j + 1, 1])
                     nz = 1.0
-                    caus = _caustic(px, py, surf - pz, time, caustics, seed)
+                    caus = _caustic(px, py, surf - pz, time, opt[_CAUS], seed)
                 nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-                ndl = max(0.0, (nx * sun_x + ny * sun_y + nz * sun_z) / nn)
-                light = (ambient + (1.0 - ambient) * ndl * (1.0 + caus)) * occ
+                ndl = max(0.0, (nx * opt[_SUN] + ny * opt[_SUN + 1] + nz * opt[_SUN + 2]) / nn)
+                light = (opt[_AMB] + (1.0 - opt[_AMB]) * ndl * (1.0 + caus)) * occ
                 dist = t * norm
                 down = max(0.0, surf - pz)
                 # sunlight down to the point (E), then the view path: one exp for both is exp(-b(d+z))
-                tr = math.exp(-beta_r * dist)
-                tg = math.exp(-beta_g * dist)
-                tb = math.exp(-beta_b * dist)
-                r = ar * light * math.exp(-beta_r * (down + dist)) + wr * (1.0 - tr)
-                g = ag * light * math.exp(-beta_g * (down + dist)) + wg * (1.0 - tg)
-                b = ab * light * math.exp(-beta_b * (down + dist)) + wb * (1.0 - tb)
+                tr = math.exp(-opt[_BETA] * dist)
+                tg = math.exp(-opt[_BETA + 1] * dist)
+                tb = math.exp(-opt[_BETA + 2] * dist)
+                r = ar * light * math.exp(-opt[_BETA] * (down + dist)) + wr * (1.0 - tr)
+                g = ag * light * math.exp(-opt[_BETA + 1] * (down + dist)) + wg * (1.0 - tg)
+                b = ab * light * math.exp(-opt[_BETA + 2] * (down + dist)) + wb * (1.0 - tb)
                 fade = smoothstep(0.7 * vis, vis, dist)
                 r += (wr - r) * fade
                 g += (wg - g) * fade
                 b += (wb - b) * fade
                 out_depth[v, u] = t
                 out_label[v, u] = C.BACKGROUND if fade > 0.5 else label
-            r *= gain_r
-            g *= gain_g
-            b *= gain_b
+            sigma = opt[_NOISE]
+            r *= opt[_GAIN]
+            g *= opt[_GAIN + 1]
+            b *= opt[_GAIN + 2]
             if sigma > 0.0:
                 # read noise plus a little shot noise
                 r += (sigma + 0.02 * math.sqrt(max(r, 0.0))) * _gauss(seed, frame, u, v, 0)
