@@ -82,11 +82,14 @@ def _unwind_on_termination():
     """While a command runs, Ctrl-C, SIGTERM and SIGHUP stop it at the next progress update (every
     frame of synth and map) instead of wherever Python happens to be, or, for SIGTERM and SIGHUP,
     instead of killing the process where it stands (which would leave .partial outputs behind).
-    Only the main thread can set signal handlers; elsewhere (an embedding program) nothing changes."""
+    Only the main thread can set signal handlers; elsewhere (an embedding program) nothing changes.
+    A signal the process was started ignoring stays ignored: `nohup reeffield map …` (SIGHUP) and a
+    background job of a non-interactive shell (SIGINT) must outlive the terminal they came from."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     wanted = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    wanted = [sig for sig in wanted if signal.getsignal(sig) is not signal.SIG_IGN]
     _terminating.clear()
     previous = {sig: signal.signal(sig, _ask_to_stop) for sig in wanted}
     try:

@@ -48,14 +48,38 @@ def test_a_signal_asks_first_and_stops_at_the_next_safe_point():
         with pytest.raises(cli.Terminated):
             os.kill(os.getpid(), signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) == before
-    with pytest.raises(KeyboardInterrupt):  # Ctrl-C the same way, as the KeyboardInterrupt it was
+    # Ctrl-C as in an interactive shell, whatever this test run was started with (a background job
+    # of a non-interactive shell starts with SIGINT ignored)
+    started_with = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):  # Ctrl-C the same way, as the KeyboardInterrupt it was
+            with cli._unwind_on_termination(), cli.progress_bars():
+                os.kill(os.getpid(), signal.SIGINT)
+                cli.stop_if_terminated()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        with pytest.raises(KeyboardInterrupt):  # a command without progress updates: at once
+            with cli._unwind_on_termination():
+                os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, started_with)
+
+
+def test_signals_the_process_was_started_ignoring_stay_ignored():
+    """`nohup reeffield map …` ignores SIGHUP: closing the terminal must not stop the map."""
+    import signal
+
+    from reeffield import cli
+
+    started_with = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
         with cli._unwind_on_termination(), cli.progress_bars():
-            os.kill(os.getpid(), signal.SIGINT)
-            cli.stop_if_terminated()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    with pytest.raises(KeyboardInterrupt):  # a command without progress updates: at once
-        with cli._unwind_on_termination():
-            os.kill(os.getpid(), signal.SIGINT)
+            assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGHUP)
+            cli.stop_if_terminated()  # nothing was asked
+            assert signal.getsignal(signal.SIGTERM) is cli._ask_to_stop  # the others are still handled
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, started_with)
 
 
 def _one_error_line(result, *needles):
