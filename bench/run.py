@@ -20,8 +20,9 @@ SECTIONS = {
     "scale": ["-m", "bench.map_bench", "--scale"],
     "colmap": ["-m", "bench.colmap_bench"],
     "cover": ["-m", "bench.cover_bench"],
+    "cover_sources": ["-m", "bench.cover_sources"],
 }
-ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "cover", "accuracy"]
+ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "cover", "cover_sources", "accuracy"]
 
 
 def assemble() -> Path:

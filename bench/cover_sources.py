@@ -1,0 +1,212 @@
+"""Where a map's cover error comes from: the segmentation network or the depth-pose network.
+
+    python -m bench.cover_sources                          # the validation dives; writes bench/results/cover_sources.md
+    python -m bench.cover_sources --dives D [D ...] --no-write
+
+Per dive, the corridor cover (5 cm ortho grid, the balanced preset's vote fraction, against
+gt/cover.csv; worst error over the classes with >= 5% true cover) of four clouds, each fused by the
+map's own Fuser and voted by its own ortho code, that differ in where depth, poses and labels come from:
+
+- truth: GT depth, GT poses and GT labels at every GT frame (the fusion and ortho path alone);
+- segmentation: the same GT geometry, labels from the shipped segment network (the runtime's tiling
+  and flip averaging);
+- geometry: the shipped depth-pose network's depth, poses and uncertainty on the frames `reeffield map
+  --preset balanced` fuses, labels from the GT frame nearest each keyframe (the validation dives have
+  GT on every 3rd frame: at most one video frame away, reported);
+- map: both networks, as `reeffield map --preset balanced` fuses them.
+
+The network clouds are moved into the truth by the Sim(3) of the camera poses (reeffield.evaluate.align),
+as bench.cover_bench does. A column near "map" says that source alone explains the map's error.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from reeffield import classes as C
+from reeffield import metrics as M
+from reeffield.camera import FrameAdapter
+from reeffield.config import preset
+from reeffield.depthpose import DepthPoseEstimator
+from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth
+from reeffield.io.cover_csv import read_cover
+from reeffield.models import create_session, resolve
+from reeffield.pipeline import Fuser, fusion_mask, load_camera
+from reeffield.segment import Segmenter
+from reeffield.tsdf import Points
+from reeffield.video import Dive
+
+from .colmap_bench import MAJOR_PERCENT
+from .common import write_section
+
+VAL_DIVES = [Path("data/synth/val_camera") / f"dive{s}" for s in (2100, 2101)]
+SOURCES = ("truth", "segmentation", "geometry", "map")
+
+
+class Runtime:
+    """The balanced preset's networks, sessions and frame adapters for one video size."""
+
+    def __init__(self, video: Dive):
+        self.cfg = preset("balanced")
+        cfg = self.cfg
+        self.dp = resolve(cfg.depth.model, "depthpose")
+        self.seg_info = resolve(cfg.segment.model, "segment")
+        # one network at a time here (the map runs them side by side, a core each)
+        self.dp_sess = create_session(self.dp, "cpu", 2)
+        seg_sess = create_session(self.seg_info, "cpu", 2)
+        camera = load_camera(cfg.video.camera, video.width, video.height)
+        self.camera = camera
+        self.depth_adapter = FrameAdapter(camera, self.dp.input_size)
+        self.K = self.depth_adapter.camera.K
+        self.segmenter = Segmenter(self.seg_info, seg_sess, (video.width, video.height), cfg.segment.patch,
+                                   cfg.segment.overlap, flip=cfg.segment.flip)
+        self.seg_adapter = FrameAdapter(camera, self.segmenter.canvas_size)
+        self.in_cloud = self.seg_info.classes.lut("in_point_cloud")
+        # GT maps (distorted, full size) straight into the depth network's rectified image
+        self.maps = camera.rectify_maps(self.depth_adapter.camera)
+
+    def segment(self, rgb_full: np.ndarray):
+        return self.segmenter(self.seg_adapter(rgb_full), self.dp.input_size)
+
+    def gt(self, dive: Path, k: int, what: str) -> np.ndarray:
+        name = f"gt/depth/{k:06d}.tiff" if what == "depth" else f"gt/labels/{k:06d}.png"
+        img = cv2.imread(str(dive / name), cv2.IMREAD_UNCHANGED)
+        return cv2.remap(img, *self.maps, cv2.INTER_NEAREST)
+
+
+def cover_error(points: Points, truth, drop_uncertain: float, top_fraction: float, sim=None) -> tuple[str, float]:
+    """(worst major class, its error in points) of a cloud, after the map's final drop of the most
+    uncertain points, moved into the truth by ``sim`` (None: already there)."""
+    keep = np.ones(len(points), bool)
+    if drop_uncertain > 0 and len(points):
+        keep = points.uncertainty <= np.quantile(points.uncertainty, 1.0 - drop_uncertain)
+    xyz = points.xyz[keep].astype(np.float64)
+    if sim is not None:
+        xyz = apply_sim3(xyz, sim)
+    est = corridor_cover(lambda: [(xyz, points.rgb[keep], points.label[keep])], truth, 0.05, C.CORALSCAPES,
+                         top_fraction)
+    true = {r.id: r.percent for r in read_cover(truth["dir"] / "gt/cover.csv")[0]}
+    errs = M.cover_error(est, true)
+    major = {c: e for c, e in errs.items() if true.get(c, 0.0) >= MAJOR_PERCENT}
+    worst = max(major, key=major.get)
+    return C.CORALSCAPES.by_id(worst).name, major[worst]
+
+
+def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
+    """Clouds of GT depth and poses at every GT frame, with GT labels and with the network's."""
+    cfg = rt.cfg
+    parts = {"truth": [], "segmentation": []}
+    fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in parts}
+    step = truth["scene"]["spec"]["gt_every"]
+    video = Dive.open([dive / "dive.mp4"])
+    for f in video.frames(step):
+        depth = rt.gt(dive, f.index, "depth").astype(np.float32)
+        gt_labels = rt.gt(dive, f.index, "labels")
+        rgb = rt.depth_adapter(f.rgb)
+        T = truth["poses"][f.index]
+        seg = rt.segment(f.rgb)
+        for name, labels, prob in (("truth", gt_labels, np.ones_like(depth)), ("segmentation", seg.labels, seg.prob)):
+            valid = (depth > 0) & rt.in_cloud[labels]
+            if valid.any():  # the map's far-pixel rule, on the true depth
+                valid &= depth < cfg.depth.max_depth_factor * float(np.median(depth[valid]))
+            fusers[name].add(depth, rgb, labels, prob, np.zeros_like(depth), rt.K, T, valid)
+    for fu in fusers.values():
+        fu.close()
+    return {k: Points.concat(v) for k, v in parts.items()}
+
+
+def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points], tuple, int]:
+    """Clouds of the depth-pose network on the balanced preset's frames, with GT labels (nearest GT
+    frame) and with the network's; the Sim(3) that moves them into the truth; and how many video
+    frames at most the GT labels were away from their keyframe."""
+    cfg = rt.cfg
+    video = Dive.open([dive / "dive.mp4"])
+    step = max(1, int(round(video.fps / cfg.depth.rate_fps)))
+    gt_every = truth["scene"]["spec"]["gt_every"]
+    n_frames = len(truth["times"])
+    estimator = DepthPoseEstimator(rt.dp, rt.dp_sess, cfg.depth.stride, K=rt.K, refine=cfg.depth.refine)
+
+    offsets = [0]
+
+    def frames():
+        for n, f in enumerate(video.frames(step)):
+            payload = None
+            if n % cfg.segment.every == 0:
+                k = min(int(round(f.index / gt_every)) * gt_every, (n_frames - 1) // gt_every * gt_every)
+                offsets.append(abs(f.index - k))
+                payload = (rt.gt(dive, k, "labels"), rt.segment(f.rgb))
+            yield f.index, f.t, rt.depth_adapter(f.rgb), payload
+
+    parts = {"geometry": [], "map": []}
+    fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in parts}
+    times, poses = [], []
+    for df in estimator.run(frames()):
+        times.append(df.t)
+        poses.append(df.T_world_cam)
+        if df.payload is None:
+            continue
+        gt_labels, seg = df.payload
+        for name, labels, prob in (("geometry", gt_labels, np.ones_like(df.depth)), ("map", seg.labels, seg.prob)):
+            valid = fusion_mask(df, labels, rt.in_cloud, cfg)
+            if valid.any():
+                fusers[name].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid)
+    for fu in fusers.values():
+        fu.close()
+    _, sim, _, _ = align(np.array(times), np.stack(poses), truth)
+    return {k: Points.concat(v) for k, v in parts.items()}, sim, max(offsets)
+
+
+def measure(dive: Path) -> dict:
+    truth = load_truth(dive)
+    rt = Runtime(Dive.open([dive / "dive.mp4"]))
+    top, drop = rt.cfg.ortho.top_fraction, rt.cfg.fusion.drop_uncertain_points
+    out = {}
+    for name, pts in gt_geometry(dive, truth, rt).items():
+        out[name] = cover_error(pts, truth, 0.0, top)
+    clouds, sim, offset = network_geometry(dive, truth, rt)
+    for name, pts in clouds.items():
+        out[name] = cover_error(pts, truth, drop, top, sim)
+    out["offset"] = offset
+    return out
+
+
+def table(rows: list[tuple[str, dict]]) -> str:
+    lines = ["| dive | " + " | ".join(SOURCES) + " | GT labels' distance from the keyframes |",
+             "|---|" + "---|" * (len(SOURCES) + 1)]
+    for dive, r in rows:
+        lines.append(f"| {dive} | " + " | ".join(f"{r[s][1]:.1f} pp ({r[s][0]})" for s in SOURCES) +
+                     f" | <= {r['offset']} video frames |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dives", nargs="+", type=Path, default=VAL_DIVES)
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    args = ap.parse_args()
+    rows = []
+    for dive in args.dives:
+        if not (dive / "scene.json").exists():
+            raise SystemExit(f"error: {dive} is not a rendered dive — make it with `python -m export.make_dataset "
+                             "--camera-val` (or give --dives)")
+        rows.append((dive.name, measure(dive)))
+        print(table(rows[-1:]), flush=True)
+    body = table(rows)
+    if args.no_write:
+        return
+    text = (f"The worst major-class cover error (classes with >= {MAJOR_PERCENT:g}% true cover; issue goal 5 "
+            "points) of four clouds fused and voted by the map's own code: truth = GT depth, poses and labels; "
+            "segmentation = GT depth and poses, the shipped segment network's labels; geometry = the shipped "
+            "depth-pose network's depth and poses on the balanced preset's frames, GT labels of the GT frame "
+            "nearest each keyframe (last column); map = both networks. Where a column is close to the map's, that "
+            "source alone explains the map's error.\n\n" + body)
+    write_section("cover_sources", "Where the cover error comes from: segmentation or geometry",
+                  "python -m bench.cover_sources", text)
+
+
+if __name__ == "__main__":
+    main()
