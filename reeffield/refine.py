@@ -22,6 +22,10 @@ import cv2
 import numpy as np
 from numba import njit
 
+# a refined pose must keep in frame k+1's view at least this share of the points the pose it
+# started from kept there (see refine_pose)
+MIN_VIEW_KEPT = 0.9
+
 
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
     """Twist (v, w) -> 4x4 rigid transform."""
@@ -194,7 +198,7 @@ def _align_level(I0, I1, D0, K, T10, iters: int, max_points: int, huber: float):
 def refine_pose(gray_k: np.ndarray, gray_k1: np.ndarray, depth_k: np.ndarray, K: np.ndarray, T_k_k1: np.ndarray,
                 iters: int = 8, levels: int = 2, max_points: int = 4000, huber: float = 0.04) -> np.ndarray:
     """Refined T_cam_k <- cam_k+1. Falls back to the input if the alignment does not converge to
-    a lower photometric error."""
+    a lower photometric error, or turns more than a tenth of the points out of frame k+1's view."""
     T10 = np.linalg.inv(T_k_k1)  # aligns frame k's points into frame k+1
     pyr = [(gray_k, gray_k1, depth_k, K.astype(np.float64))]
     for _ in range(levels - 1):
@@ -206,16 +210,26 @@ def refine_pose(gray_k: np.ndarray, gray_k1: np.ndarray, depth_k: np.ndarray, K:
         pyr.append((cv2.pyrDown(I0), cv2.pyrDown(I1), cv2.resize(D0, (I0.shape[1] // 2 + I0.shape[1] % 2,
                                                                           I0.shape[0] // 2 + I0.shape[0] % 2),
                                                                  interpolation=cv2.INTER_NEAREST), Kn))
-    before = photometric_error(gray_k, gray_k1, depth_k, K, T10)
+    before, seen_before = _photometric(gray_k, gray_k1, depth_k, K, T10)
     T = T10
     for I0, I1, D0, Kl in reversed(pyr):
         T = _align_level(I0, I1, D0, Kl, T, iters, max_points, huber)
-    after = photometric_error(gray_k, gray_k1, depth_k, K, T)
-    return np.linalg.inv(T) if after <= before else T_k_k1
+    after, seen_after = _photometric(gray_k, gray_k1, depth_k, K, T)
+    # the error is a mean over the points that stay in view, so a pose that turns most of them out
+    # of the image can "win" on the few left (dive 2100 at 15 fps: a 0.1 degree step of the network
+    # refined into a 59 degree turn); such a pose is not an improvement, whatever its mean
+    keeps_view = seen_after >= MIN_VIEW_KEPT * seen_before
+    return np.linalg.inv(T) if after <= before and keeps_view else T_k_k1
 
 
 def photometric_error(I0, I1, D0, K, T10, max_points: int = 8000) -> float:
     """Mean absolute intensity difference of frame k's pixels moved into frame k+1 by T10."""
+    return _photometric(I0, I1, D0, K, T10, max_points)[0]
+
+
+def _photometric(I0, I1, D0, K, T10, max_points: int = 8000) -> tuple[float, int]:
+    """(mean absolute intensity difference, how many of the sampled pixels of frame k land inside
+    frame k+1) for frame k's pixels moved by T10; the mean is inf when fewer than 30 do."""
     W = I0.shape[1]
     idx = np.flatnonzero(D0 > 0)
     if len(idx) > max_points:
@@ -224,4 +238,4 @@ def photometric_error(I0, I1, D0, K, T10, max_points: int = 8000) -> float:
     ref = I0.ravel()[idx].astype(np.float64)
     err, n = _mean_abs_residual(P, ref, np.asarray(T10, np.float64), np.ascontiguousarray(I1, np.float32),
                                 float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
-    return float(err) if n >= 30 else float("inf")
+    return (float(err) if n >= 30 else float("inf")), int(n)
