@@ -208,12 +208,18 @@ def test_a_signal_during_a_map_unwinds_it(kit, tmp_path, monkeypatch, signame, c
         return real(self, canvas, out_size)
 
     monkeypatch.setattr(Segmenter, "__call__", killed)
-    before = signal.getsignal(sig)
-    r = _map(kit, kit["video"], tmp_path / "reef.ply", "--rate", "10", "--no-refine")
+    # the handler of an interactive shell's process, whatever this test run was started with (a
+    # background job starts with SIGINT ignored, and a map leaves an ignored signal ignored)
+    before = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
+    started_with = signal.signal(sig, before)
+    try:
+        r = _map(kit, kit["video"], tmp_path / "reef.ply", "--rate", "10", "--no-refine")
+        assert signal.getsignal(sig) == before
+    finally:
+        signal.signal(sig, started_with)
     assert r.exit_code == code, r.output
     assert line in r.output and "Traceback" not in r.output, r.output
     _nothing_written(tmp_path, [])
-    assert signal.getsignal(sig) == before
     alive = [t.name for t in threading.enumerate() if t.name.startswith(("reeffield-segment", "reeffield-decode"))]
     assert alive == [], alive
 
