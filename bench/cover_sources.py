@@ -78,7 +78,7 @@ class Runtime:
         return cv2.remap(img, *self.maps, cv2.INTER_NEAREST)
 
 
-def cover_error(points: Points, truth, drop_uncertain: float, top_fraction: float, sim=None) -> tuple[str, float]:
+def worst_major_error(points: Points, truth, drop_uncertain: float, top_fraction: float, sim=None) -> tuple[str, float]:
     """(worst major class, its error in points) of a cloud, after the map's final drop of the most
     uncertain points, moved into the truth by ``sim`` (None: already there)."""
     keep = np.ones(len(points), bool)
@@ -166,10 +166,10 @@ def measure(dive: Path) -> dict:
     top, drop = rt.cfg.ortho.top_fraction, rt.cfg.fusion.drop_uncertain_points
     out = {}
     for name, pts in gt_geometry(dive, truth, rt).items():
-        out[name] = cover_error(pts, truth, 0.0, top)
+        out[name] = worst_major_error(pts, truth, 0.0, top)
     clouds, sim, offset = network_geometry(dive, truth, rt)
     for name, pts in clouds.items():
-        out[name] = cover_error(pts, truth, drop, top, sim)
+        out[name] = worst_major_error(pts, truth, drop, top, sim)
     out["offset"] = offset
     return out
 
