@@ -1,7 +1,10 @@
 """Where a map's cover error comes from: the segmentation network or the depth-pose network.
 
-    python -m bench.cover_sources                          # the validation dives; writes bench/results/cover_sources.md
+    python -m bench.cover_sources                          # writes bench/results/cover_sources.md
     python -m bench.cover_sources --dives D [D ...] --no-write
+
+Dives: bench.cover_bench's validation and test dives, those rendered here (the others are named and
+skipped), or --dives.
 
 Per dive, the corridor cover (5 cm ortho grid, the balanced preset's vote fraction, against
 gt/cover.csv; worst error over the classes with >= 5% true cover) of four clouds, each fused by the
@@ -42,8 +45,7 @@ from reeffield.video import Dive
 
 from .colmap_bench import MAJOR_PERCENT
 from .common import write_section
-
-VAL_DIVES = [Path("data/synth/val_camera") / f"dive{s}" for s in (2100, 2101)]
+from .cover_bench import SYNTH
 SOURCES = ("truth", "segmentation", "geometry", "map")
 
 
@@ -185,15 +187,24 @@ def table(rows: list[tuple[str, dict]]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dives", nargs="+", type=Path, default=VAL_DIVES)
+    ap.add_argument("--dives", nargs="+", type=Path, default=None)
     ap.add_argument("--no-write", action="store_true", help="print only")
     args = ap.parse_args()
+    missing = []
+    if args.dives:
+        dives = [("given", d) for d in args.dives]
+        for _, d in dives:
+            if not (d / "scene.json").exists():
+                raise SystemExit(f"error: {d} is not a rendered dive — give the folder `reeffield synth` wrote")
+    else:
+        dives = [(role, d) for role, d in SYNTH if (d / "scene.json").exists()]
+        missing = [str(d) for _, d in SYNTH if not (d / "scene.json").exists()]
+        if missing:
+            print(f"skipping dives not rendered here: {', '.join(missing)} (python -m export.make_dataset "
+                  "--camera-val / --test / --test-oblique)", flush=True)
     rows = []
-    for dive in args.dives:
-        if not (dive / "scene.json").exists():
-            raise SystemExit(f"error: {dive} is not a rendered dive — make it with `python -m export.make_dataset "
-                             "--camera-val` (or give --dives)")
-        rows.append((dive.name, measure(dive)))
+    for role, dive in dives:
+        rows.append((f"{dive.name} ({role})", measure(dive)))
         print(table(rows[-1:]), flush=True)
     body = table(rows)
     if args.no_write:
@@ -203,7 +214,9 @@ def main() -> None:
             "segmentation = GT depth and poses, the shipped segment network's labels; geometry = the shipped "
             "depth-pose network's depth and poses on the balanced preset's frames, GT labels of the GT frame "
             "nearest each keyframe (last column); map = both networks. Where a column is close to the map's, that "
-            "source alone explains the map's error.\n\n" + body)
+            "source alone explains the map's error."
+            + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
+            + "\n\n" + body)
     write_section("cover_sources", "Where the cover error comes from: segmentation or geometry",
                   "python -m bench.cover_sources", text)
 
