@@ -45,7 +45,7 @@ from reeffield.video import Dive
 
 from .colmap_bench import MAJOR_PERCENT
 from .common import write_section
-from .cover_bench import SYNTH
+from .cover_bench import SYNTH, worst_major
 SOURCES = ("truth", "segmentation", "geometry", "map")
 
 
@@ -92,10 +92,10 @@ def worst_major_error(points: Points, truth, drop_uncertain: float, top_fraction
     est = corridor_cover(lambda: [(xyz, points.rgb[keep], points.label[keep])], truth, 0.05, C.CORALSCAPES,
                          top_fraction)
     true = {r.id: r.percent for r in read_cover(truth["dir"] / "gt/cover.csv")[0]}
-    errs = M.cover_error(est, true)
-    major = {c: e for c, e in errs.items() if true.get(c, 0.0) >= MAJOR_PERCENT}
-    worst = max(major, key=major.get)
-    return C.CORALSCAPES.by_id(worst).name, major[worst]
+    name = lambda cid: C.CORALSCAPES.by_id(cid).name  # noqa: E731
+    # the shape evaluate_map reports, so cover_bench's rule picks the worst major class
+    return worst_major({"cover": {"per_class_pp": {name(c): e for c, e in M.cover_error(est, true).items()},
+                                  "truth": {name(c): p for c, p in true.items()}}})
 
 
 def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
