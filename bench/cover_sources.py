@@ -2,6 +2,7 @@
 
     python -m bench.cover_sources                          # writes bench/results/cover_sources.md
     python -m bench.cover_sources --dives D [D ...] --no-write
+    python -m bench.cover_sources --depth-model runs/dp/cand.onnx --no-write   # a candidate network
 
 Dives: bench.cover_bench's validation and test dives, those rendered here (the others are named and
 skipped), or --dives.
@@ -33,7 +34,7 @@ import numpy as np
 from reeffield import classes as C
 from reeffield import metrics as M
 from reeffield.camera import FrameAdapter
-from reeffield.config import preset
+from reeffield.config import preset, with_overrides
 from reeffield.depthpose import DepthPoseEstimator
 from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth
 from reeffield.io.cover_csv import read_cover
@@ -52,8 +53,9 @@ SOURCES = ("truth", "segmentation", "geometry", "map")
 class Runtime:
     """The balanced preset's networks, sessions and frame adapters for one video size."""
 
-    def __init__(self, video: Dive):
-        self.cfg = preset("balanced")
+    def __init__(self, video: Dive, depth_model: str | None = None, segment_model: str | None = None):
+        """depth_model, segment_model: a manifest name or .onnx path instead of the shipped network."""
+        self.cfg = with_overrides(preset("balanced"), **{"depth.model": depth_model, "segment.model": segment_model})
         cfg = self.cfg
         self.dp = resolve(cfg.depth.model, "depthpose")
         self.seg_info = resolve(cfg.segment.model, "segment")
@@ -162,9 +164,9 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
     return {k: Points.concat(v) for k, v in parts.items()}, sim, max(offsets)
 
 
-def measure(dive: Path) -> dict:
+def measure(dive: Path, depth_model: str | None = None, segment_model: str | None = None) -> dict:
     truth = load_truth(dive)
-    rt = Runtime(Dive.open([dive / "dive.mp4"]))
+    rt = Runtime(Dive.open([dive / "dive.mp4"]), depth_model, segment_model)
     top, drop = rt.cfg.ortho.top_fraction, rt.cfg.fusion.drop_uncertain_points
     out = {}
     for name, pts in gt_geometry(dive, truth, rt).items():
@@ -189,7 +191,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dives", nargs="+", type=Path, default=None)
     ap.add_argument("--no-write", action="store_true", help="print only")
+    ap.add_argument("--depth-model", default=None, help="a depth-pose network (.onnx) instead of the shipped one")
+    ap.add_argument("--segment-model", default=None, help="a segmentation network (.onnx) instead of the shipped one")
     args = ap.parse_args()
+    candidate = args.depth_model or args.segment_model
+    if candidate and not args.no_write:
+        raise SystemExit("error: the results file describes the shipped networks — add --no-write to measure a candidate")
     missing = []
     if args.dives:
         dives = [("given", d) for d in args.dives]
@@ -204,7 +211,7 @@ def main() -> None:
                   "--camera-val / --test / --test-oblique)", flush=True)
     rows = []
     for role, dive in dives:
-        rows.append((f"{dive.name} ({role})", measure(dive)))
+        rows.append((f"{dive.name} ({role})", measure(dive, args.depth_model, args.segment_model)))
         print(table(rows[-1:]), flush=True)
     body = table(rows)
     if args.no_write:
