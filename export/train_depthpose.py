@@ -36,21 +36,35 @@ def batch_forward(net, batch):
     return imgs, depth, unc, pose
 
 
+# GT depth range scored by validation, metres. Below it: a fish brushing the housing, which no depth
+# network sees (relative errors in the hundreds). On the camera-like validation dive 2100 fish fill
+# much of 5 of its 120 GT frames from 6 mm on (2.4% of the pixels); scored, they made the shipped
+# net's validation AbsRel 2.64 instead of 0.57, and a fine-tune's checkpoints were ranked by them.
+EVAL_DEPTH_M = (0.1, 15.0)
+
+
+def depth_scores(depth: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
+    """(AbsRel, share of pixels with max(d/gt, gt/d) < 1.25) over the GT pixels in EVAL_DEPTH_M;
+    depth and gt in metres, any shape (gt 0 = none)."""
+    m = (gt > EVAL_DEPTH_M[0]) & (gt < EVAL_DEPTH_M[1])
+    d, g = depth[m], gt[m]
+    ratio = torch.maximum(d / g, g / d.clamp(min=1e-3))
+    return float(((d - g).abs() / g).mean()), float((ratio < 1.25).float().mean())
+
+
 @torch.no_grad()
 def evaluate(net, loader, max_batches: int = 50) -> dict:
-    """Depth AbsRel / delta<1.25 against GT (no rescaling: the net is trained in metres) and the
-    mean relative pose translation error."""
+    """Depth AbsRel / delta<1.25 against GT (no rescaling: the net is trained in metres; see
+    depth_scores) and the mean relative pose translation error."""
     net.eval()
     absrel, delta, trans = [], [], []
     for b, batch in enumerate(loader):
         if b >= max_batches:
             break
         _, depth, _, pose = batch_forward(net, batch)
-        gt = batch["depth"]
-        m = (gt > 0) & (gt < 15)
-        absrel.append(((depth - gt).abs() / gt.clamp(min=1e-3))[m].mean().item())
-        ratio = torch.maximum(depth / gt.clamp(min=1e-3), gt / depth.clamp(min=1e-3))
-        delta.append((ratio[m] < 1.25).float().mean().item())
+        a, d1 = depth_scores(depth, batch["depth"])
+        absrel.append(a)
+        delta.append(d1)
         t_gt = batch["pose"][:, :, :3, 3]
         trans.append(((pose[:, :, :3, 3] - t_gt).norm(dim=-1) / t_gt.norm(dim=-1).clamp(min=1e-4)).mean().item())
     net.train()

@@ -397,3 +397,20 @@ def test_dataset_draws_are_reproducible_and_oblique_dives_stay_oblique():
         # only the pitch differs
         assert [x for i, x in enumerate(oblique) if i != oblique.index("--pitch") + 1] == \
                [x for i, x in enumerate(steep) if i != steep.index("--pitch") + 1]
+
+
+def test_validation_depth_scores_leave_out_what_brushes_the_housing():
+    from export.train_depthpose import depth_scores
+
+    gt = torch.full((2, 3, 48, 64), 2.0)
+    est = gt * 1.1  # 10% too far everywhere
+    gt[1, 2, :4] = 0.0  # no GT (open water, the rectified corners)
+    assert depth_scores(est, gt) == (pytest.approx(0.1, rel=1e-5), 1.0)
+    # a fish 6 mm from the lens, predicted 2.2 m away: left out (scored, this one pixel's 366
+    # would raise the mean of the other 18 000 by a fifth)
+    gt[0, 0, 5, 7] = 0.006
+    assert depth_scores(est, gt)[0] == pytest.approx(0.1, rel=1e-5)
+    # a colony 20 cm away is scored
+    gt[0, 0, 5, 7] = 0.2
+    absrel, delta1 = depth_scores(est, gt)
+    assert absrel > 0.1005 and delta1 < 1.0
