@@ -36,6 +36,7 @@ from reeffield import metrics as M
 from reeffield.camera import FrameAdapter
 from reeffield.config import preset, with_overrides
 from reeffield.depthpose import DepthPoseEstimator
+from reeffield.errors import ReeffieldError
 from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth
 from reeffield.io.cover_csv import read_cover
 from reeffield.models import create_session, resolve
@@ -194,9 +195,13 @@ def main() -> None:
     ap.add_argument("--depth-model", default=None, help="a depth-pose network (.onnx) instead of the shipped one")
     ap.add_argument("--segment-model", default=None, help="a segmentation network (.onnx) instead of the shipped one")
     args = ap.parse_args()
-    candidate = args.depth_model or args.segment_model
-    if candidate and not args.no_write:
+    if (args.depth_model or args.segment_model) and not args.no_write:
         raise SystemExit("error: the results file describes the shipped networks — add --no-write to measure a candidate")
+    for path, kind in ((args.depth_model, "depthpose"), (args.segment_model, "segment")):
+        try:  # a missing, broken or wrong-kind network fails here in one line, not after the first dive's GT pass
+            resolve(path or kind, kind)
+        except ReeffieldError as e:
+            raise SystemExit(f"error: {e}") from None
     missing = []
     if args.dives:
         dives = [("given", d) for d in args.dives]
