@@ -6,7 +6,7 @@ distance to the true seabed.
     python -m bench.cover_bench --src /tmp/old --no-write       # maps by an older checkout
     python -m bench.cover_bench --roles validation --no-write --map-args "--seg-zoom 1.9"  # a candidate
 
-Dives: validation 2100-2101 (`python -m export.defaults data`), test 3001-3003
+Dives: validation 2100-2105 (`python -m export.make_dataset --camera-val`), test 3001-3003
 (`python -m export.make_dataset --test`) and 3004-3005 (filmed 10-20 degrees down; `--test-oblique`),
 and the bench dives 3101-3102 (made here when missing, as bench.colmap_bench makes them). Choices
 are made on the validation dives and checked on the others.
@@ -25,13 +25,14 @@ import sys
 import tempfile
 from pathlib import Path
 
+from export.make_dataset import CAMERA_VAL_SEEDS
 from reeffield.evaluate import evaluate_map
 
 from .colmap_bench import DIVES as BENCH_DIVES, MAJOR_PERCENT, make_dive
 from .common import write_section
 
 TOPS = (0.3, 0.5, 0.7, 1.0)
-SYNTH = [("validation", Path("data/synth/val_camera") / f"dive{s}") for s in (2100, 2101)] + \
+SYNTH = [("validation", Path("data/synth/val_camera") / f"dive{s}") for s in CAMERA_VAL_SEEDS] + \
         [("test", Path("data/synth/test") / f"dive{s}") for s in (3001, 3002, 3003)] + \
         [("test", Path("data/synth/test_oblique") / f"dive{s}") for s in (3004, 3005)]
 

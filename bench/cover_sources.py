@@ -3,6 +3,7 @@
     python -m bench.cover_sources                          # writes bench/results/cover_sources.md
     python -m bench.cover_sources --dives D [D ...] --no-write
     python -m bench.cover_sources --depth-model runs/dp/cand.onnx --no-write   # a candidate network
+    python -m bench.cover_sources --dives D [D ...] --tops 0.3,0.5,0.7,1 --no-write  # other ortho votes
 
 Dives: bench.cover_bench's validation and test dives, those rendered here (the others are named and
 skipped), or --dives.
@@ -165,18 +166,34 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
     return {k: Points.concat(v) for k, v in parts.items()}, sim, max(offsets)
 
 
-def measure(dive: Path, depth_model: str | None = None, segment_model: str | None = None) -> dict:
+def measure(dive: Path, depth_model: str | None = None, segment_model: str | None = None,
+            tops: tuple[float, ...] = ()) -> dict:
+    """Worst major class per source at the balanced preset's vote fraction; with ``tops``, also
+    per source at each of those fractions (``out["tops"][source][top]``)."""
     truth = load_truth(dive)
     rt = Runtime(Dive.open([dive / "dive.mp4"]), depth_model, segment_model)
     top, drop = rt.cfg.ortho.top_fraction, rt.cfg.fusion.drop_uncertain_points
-    out = {}
-    for name, pts in gt_geometry(dive, truth, rt).items():
-        out[name] = worst_major_error(pts, truth, 0.0, top)
-    clouds, sim, offset = network_geometry(dive, truth, rt)
-    for name, pts in clouds.items():
-        out[name] = worst_major_error(pts, truth, drop, top, sim)
+    out = {"tops": {}}
+    clouds = [(name, pts, 0.0, None) for name, pts in gt_geometry(dive, truth, rt).items()]
+    net, sim, offset = network_geometry(dive, truth, rt)
+    clouds += [(name, pts, drop, sim) for name, pts in net.items()]
+    for name, pts, dropped, moved in clouds:
+        out[name] = worst_major_error(pts, truth, dropped, top, moved)
+        out["tops"][name] = {t: worst_major_error(pts, truth, dropped, t, moved) for t in tops}
     out["offset"] = offset
     return out
+
+
+def tops_table(rows: list[tuple[str, dict]], tops: tuple[float, ...]) -> str:
+    """Worst major class of each source re-voted with each fraction of the cells' highest points."""
+    lines = ["| dive | source | " + " | ".join(f"top {t:g}" for t in tops) + " |", "|---|---|" + "---|" * len(tops)]
+    for dive, r in rows:
+        for s in SOURCES:
+            lines.append(f"| {dive} | {s} | " + " | ".join(f"{r['tops'][s][t][1]:.2f} pp" for t in tops) + " |")
+    means = [f"{np.mean([r['tops'][s][t][1] for _, r in rows]):.2f}" for s in SOURCES for t in tops]
+    for i, s in enumerate(SOURCES):
+        lines.append(f"| mean | {s} | " + " | ".join(f"{m} pp" for m in means[i * len(tops):(i + 1) * len(tops)]) + " |")
+    return "\n".join(lines)
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
@@ -194,7 +211,17 @@ def main() -> None:
     ap.add_argument("--no-write", action="store_true", help="print only")
     ap.add_argument("--depth-model", default=None, help="a depth-pose network (.onnx) instead of the shipped one")
     ap.add_argument("--segment-model", default=None, help="a segmentation network (.onnx) instead of the shipped one")
+    ap.add_argument("--tops", default="", help="also re-vote every cloud with these fractions of each cell's highest "
+                                               "points, e.g. 0.3,0.5,0.7,1 (printed only)")
     args = ap.parse_args()
+    try:
+        tops = tuple(float(t) for t in args.tops.split(",") if t.strip())
+    except ValueError:
+        raise SystemExit(f"error: --tops {args.tops!r} is not a comma-separated list of fractions, e.g. 0.3,0.7,1") from None
+    if any(not 0 < t <= 1 for t in tops):
+        raise SystemExit(f"error: --tops {args.tops!r}: each fraction must be in (0, 1]")
+    if tops and not args.no_write:
+        raise SystemExit("error: the results file holds the preset's own vote — add --no-write to re-vote with --tops")
     if (args.depth_model or args.segment_model) and not args.no_write:
         raise SystemExit("error: the results file describes the shipped networks — add --no-write to measure a candidate")
     for path, kind in ((args.depth_model, "depthpose"), (args.segment_model, "segment")):
@@ -216,9 +243,11 @@ def main() -> None:
                   "--camera-val / --test / --test-oblique)", flush=True)
     rows = []
     for role, dive in dives:
-        rows.append((f"{dive.name} ({role})", measure(dive, args.depth_model, args.segment_model)))
+        rows.append((f"{dive.name} ({role})", measure(dive, args.depth_model, args.segment_model, tops)))
         print(table(rows[-1:]), flush=True)
     body = table(rows)
+    if tops:
+        print(tops_table(rows, tops))
     if args.no_write:
         return
     text = (f"The worst major-class cover error (classes with >= {MAJOR_PERCENT:g}% true cover; issue goal 5 "

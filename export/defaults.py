@@ -20,7 +20,9 @@ VAL = "data/synth/val/*"
 # the fine-tune's data: six pinhole training dives and the eight recorded like the camera (HERO10
 # lens, rectified), about as many labelled frames of each; chosen on the camera-like validation dives
 TRAIN_FT = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)), "data/synth/train_camera/*"])
-VAL_FT = "data/synth/val_camera/*"
+# the two camera-like validation dives the shipped segmentation net was chosen on (the manifest's
+# `val_camera/*` held only these then; make_dataset --camera-val now renders 2100-2105)
+VAL_FT = "data/synth/val_camera/dive2100 data/synth/val_camera/dive2101"
 
 DEPTHPOSE = ("python -m export.train_depthpose --dives {train} --val {val} --out runs/depthpose --window 5 "
              "--size 320x192 --backbone light --batch 4 --lr 5e-4 --steps 1500 --sup-depth 1 --sup-pose 10 "

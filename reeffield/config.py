@@ -63,16 +63,18 @@ class OrthoConfig:
     cell_m: float = 0.05  # grid cell when the map is metric
     cell_per_depth: float = 1.0 / 40.0  # otherwise: this fraction of the median scene depth
     # the highest fraction of each cell's points vote. The paper's 0.3 suits exact geometry; with a
-    # network's depth noise the very highest points of a cell are mostly the noise of taller
-    # neighbours (colonies, algal turf), and flat rock and sand lose cover. 0.7 still leaves out
-    # what lies under overhangs: on the validation dives 2100/2101 the worst major class is off by
-    # 4.5 / 5.6 points instead of 7.6 / 6.1 (bench.cover_bench); through the ground-truth path
-    # 0.26 instead of 0.56 points
-    top_fraction: float = 0.7
+    # network's depth noise the highest points of a cell are mostly the noise of taller neighbours
+    # (colonies, algal turf), and flat rock and sand lose cover. Chosen on the six camera-like
+    # validation dives 2100-2105 (bench.cover_bench --roles validation, 2026-12-17): the mean worst
+    # major-class error is 7.0 / 6.2 / 5.9 / 5.3 points with 0.3 / 0.5 / 0.7 / 1.0 (1.0 better on
+    # five dives, 0.2 worse on 2101). Through the ground-truth path (GT depth, poses, labels) 1.0
+    # and 0.7 are alike (mean 0.99 / 0.88 points; bench.cover_sources' truth column)
+    top_fraction: float = 1.0
     # a map whose camera looked less steeply down than this (median over the dive, degrees below
     # the horizon) gets a warning: seen that obliquely, depth errors run along the seabed and
-    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench: the dives
-    # filmed 11-15 degrees down are 5.6-17.6 points off, those filmed 25-40 degrees down within 4.5)
+    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench, 2026-12-17:
+    # the nine dives filmed 25-40 degrees down are within 4.5 points, three of the four filmed 11-20
+    # degrees down 5.2-11.2 points off)
     oblique_deg: float = 20.0
 
 

@@ -1,8 +1,8 @@
 """Gravity-aligned ortho grid of a levelled cloud (+z up), and benthic cover.
 
-Per cell of the grid (5 cm when metric): the highest points vote (70% of them by default, the
-paper's 30% in its preset; see OrthoConfig) — class by majority, RGB and height by mean — so the
-map shows the reef's top surface, as a photo from above would. Cover is
+Per cell of the grid (5 cm when metric): the cell's points vote — all of them by default, the
+highest 30% in the paper's preset (see OrthoConfig) — class by majority, RGB and height by mean, so
+the map shows the reef from above, as a photo would. Cover is
 cells per class over the occupied cells of classes that count for cover; empty cells the occupied
 map encloses are reported as holes (what the video did not see).
 
@@ -100,16 +100,20 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
     lo = zmin[occ].copy()
     width = np.maximum(zmax[occ] - lo, 1e-9) * (1 + 1e-9)  # zmax falls inside the last bin
     need = np.maximum(1, np.ceil(top_fraction * count[occ])).astype(np.int64)
-    hist = np.zeros((len(occ), BINS), np.int64)
-    for _level in range(2):
-        hist[:] = 0
-        for xyz, _, _ in chunks():
-            flat, z = cells_of(xyz)
-            _histogram(flat, z, slot, lo, width, hist)
-        _narrow(hist, lo, width, need)
-    # points above the final sliver all vote; of those in it, the first `need` (a point on an edge
-    # counts as inside, whatever the rounding)
-    upper, lower = lo + 0.999 * width, lo - 1e-3 * width
+    if top_fraction >= 1.0:
+        # every point votes (the default): no threshold to find, two passes over the cloud saved
+        upper = lower = np.full(len(occ), -np.inf)
+    else:
+        hist = np.zeros((len(occ), BINS), np.int64)
+        for _level in range(2):
+            hist[:] = 0
+            for xyz, _, _ in chunks():
+                flat, z = cells_of(xyz)
+                _histogram(flat, z, slot, lo, width, hist)
+            _narrow(hist, lo, width, need)
+        # points above the final sliver all vote; of those in it, the first `need` (a point on an
+        # edge counts as inside, whatever the rounding)
+        upper, lower = lo + 0.999 * width, lo - 1e-3 * width
     classes = np.flatnonzero(present)
     class_slot = np.full(256, -1, np.int64)
     class_slot[classes] = np.arange(len(classes))

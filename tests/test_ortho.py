@@ -65,7 +65,7 @@ def gt_cloud(dive):
     return _fuse(dive, None)[0]
 
 
-@pytest.mark.parametrize("top_fraction", [0.3, 0.7])  # the paper's vote, and the default
+@pytest.mark.parametrize("top_fraction", [0.3, 0.7, 1.0])  # the paper's vote, the old default, the default
 def test_cover_from_ground_truth_matches_within_1pp(dive, gt_cloud, top_fraction):
     pts = gt_cloud
     scene = json.loads((dive / "scene.json").read_text())
@@ -207,23 +207,24 @@ def _exact_top_fraction(xyz, label, cell, top_fraction=0.3):
     return out
 
 
-def test_chunked_grid_matches_exact_top_fraction():
+@pytest.mark.parametrize("top_fraction", [0.3, 1.0])  # the histogram threshold, and every point voting
+def test_chunked_grid_matches_exact_top_fraction(top_fraction):
     rng = np.random.default_rng(3)
     n = 20_000
     xyz = np.c_[rng.uniform(0, 1.0, n), rng.uniform(0, 0.5, n), rng.normal(0, 0.1, n)]
-    # the upper points are class 7, the lower ones 3: the top 30% must vote 7 nearly everywhere
+    # the upper points are class 7, the lower ones 3: the top 30% vote 7 nearly everywhere
     label = np.where(xyz[:, 2] > 0.0, 7, 3).astype(np.uint8)
     rgb = rng.integers(0, 256, (n, 3)).astype(np.uint8)
     parts = np.array_split(np.arange(n), 7)
-    grid = ortho_grid_chunked(lambda: ((xyz[p], rgb[p], label[p]) for p in parts), 0.05, 0.3)
-    ref = _exact_top_fraction(xyz, label, 0.05, 0.3)
+    grid = ortho_grid_chunked(lambda: ((xyz[p], rgb[p], label[p]) for p in parts), 0.05, top_fraction)
+    ref = _exact_top_fraction(xyz, label, 0.05, top_fraction)
     assert grid.occupied.sum() == len(ref)
     for (r, c), (lab, h, cnt) in ref.items():
         assert grid.count[r, c] == cnt
         assert grid.label[r, c] == lab
         assert abs(grid.height[r, c] - h) < 1e-4  # float32 storage
     # one chunk or seven: the same grid
-    whole = ortho_grid(xyz, rgb, label, 0.05, 0.3)
+    whole = ortho_grid(xyz, rgb, label, 0.05, top_fraction)
     assert np.array_equal(whole.label, grid.label) and np.allclose(whole.height, grid.height, equal_nan=True)
 
 
@@ -243,4 +244,4 @@ def test_paper_preset_votes_with_the_papers_highest_30_percent():
     from reeffield.config import MapConfig, preset
 
     assert preset("paper").ortho.top_fraction == 0.3
-    assert MapConfig().ortho.top_fraction == preset("balanced").ortho.top_fraction == 0.7
+    assert MapConfig().ortho.top_fraction == preset("balanced").ortho.top_fraction == 1.0

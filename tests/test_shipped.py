@@ -89,7 +89,7 @@ def test_eval_votes_cover_with_the_maps_own_fraction(mapped, tmp_path):
         shutil.copy(mapped / f"reef{suffix}", tmp_path / f"reef{suffix}")
     run_path = tmp_path / "reef.run.json"
     run = json.loads(run_path.read_text())
-    assert run["config"]["ortho"]["top_fraction"] == 0.7  # the default preset
+    assert run["config"]["ortho"]["top_fraction"] == 1.0  # the default preset
     run["config"]["ortho"]["top_fraction"] = 0.3  # as if mapped with --preset paper
     run_path.write_text(json.dumps(run))
     cover = lambda **kw: evaluate_map(tmp_path / "reef.ply", mapped / "dive", **kw)["cover"]["estimate"]  # noqa: E731
