@@ -76,3 +76,15 @@ def run_json(cmd: list[str]) -> str:
 
 def python() -> str:
     return sys.executable
+
+
+def peer_env() -> dict[str, str]:
+    """The environment to start a peer (Open3D) in: this one, less the OpenMP wait policy that
+    importing reeffield.tsdf set for reeffield's own kernels (a passive wait slows a peer's many
+    short parallel regions; a policy the user set stays)."""
+    from reeffield import tsdf
+
+    env = dict(os.environ)
+    if tsdf.WAIT_POLICY_SET_HERE:
+        env.pop("OMP_WAIT_POLICY", None)
+    return env

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import median, peak_rss_mb, reset_peak_rss, rss_mb, write_section
+from .common import median, peak_rss_mb, peer_env, reset_peak_rss, rss_mb, write_section
 
 
 def make_frames(folder: Path, frames: int, seed: int = 21) -> Path:
@@ -97,8 +97,10 @@ def run_open3d(npz: str, voxel: float) -> dict:
 
 
 def _child(engine: str, npz: str, voxel: float) -> dict:
+    # each engine in the environment it would run in on its own: Open3D without reeffield's OpenMP wait policy
+    env = peer_env() if engine == "open3d" else None
     out = subprocess.run([sys.executable, "-m", "bench.tsdf_bench", "--child", engine, npz, str(voxel)],
-                         check=True, capture_output=True, text=True)
+                         check=True, capture_output=True, text=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
