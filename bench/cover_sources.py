@@ -190,9 +190,9 @@ def tops_table(rows: list[tuple[str, dict]], tops: tuple[float, ...]) -> str:
     for dive, r in rows:
         for s in SOURCES:
             lines.append(f"| {dive} | {s} | " + " | ".join(f"{r['tops'][s][t][1]:.2f} pp" for t in tops) + " |")
-    means = [f"{np.mean([r['tops'][s][t][1] for _, r in rows]):.2f}" for s in SOURCES for t in tops]
-    for i, s in enumerate(SOURCES):
-        lines.append(f"| mean | {s} | " + " | ".join(f"{m} pp" for m in means[i * len(tops):(i + 1) * len(tops)]) + " |")
+    for s in SOURCES:
+        lines.append(f"| mean | {s} | " + " | ".join(f"{np.mean([r['tops'][s][t][1] for _, r in rows]):.2f} pp"
+                                                   for t in tops) + " |")
     return "\n".join(lines)
 
 

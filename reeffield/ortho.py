@@ -96,14 +96,14 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
     occ = np.flatnonzero(count)
     slot = np.full(n, -1, np.int64)  # flat cell -> row of the per-occupied-cell arrays
     slot[occ] = np.arange(len(occ))
-    # the interval [lo, lo + width) that holds the threshold, narrowed by one histogram per level
-    lo = zmin[occ].copy()
-    width = np.maximum(zmax[occ] - lo, 1e-9) * (1 + 1e-9)  # zmax falls inside the last bin
     need = np.maximum(1, np.ceil(top_fraction * count[occ])).astype(np.int64)
     if top_fraction >= 1.0:
         # every point votes (the default): no threshold to find, two passes over the cloud saved
         upper = lower = np.full(len(occ), -np.inf)
     else:
+        # the interval [lo, lo + width) that holds the threshold, narrowed by one histogram per level
+        lo = zmin[occ].copy()
+        width = np.maximum(zmax[occ] - lo, 1e-9) * (1 + 1e-9)  # zmax falls inside the last bin
         hist = np.zeros((len(occ), BINS), np.int64)
         for _level in range(2):
             hist[:] = 0

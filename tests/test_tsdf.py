@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -210,3 +215,19 @@ def test_openmp_threads_wait_passively_unless_the_user_chose(given, expected):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True).stdout.split()
     assert out == [expected, "False"]
+
+
+def test_the_openmp_wait_policy_is_reeffields_own_and_bench_peers_start_without_it():
+    """reeffield.tsdf asks libgomp for a passive wait (unless the user chose a policy); a benchmark
+    peer such as Open3D must not inherit that from the bench process (bench.common.peer_env)."""
+    code = ("import os; from bench.common import peer_env; "
+            "print(os.environ['OMP_WAIT_POLICY'], peer_env().get('OMP_WAIT_POLICY', '-'))")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    root = Path(__file__).resolve().parents[1]
+
+    def run(env):
+        return subprocess.run([sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True,
+                              check=True).stdout.split()
+
+    assert run(env) == ["PASSIVE", "-"]
+    assert run({**env, "OMP_WAIT_POLICY": "ACTIVE"}) == ["ACTIVE", "ACTIVE"]  # the user's choice stays, for both
