@@ -13,13 +13,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from numba import njit
 
 from reeffield import classes as C
 from reeffield.camera import Camera
 from reeffield.io.trajectory import read_tum
 from reeffield.synth import Dive, DiveSpec, write_dive
 from reeffield.synth.path import PathParams
-from reeffield.synth.render import Optics
+from reeffield.synth import render as render_module
+from reeffield.synth.render import Optics, height_at
 
 CLEAN = Optics(turbidity=0.0, noise=0.0, caustics=0.0, motion_blur=False)
 CODEC = "h264" if shutil.which("ffmpeg") else "mp4v"
@@ -77,6 +79,72 @@ def test_frames_render_the_same_in_any_order():
     rgb_a, depth_a, lab_a, _ = a.render(5)
     rgb_b, depth_b, lab_b, _ = b.render(5)
     assert np.array_equal(rgb_a, rgb_b) and np.array_equal(depth_a, depth_b) and np.array_equal(lab_a, lab_b)
+
+
+@njit(cache=True)
+def _depth_by_small_steps(rays, R, o, vis, step, lut, tx0, ty0, heights, T, cell):
+    """Reference for the ray caster: z-depth of the first seabed crossing found by stepping each
+    ray ``step`` metres at a time and bisecting the step where it went below the surface (0 = none).
+    rays (H, W, 3) camera-frame with z = 1; R, o camera-to-world."""
+    H, W = rays.shape[0], rays.shape[1]
+    out = np.zeros((H, W))
+    for v in range(H):
+        for u in range(W):
+            d = R @ np.array([rays[v, u, 0], rays[v, u, 1], 1.0])
+            norm = math.sqrt(rays[v, u, 0] ** 2 + rays[v, u, 1] ** 2 + 1.0)
+            dt = step / norm
+            t0 = 0.0
+            for n in range(1, int(vis / step) + 1):
+                t = n * dt
+                if o[2] + t * d[2] <= height_at(o[0] + t * d[0], o[1] + t * d[1], lut, tx0, ty0, heights, T, cell):
+                    for _ in range(40):
+                        m = 0.5 * (t0 + t)
+                        below = o[2] + m * d[2] <= height_at(o[0] + m * d[0], o[1] + m * d[1], lut, tx0, ty0, heights, T, cell)
+                        t, t0 = (m, t0) if below else (t, m)
+                    out[v, u] = t
+                    break
+                t0 = t
+    return out
+
+
+@pytest.mark.parametrize("pitch", [-25.0, -6.0])
+def test_ray_caster_finds_the_first_surface_a_small_step_march_finds(pitch):
+    """The mipmap walk and the per-block cone pre-pass skip space only where nothing is: their
+    depth is the first crossing of a plain 3 mm-step march with the same heightfield."""
+    dive = Dive(tiny_spec(width=640, height=384, fish_per_10m=0.0, optics=CLEAN,
+                          path=PathParams(pitch_deg=pitch, altitude_m=1.5)))
+    every = np.s_[1::4, 2::4]  # a sparse grid of pixels: the reference is slow, the blocks are not
+    for k in (0, 7):
+        _, depth, _, T = dive.render(k)
+        depth = depth[every]
+        lut, tx0, ty0 = dive._last_view[1]
+        p = dive.pool
+        ref = _depth_by_small_steps(dive.rays[every].astype(np.float64), T[:3, :3].copy(), T[:3, 3].copy(),
+                                    dive.spec.optics.visibility_m, 0.003, lut, tx0, ty0, p.heights,
+                                    dive.scene.tile_nodes, dive.scene.cell_m)
+        assert (ref > 0).mean() > 0.3
+        # farther than the reference (or open water where it found the seabed) = a surface skipped
+        skipped = (ref > 0) & ((depth == 0) | (depth > ref + 1e-3))
+        assert skipped.sum() == 0
+        # nearer: a thin crest the 3 mm steps stepped over, or the reference's own misses at grazing rays
+        assert np.mean(np.abs(depth - ref) <= 1e-3) > 0.99
+
+
+@njit(cache=True)
+def _inline_exp_sin(xs):
+    out = np.empty((2, xs.shape[0]))
+    for i in range(xs.shape[0]):
+        out[0, i] = render_module._exp(xs[i])
+        out[1, i] = render_module._sin(xs[i])
+    return out
+
+
+def test_the_kernels_exp_and_sin_agree_with_libm():
+    xs = np.linspace(-60.0, 40.0, 200_001)
+    got = _inline_exp_sin(xs)
+    assert np.max(np.abs(got[0] / np.exp(xs) - 1.0)) < 1e-10
+    xs = np.linspace(-3000.0, 3000.0, 200_001)
+    assert np.max(np.abs(_inline_exp_sin(xs)[1] - np.sin(xs))) < 1e-7
 
 
 @pytest.mark.parametrize("lens", ["hero10", "pinhole"])

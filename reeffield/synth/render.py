@@ -20,7 +20,7 @@ from numba import njit, prange
 
 from .. import classes as C
 from .noise import hash_u32, smoothstep, value_noise
-from .world import DETAIL, tape_y
+from .world import DETAIL, TAPE_Y_MAX, tape_y
 
 # The kernels use numba's error_model="numpy": no ZeroDivisionError check (and branch) on every
 # division. Every divisor below is guarded or positive; a zero would give inf/nan, not an exception.
@@ -267,7 +267,7 @@ def _node_max(nx, ny, level, lut, tx0, ty0, mips, offs, T, LT):
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, offs, T, LT, cell):
+def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, offs, T, LT, cell, s0=0.0, level0=-1):
     """How far a cone of rays (apex o, unit axis a, half-angle atan(tan_theta)) is provably clear.
 
     The axis walks the max-mipmap like ``march``, but a node is skipped only if the lowest point of
@@ -275,14 +275,15 @@ def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, off
     cone's footprint, of radius r <= half a node, cannot leave them). The walk stops at the level
     where r outgrows half a node. Returns (distance, level): every ray inside the cone meets
     nothing closer than that distance, and may start its own walk there at that level.
+    A cone inside another may go on from the outer cone's (distance, level): ``s0``, ``level0``.
     """
     inv_c = 1.0 / cell
     iax = 1.0 / ax if abs(ax) > 1e-12 else 0.0
     iay = 1.0 / ay if abs(ay) > 1e-12 else 0.0
     sx = 1 if iax > 0.0 else 0
     sy = 1 if iay > 0.0 else 0
-    s = 0.0
-    level = LT
+    s = s0
+    level = LT if level0 < 0 else level0
     gx_old = 0
     gy_old = 0
     climb = False
@@ -323,17 +324,41 @@ def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, off
     return s, level
 
 
+# exp and sin inline: libm's are calls the kernel makes ~9 times a pixel; these agree with them to
+# ~1e-11 (exp, relative) and ~6e-8 (sin, absolute), far below the 8-bit output (tests/test_synth.py)
+_POW2 = 2.0 ** np.arange(-1000, 1001, dtype=np.float64)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _exp(x):
+    """e**x for x in [-690, 690]: 2**n (table) times a degree-9 Taylor polynomial on |r| <= ln2 / 2."""
+    n = math.floor(x * 1.4426950408889634 + 0.5)
+    r = (x - n * 0.693145751953125) - n * 1.4286068203094173e-06
+    p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6 + r * (1.0 / 24 + r * (1.0 / 120 + r * (1.0 / 720 + r * (1.0 / 5040 + r * (1.0 / 40320 + r / 362880))))))))
+    return p * _POW2[min(2000, max(0, int(n) + 1000))]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _sin(x):
+    """sin x: x reduced by k pi (Cody-Waite, two parts), an odd degree-11 Taylor polynomial on |r| <= pi / 2."""
+    k = math.floor(x * 0.3183098861837907 + 0.5)
+    r = (x - k * 3.140625) - k * 9.67653589793e-4
+    r2 = r * r
+    p = r * (1.0 + r2 * (-0.16666666666666666 + r2 * (8.333333333333333e-3 + r2 * (-1.984126984126984e-4 + r2 * (2.7557319223985893e-6 - r2 * 2.505210838544172e-8)))))
+    return -p if int(k) & 1 else p
+
+
 @njit(cache=True, inline="always", error_model="numpy")
 def _caustic(x, y, depth_below_surface, time, strength, seed):
     if strength <= 0.0:
         return 0.0
     # ridges of a drifting, time-warped noise: bright thin lines that wander like caustics
-    a = value_noise(x / 0.3 + 0.21 * time + 0.3 * math.sin(1.3 * time + 4.0 * y),
-                    y / 0.3 - 0.13 * time + 0.3 * math.sin(1.1 * time + 4.0 * x), seed + 70)
+    a = value_noise(x / 0.3 + 0.21 * time + 0.3 * _sin(1.3 * time + 4.0 * y),
+                    y / 0.3 - 0.13 * time + 0.3 * _sin(1.1 * time + 4.0 * x), seed + 70)
     ra = 1.0 - abs(2.0 * a - 1.0)
     ra2 = ra * ra
     ra4 = ra2 * ra2
-    return 2.0 * strength * ra4 * ra4 * math.exp(-0.12 * depth_below_surface)
+    return 2.0 * strength * ra4 * ra4 * _exp(-0.12 * depth_below_surface)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -392,7 +417,35 @@ def _marker_at(x, y, markers, bits, half_plate):
     return -1, False
 
 
-BLOCK = 8  # pixels per side of the blocks that share a cone pre-pass
+BLOCK = 16  # pixels per side of the blocks that share a cone pre-pass
+SUB = BLOCK // 2  # ... and of their quarters, whose narrower cones go on from where the block's stopped
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _block_cone(rays, R, v0, v1, u0, u1):
+    """World axis (unit) and tan(half-angle) of a cone that holds the rays of pixels [v0, v1) x [u0, u1):
+    the axis through the mean of the corner rays, opening to the widest corner."""
+    ax = 0.0
+    ay = 0.0
+    az = 0.0
+    for cv in (v0, v1 - 1):
+        for cu in (u0, u1 - 1):
+            n = math.sqrt(rays[cv, cu, 0] ** 2 + rays[cv, cu, 1] ** 2 + 1.0)
+            ax += rays[cv, cu, 0] / n
+            ay += rays[cv, cu, 1] / n
+            az += 1.0 / n
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    ax /= n
+    ay /= n
+    az /= n
+    cos_min = 1.0
+    for cv in (v0, v1 - 1):
+        for cu in (u0, u1 - 1):
+            n = math.sqrt(rays[cv, cu, 0] ** 2 + rays[cv, cu, 1] ** 2 + 1.0)
+            cos_min = min(cos_min, (rays[cv, cu, 0] * ax + rays[cv, cu, 1] * ay + az) / n)
+    theta = math.acos(min(1.0, cos_min)) * 1.05 + 1e-6
+    return (R[0, 0] * ax + R[0, 1] * ay + R[0, 2] * az, R[1, 0] * ax + R[1, 1] * ay + R[1, 2] * az,
+            R[2, 0] * ax + R[2, 1] * ay + R[2, 2] * az, math.tan(theta))
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
@@ -407,15 +460,16 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
     out_label (H, W) u1 class ids.
 
     Each BLOCK x BLOCK block of pixels first walks one cone that holds all its rays (cone_start),
-    so the rays begin their own walk near the surface instead of at the top of the mipmap.
+    then each of its quarters walks a narrower cone on from there, so the rays begin their own walk
+    near the surface instead of at the top of the mipmap.
     """
     H, W = rays.shape[0], rays.shape[1]
     LT = offs.shape[0] - 2  # log2(T)
     vis = opt[_VIS]
     nbv = (H + BLOCK - 1) // BLOCK
     nbu = (W + BLOCK - 1) // BLOCK
-    cone_s = np.empty((nbv, nbu), np.float64)
-    cone_level = np.empty((nbv, nbu), np.int64)
+    cone_s = np.empty(((H + SUB - 1) // SUB, (W + SUB - 1) // SUB), np.float64)
+    cone_level = np.empty(((H + SUB - 1) // SUB, (W + SUB - 1) // SUB), np.int64)
     half = (nbv + 1) // 2
     for brow in prange(nbv):
         # even block rows first, then odd ones: each thread's half of the range gets its share of
@@ -426,31 +480,16 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
         for bu in range(nbu):
             u0 = bu * BLOCK
             u1 = min(W, u0 + BLOCK)
-            # the cone: axis through the mean of the corner rays, opening to the widest corner
-            ax = 0.0
-            ay = 0.0
-            az = 0.0
-            for cv in (v0, v1 - 1):
-                for cu in (u0, u1 - 1):
-                    n = math.sqrt(rays[cv, cu, 0] ** 2 + rays[cv, cu, 1] ** 2 + 1.0)
-                    ax += rays[cv, cu, 0] / n
-                    ay += rays[cv, cu, 1] / n
-                    az += 1.0 / n
-            n = math.sqrt(ax * ax + ay * ay + az * az)
-            ax /= n
-            ay /= n
-            az /= n
-            cos_min = 1.0
-            for cv in (v0, v1 - 1):
-                for cu in (u0, u1 - 1):
-                    n = math.sqrt(rays[cv, cu, 0] ** 2 + rays[cv, cu, 1] ** 2 + 1.0)
-                    cos_min = min(cos_min, (rays[cv, cu, 0] * ax + rays[cv, cu, 1] * ay + az) / n)
-            theta = math.acos(min(1.0, cos_min)) * 1.05 + 1e-6
-            wx = R[0, 0] * ax + R[0, 1] * ay + R[0, 2] * az
-            wy = R[1, 0] * ax + R[1, 1] * ay + R[1, 2] * az
-            wz = R[2, 0] * ax + R[2, 1] * ay + R[2, 2] * az
-            cone_s[bv, bu], cone_level[bv, bu] = cone_start(o[0], o[1], o[2], wx, wy, wz, math.tan(theta), vis, lut,
-                                                           tx0, ty0, mips, offs, T, LT, cell)
+            wx, wy, wz, tt = _block_cone(rays, R, v0, v1, u0, u1)
+            s0, l0 = cone_start(o[0], o[1], o[2], wx, wy, wz, tt, vis, lut, tx0, ty0, mips, offs, T, LT, cell)
+            # the block's four quarters: narrower cones, each walked on from where the block's stopped
+            for q in range(4):
+                a0 = v0 + (q >> 1) * SUB
+                b0 = u0 + (q & 1) * SUB
+                if a0 < v1 and b0 < u1:
+                    wx, wy, wz, tt = _block_cone(rays, R, a0, min(v1, a0 + SUB), b0, min(u1, b0 + SUB))
+                    cone_s[a0 // SUB, b0 // SUB], cone_level[a0 // SUB, b0 // SUB] = cone_start(
+                        o[0], o[1], o[2], wx, wy, wz, tt, vis, lut, tx0, ty0, mips, offs, T, LT, cell, s0, l0)
     surf = opt[_SURF]
     # per row, the fish whose screen box spans it
     F = fish.shape[0]
@@ -494,7 +533,7 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
             norm = math.sqrt(rx * rx + ry * ry + 1.0)  # distance per unit of depth
             tmax = vis / norm
             t = march(o[0], o[1], o[2], dx, dy, dz, tmax, zmin, zmax, lut, tx0, ty0, heights, mips, offs, T, LT, cell,
-                      cone_s[v // BLOCK, u // BLOCK] / norm, cone_level[v // BLOCK, u // BLOCK])
+                      cone_s[v // SUB, u // SUB] / norm, cone_level[v // SUB, u // SUB])
             # fish in front of the seabed? (only those whose box spans this row)
             fi = -1
             for q in range(row_nfish[v]):
@@ -574,7 +613,7 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                         label = C.TRANSECT_TOOLS
                         ar = ag = ab = 0.04 if black else 0.85
                         occ = 1.0
-                    elif tape[0] <= px <= tape[1] and abs(py) < 0.3 and abs(py - tape_y(px, seed)) < tape[2]:
+                    elif tape[0] <= px <= tape[1] and abs(py) < TAPE_Y_MAX + tape[2] and abs(py - tape_y(px, seed)) < tape[2]:
                         label = C.TRANSECT_LINE
                         tick = (px - tape[0]) / 0.1
                         tick = tick - math.floor(tick)
@@ -594,12 +633,12 @@ def render_frame(rays, R, o, lut, tx0, ty0, heights, classes, albedo, ao, grad, 
                 dist = t * norm
                 down = max(0.0, surf - pz)
                 # sunlight down to the point (E), then the view path: one exp for both is exp(-b(d+z))
-                tr = math.exp(-opt[_BETA] * dist)
-                tg = math.exp(-opt[_BETA + 1] * dist)
-                tb = math.exp(-opt[_BETA + 2] * dist)
-                r = ar * light * math.exp(-opt[_BETA] * (down + dist)) + wr * (1.0 - tr)
-                g = ag * light * math.exp(-opt[_BETA + 1] * (down + dist)) + wg * (1.0 - tg)
-                b = ab * light * math.exp(-opt[_BETA + 2] * (down + dist)) + wb * (1.0 - tb)
+                tr = _exp(-opt[_BETA] * dist)
+                tg = _exp(-opt[_BETA + 1] * dist)
+                tb = _exp(-opt[_BETA + 2] * dist)
+                r = ar * light * _exp(-opt[_BETA] * (down + dist)) + wr * (1.0 - tr)
+                g = ag * light * _exp(-opt[_BETA + 1] * (down + dist)) + wg * (1.0 - tg)
+                b = ab * light * _exp(-opt[_BETA + 2] * (down + dist)) + wb * (1.0 - tb)
                 fade = smoothstep(0.7 * vis, vis, dist)
                 r += (wr - r) * fade
                 g += (wg - g) * fade

@@ -136,9 +136,13 @@ COLONY_LATTICE_M = 0.8
 COLONY_MAX_RADIUS_M = 0.9
 
 
+TAPE_Y_MAX = 0.12 + 0.05 * 0.5
+
+
 @njit(cache=True)
 def tape_y(x: float, seed: int) -> float:
-    """Lateral position of the transect tape at x: a gentle meander, as a tape laid by hand."""
+    """Lateral position of the transect tape at x: a gentle meander, as a tape laid by hand.
+    Never farther than TAPE_Y_MAX from y = 0 (fbm is in [0, 1])."""
     return 0.12 * math.sin(x / 6.0 + 6.283 * hash01(3, 7, seed)) + 0.05 * (fbm(x / 3.0, 0.5, seed + 91, 2) - 0.5)
 
 
