@@ -271,9 +271,9 @@ def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, off
     """How far a cone of rays (apex o, unit axis a, half-angle atan(tan_theta)) is provably clear.
 
     The axis walks the max-mipmap like ``march``, but a node is skipped only if the lowest point of
-    the cone's cross-section stays above the highest point of the node and its 8 neighbours (the
-    cone's footprint, of radius r <= half a node, cannot leave them). The walk stops at the level
-    where r outgrows half a node. Returns (distance, level): every ray inside the cone meets
+    the cone's cross-section stays above the highest point of every node under its footprint (the
+    axis' segment in the node, grown by the radius r <= one node: at most the node and its 8
+    neighbours). The walk stops at the level where r outgrows a node. Returns (distance, level): every ray inside the cone meets
     nothing closer than that distance, and may start its own walk there at that level.
     A cone inside another may go on from the outer cone's (distance, level): ``s0``, ``level0``.
     """
@@ -304,20 +304,27 @@ def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, off
         sey = ((ny + sy) * cl - oy) * iay if iay != 0.0 else 1e30
         s_exit = min(sex, sey, smax)
         r = s_exit * tan_theta
-        if r > 0.5 * cl:
+        if r > cl:
             return s, min(LT, level + 1)
         z_low = oz + min(s * az, s_exit * az) - r
+        # the nodes under the cone's footprint: the axis segment's box grown by r (r <= cl: at most
+        # the node and its 8 neighbours)
+        xa = ox + s * ax
+        xb = ox + s_exit * ax
+        ya = oy + s * ay
+        yb = oy + s_exit * ay
+        inv_cl = 1.0 / cl
         m = -1e30
-        for jy in range(-1, 2):
-            for jx in range(-1, 2):
-                m = max(m, _node_max(nx + jx, ny + jy, level, lut, tx0, ty0, mips, offs, T, LT))
+        for jy in range(int(math.floor((min(ya, yb) - r) * inv_cl)), int(math.floor((max(ya, yb) + r) * inv_cl)) + 1):
+            for jx in range(int(math.floor((min(xa, xb) - r) * inv_cl)), int(math.floor((max(xa, xb) + r) * inv_cl)) + 1):
+                m = max(m, _node_max(jx, jy, level, lut, tx0, ty0, mips, offs, T, LT))
         if z_low > m:
             s = s_exit + 1e-7
             gx_old = gx
             gy_old = gy
             climb = True
             continue
-        if level > 0 and r <= 0.25 * cl:
+        if level > 0 and r <= 0.5 * cl:
             level -= 1
             continue
         return s, level
