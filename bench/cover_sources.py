@@ -12,6 +12,11 @@ Per dive, the corridor cover (5 cm ortho grid, the balanced preset's vote fracti
 gt/cover.csv; worst error over the classes with >= 5% true cover) of four clouds, each fused by the
 map's own Fuser and voted by its own ortho code, that differ in where depth, poses and labels come from:
 
+- seen: no cloud — the true cover (gt/cover.csv's nodes) of only those corridor cells the truth cloud
+  occupies: what the video saw of the corridor. Its error is coverage alone (seabed never filmed:
+  under overhangs, behind colonies);
+- vote: no cloud — the same cells, each given the majority class of its true nodes: what a perfect
+  cloud's 5 cm majority vote gives; vote minus seen is the vote's own (the cell size's) share;
 - truth: GT depth, GT poses and GT labels at every GT frame (the fusion and ortho path alone);
 - segmentation: the same GT geometry, labels from the shipped segment network (the runtime's tiling
   and flip averaging);
@@ -38,8 +43,9 @@ from reeffield.camera import FrameAdapter
 from reeffield.config import preset, with_overrides
 from reeffield.depthpose import DepthPoseEstimator
 from reeffield.errors import ReeffieldError
-from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth
+from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, seen_truth
 from reeffield.io.cover_csv import read_cover
+from reeffield.ortho import ortho_grid
 from reeffield.models import create_session, resolve
 from reeffield.pipeline import Fuser, fusion_mask, load_camera
 from reeffield.segment import Segmenter
@@ -49,7 +55,8 @@ from reeffield.video import Dive
 from .colmap_bench import MAJOR_PERCENT
 from .common import write_section
 from .cover_bench import SYNTH, worst_major
-SOURCES = ("truth", "segmentation", "geometry", "map")
+SOURCES = ("seen", "vote", "truth", "segmentation", "geometry", "map")
+CELL = 0.05  # m, the metric ortho cell
 
 
 class Runtime:
@@ -84,22 +91,44 @@ class Runtime:
         return cv2.remap(img, *self.maps, cv2.INTER_NEAREST)
 
 
-def worst_major_error(points: Points, truth, drop_uncertain: float, top_fraction: float, sim=None) -> tuple[str, float]:
-    """(worst major class, its error in points) of a cloud, after the map's final drop of the most
-    uncertain points, moved into the truth by ``sim`` (None: already there)."""
+def worst_major_error(points: Points, truth, drop_uncertain: float, top_fraction: float, sim=None,
+                      major_only: bool = True) -> tuple[str, float]:
+    """(worst major class — any class if not major_only —, its error in points) of a cloud, after
+    the map's final drop of the most uncertain points, moved into the truth by ``sim`` (None: already there)."""
     keep = np.ones(len(points), bool)
     if drop_uncertain > 0 and len(points):
         keep = points.uncertainty <= np.quantile(points.uncertainty, 1.0 - drop_uncertain)
     xyz = points.xyz[keep].astype(np.float64)
     if sim is not None:
         xyz = apply_sim3(xyz, sim)
-    est = corridor_cover(lambda: [(xyz, points.rgb[keep], points.label[keep])], truth, 0.05, C.CORALSCAPES,
+    est = corridor_cover(lambda: [(xyz, points.rgb[keep], points.label[keep])], truth, CELL, C.CORALSCAPES,
                          top_fraction)
+    return _worst_against_truth(est, truth, major_only)
+
+
+def _worst_against_truth(est: dict[int, float], truth, major_only: bool = True) -> tuple[str, float]:
     true = {r.id: r.percent for r in read_cover(truth["dir"] / "gt/cover.csv")[0]}
     name = lambda cid: C.CORALSCAPES.by_id(cid).name  # noqa: E731
+    if not major_only:
+        err = M.cover_error(est, true)
+        worst = max(err, key=err.get)
+        return name(worst), err[worst]
     # the shape evaluate_map reports, so cover_bench's rule picks the worst major class
     return worst_major({"cover": {"per_class_pp": {name(c): e for c, e in M.cover_error(est, true).items()},
                                   "truth": {name(c): p for c, p in true.items()}}})
+
+
+def seen_cover_errors(points: Points, truth) -> dict[str, tuple[str, float]]:
+    """(worst major class, error) of the truth as far as a cloud (in the truth frame) saw the
+    corridor: "seen" and "vote" of reeffield.evaluate.seen_truth."""
+    c = truth["scene"]["corridor"]
+    grid = ortho_grid(points.xyz.astype(np.float64), points.rgb, points.label, CELL, 1.0,
+                      bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    try:
+        seen, vote = seen_truth(grid, truth)
+    except ReeffieldError as e:
+        raise SystemExit(f"error: {e}") from None
+    return {"seen": _worst_against_truth(seen, truth), "vote": _worst_against_truth(vote, truth)}
 
 
 def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
@@ -175,6 +204,10 @@ def measure(dive: Path, depth_model: str | None = None, segment_model: str | Non
     top, drop = rt.cfg.ortho.top_fraction, rt.cfg.fusion.drop_uncertain_points
     out = {"tops": {}}
     clouds = [(name, pts, 0.0, None) for name, pts in gt_geometry(dive, truth, rt).items()]
+    for name, err in seen_cover_errors(clouds[0][1], truth).items():
+        out[name] = err
+        out["tops"][name] = {t: err for t in tops}  # no points vote: the same at every fraction
+    out["truth_any"] = worst_major_error(clouds[0][1], truth, 0.0, top, None, major_only=False)
     net, sim, offset = network_geometry(dive, truth, rt)
     clouds += [(name, pts, drop, sim) for name, pts in net.items()]
     for name, pts, dropped, moved in clouds:
@@ -197,10 +230,12 @@ def tops_table(rows: list[tuple[str, dict]], tops: tuple[float, ...]) -> str:
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
-    lines = ["| dive | " + " | ".join(SOURCES) + " | GT labels' distance from the keyframes |",
-             "|---|" + "---|" * (len(SOURCES) + 1)]
+    cols = [*SOURCES[:3], "truth_any", *SOURCES[3:]]
+    head = [c if c != "truth_any" else "truth, any class" for c in cols]
+    lines = ["| dive | " + " | ".join(head) + " | GT labels' distance from the keyframes |",
+             "|---|" + "---|" * (len(cols) + 1)]
     for dive, r in rows:
-        lines.append(f"| {dive} | " + " | ".join(f"{r[s][1]:.1f} pp ({r[s][0]})" for s in SOURCES) +
+        lines.append(f"| {dive} | " + " | ".join(f"{r[s][1]:.2f} pp ({r[s][0]})" for s in cols) +
                      f" | <= {r['offset']} video frames |")
     return "\n".join(lines)
 
@@ -251,11 +286,14 @@ def main() -> None:
     if args.no_write:
         return
     text = (f"The worst major-class cover error (classes with >= {MAJOR_PERCENT:g}% true cover; issue goal 5 "
-            "points) of four clouds fused and voted by the map's own code: truth = GT depth, poses and labels; "
+            "points) of four clouds fused and voted by the map's own code, after seen = the true cover of only the "
+            "corridor cells the truth cloud occupies (coverage alone, no cloud) and vote = those cells each given the "
+            "majority class of its true nodes (a perfect cloud's 5 cm vote): truth = GT depth, poses and labels; "
             "segmentation = GT depth and poses, the shipped segment network's labels; geometry = the shipped "
             "depth-pose network's depth and poses on the balanced preset's frames, GT labels of the GT frame "
             "nearest each keyframe (last column); map = both networks. Where a column is close to the map's, that "
-            "source alone explains the map's error."
+            "source alone explains the map's error. \"truth, any class\": the GT path's worst class of all "
+            "(the issue's 1-point check is per class)."
             + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
             + "\n\n" + body)
     write_section("cover_sources", "Where the cover error comes from: segmentation or geometry",

@@ -22,11 +22,11 @@ from .camera import Camera, FrameAdapter
 from .classes import CORALSCAPES, ClassTable
 from .config import OrthoConfig
 from .errors import InputError
-from .io.cover_csv import read_cover
+from .io.cover_csv import cover_rows, read_cover
 from .io.ply import ply_points, read_header
 from .io.trajectory import read_tum
 from . import metrics as M
-from .ortho import cover, ortho_grid_chunked
+from .ortho import OrthoGrid, cover, ortho_grid_chunked
 
 
 def _require(path: Path, what: str) -> Path:
@@ -105,6 +105,36 @@ def corridor_cover(chunks, truth, cell: float, table: ClassTable,
     if not grid.occupied.any():
         return {}
     return {r.id: r.percent for r in cover(grid, table)}
+
+
+def seen_truth(grid: OrthoGrid, truth, table: ClassTable = CORALSCAPES) -> tuple[dict[int, float], dict[int, float]]:
+    """The true cover as far as a cloud saw the corridor, for an ortho grid of the corridor (in the
+    truth frame, origin at the corridor's corner): over only the grid's occupied cells,
+    (seen) the classes of the seabed nodes gt/cover.csv counts, and (vote) those cells each given the
+    majority class of its nodes — what a perfect cloud's majority vote gives at this cell size.
+    seen minus gt/cover.csv is coverage alone; vote minus seen is the cell vote's own share."""
+    from .synth import Dive
+    from .synth.dive import spec_from_record
+
+    c = truth["scene"]["corridor"]
+    world = Dive(spec_from_record(truth["scene"]))
+    if any(abs(world.corridor[k] - c[k]) > 1e-9 for k in ("x0", "x1", "y0", "y1")):
+        raise InputError(f"{truth['dir']} was rendered with another corridor than this reeffield draws",
+                         "render it again: its command is in its scene.json")
+    x, y, cls = world.corridor_nodes()
+    H, W = grid.shape
+    j = np.clip(np.floor((x - grid.origin[0]) / grid.cell).astype(np.int64), 0, W - 1)
+    i = np.clip(np.floor((y - grid.origin[1]) / grid.cell).astype(np.int64), 0, H - 1)
+    seen = grid.occupied[i, j]
+    per_cell = np.zeros((H * W, 256), np.int64)
+    np.add.at(per_cell, ((i * W + j)[seen], cls[seen].astype(np.int64)), 1)
+    majority = per_cell.argmax(1)[per_cell.sum(1) > 0]
+
+    def percent(labels: np.ndarray) -> dict[int, float]:
+        ids, n = np.unique(labels, return_counts=True)
+        return {r.id: r.percent for r in cover_rows(dict(zip(ids.tolist(), n.tolist())), 1.0, table)}
+
+    return percent(cls[seen]), percent(majority)
 
 
 def evaluate_map(ply: Path, dive: Path, cell: float = 0.05, top_fraction: float | None = None,

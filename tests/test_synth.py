@@ -20,6 +20,7 @@ from reeffield.camera import Camera
 from reeffield.io.trajectory import read_tum
 from reeffield.synth import Dive, DiveSpec, write_dive
 from reeffield.synth.path import PathParams
+from reeffield.synth.world import ground
 from reeffield.synth import render as render_module
 from reeffield.synth.render import Optics, height_at
 
@@ -211,6 +212,30 @@ def test_cover_sums_to_100_and_names_cover_classes(dive_dir):
         c = C.CORALSCAPES.by_id(int(r["id"]))
         assert c.in_cover and c.name == r["name"] and (c.group or "") == r["group"]
         assert abs(float(r["area_m2"]) - int(r["cells"]) * 0.02 ** 2) < 1e-3
+
+
+@pytest.mark.parametrize("altitude, pitch", [(1.3, -40.0), (2.0, -25.0), (3.5, -12.0)])
+def test_the_corridor_starts_where_the_first_frame_holds_its_whole_width(altitude, pitch):
+    """The truth's corridor is what the video films: its two near corners are in the first frame
+    (a diver low over the reef sees a footprint narrower than the corridor at the bottom edge), and
+    a little nearer than its start a corner is not. The tape still starts at the bottom edge's line."""
+    dive = Dive(tiny_spec(duration_s=6.0, path=PathParams(altitude_m=altitude, pitch_deg=pitch)))
+    c = dive.corridor
+    rect = dive.camera.rectified()
+    T = dive.path.pose(0.0)
+
+    def in_first_frame(x):
+        corners = np.array([[x, c["y0"], 0.0], [x, c["y1"], 0.0]])
+        corners[:, 2] = [ground(x, y, dive.scene.seed, dive.scene.as_array())[0] for y in (c["y0"], c["y1"])]
+        pc = (corners - T[:3, 3]) @ T[:3, :3]
+        uv = rect.project(pc)
+        return (pc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= rect.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= rect.height - 1)
+
+    assert in_first_frame(c["x0"]).all()
+    strip_x0 = dive.layout.tape_x[0]
+    assert c["x0"] >= strip_x0 and c["x1"] == dive.layout.tape_x[1]
+    if c["x0"] > strip_x0 + 0.01:
+        assert not in_first_frame(c["x0"] - 0.02).all()
 
 
 def test_cover_of_a_longer_dive_has_the_major_classes():

@@ -151,19 +151,47 @@ class Dive:
         down = max(math.radians(5.0), -math.radians(self.spec.path.pitch_deg) + half_vfov)
         return self.spec.path.altitude_m / math.tan(min(down, math.radians(89.0)))
 
-    def _corridor(self) -> dict:
+    def _strip(self) -> tuple[float, float]:
+        """x range of the strip the bottom edge of the view sweeps over (nominal): the tape's."""
         near = self._near_offset()
-        x0 = self.path.x(0.0) + near
-        x1 = self.path.x(self.duration_s) + near
+        return self.path.x(0.0) + near, self.path.x(self.duration_s) + near
+
+    def _full_width_start(self, x_from: float) -> float:
+        """The first x >= x_from at which the first frame's view holds the corridor's whole width.
+
+        The view's footprint on the seabed is a trapezoid, narrowest at the bottom edge of the
+        image: just past the bottom edge's line, the corners of the corridor are outside the first
+        frame and, the diver swimming on, are never filmed. Seabed without colonies, 1 cm steps."""
+        rect = self.camera.rectified()
+        T = self.path.pose(0.0)
         w = self.spec.corridor_width_m
-        return {"x0": x0, "x1": x1, "y0": -w / 2, "y1": w / 2, "frame": "world",
-                "note": "the strip the bottom edge of the view sweeps over, as wide as the survey corridor"}
+        ys = np.linspace(-w / 2, w / 2, 41)
+        xs = x_from + 0.01 * np.arange(300)
+        P = self.scene.as_array()
+        X, Y = np.meshgrid(xs, ys)
+        Z = np.array([ground(float(x), float(y), self.scene.seed, P)[0] for x, y in zip(X.ravel(), Y.ravel())])
+        pc = (np.stack([X.ravel(), Y.ravel(), Z], 1) - T[:3, 3]) @ T[:3, :3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = pc[:, :2] / pc[:, 2:] @ np.diag([rect.fx, rect.fy]) + (rect.cx, rect.cy)
+        inside = (pc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= rect.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= rect.height - 1)
+        full = inside.reshape(X.shape).all(axis=0)
+        return float(xs[np.argmax(full)]) if full.any() else float(xs[-1])
+
+    def _corridor(self) -> dict:
+        x0, x1 = self._strip()
+        x0 = self._full_width_start(x0)
+        w = self.spec.corridor_width_m
+        return {"x0": x0, "x1": max(x1, x0 + 0.1), "y0": -w / 2, "y1": w / 2, "frame": "world",
+                "note": "the strip the bottom edge of the view sweeps over, as wide as the survey corridor, "
+                        "from where the first frame holds its whole width"}
 
     def _layout(self) -> Layout:
         spec = self.spec
         rng = np.random.default_rng([spec.seed, 5])
-        c = self.corridor
-        # the tape runs the length of the surveyed corridor, so the whole transect is in view
+        # the tape and the markers lie along the strip the bottom edge of the view sweeps over, so
+        # the whole transect is in view
+        x0, x1 = self._strip()
+        c = {"x0": x0, "x1": x1, "y0": -spec.corridor_width_m / 2, "y1": spec.corridor_width_m / 2}
         tape = (c["x0"], c["x1"])
         plate_half = spec.marker_side_m * 4.0 / 6.0
         rows = []
@@ -282,31 +310,35 @@ class Dive:
         return cv2.filter2D(rgb, -1, kernel, borderType=cv2.BORDER_REFLECT)
 
     # --- ground truth that is not per frame -----------------------------------------------------
-    def cover_counts(self) -> dict[int, int]:
-        """Class of every seabed node inside the corridor (top-down), with the tape and markers."""
+    def corridor_nodes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every seabed node inside the corridor, top-down: x (n,) and y (n,) world metres, class
+        (n,) u1, with the tape and markers drawn in. One node per cell_m x cell_m of seabed."""
         c = self.corridor
         cell = self.scene.cell_m
         T = self.scene.tile_nodes
         size = T * cell
-        counts: dict[int, int] = {}
-        tx_range = range(int(math.floor(c["x0"] / size)), int(math.floor(c["x1"] / size)) + 1)
-        ty_range = range(int(math.floor(c["y0"] / size)), int(math.floor(c["y1"] / size)) + 1)
         tape_x0, tape_x1 = self.layout.tape_x
-        for tx in tx_range:
+        xs_all, ys_all, cls_all = [], [], []
+        for tx in range(int(math.floor(c["x0"] / size)), int(math.floor(c["x1"] / size)) + 1):
             xs = (tx * T + np.arange(T)) * cell
             tape_ys = np.array([tape_y(float(x), self.scene.seed) for x in xs])
-            for ty in ty_range:
+            for ty in range(int(math.floor(c["y0"] / size)), int(math.floor(c["y1"] / size)) + 1):
                 ys = (ty * T + np.arange(T)) * cell
-                cls = self.pool.tile_arrays(tx, ty)[1]
-                cls = cls[:T, :T].copy()
+                cls = self.pool.tile_arrays(tx, ty)[1][:T, :T].copy()
                 on_tape = (np.abs(ys[:, None] - tape_ys[None, :]) < self.layout.tape_half_width_m) & (
                     (xs >= tape_x0) & (xs <= tape_x1))[None, :]
                 cls[on_tape] = C.TRANSECT_LINE
                 inside = ((xs >= c["x0"]) & (xs < c["x1"]))[None, :] & ((ys >= c["y0"]) & (ys < c["y1"]))[:, None]
-                ids, n = np.unique(cls[inside], return_counts=True)
-                for i, k in zip(ids.tolist(), n.tolist()):
-                    counts[i] = counts.get(i, 0) + k
-        return counts
+                gx, gy = np.meshgrid(xs, ys)
+                xs_all.append(gx[inside])
+                ys_all.append(gy[inside])
+                cls_all.append(cls[inside])
+        return np.concatenate(xs_all), np.concatenate(ys_all), np.concatenate(cls_all).astype(np.uint8)
+
+    def cover_counts(self) -> dict[int, int]:
+        """Nodes per class inside the corridor (top-down), with the tape and markers."""
+        ids, n = np.unique(self.corridor_nodes()[2], return_counts=True)
+        return dict(zip(ids.tolist(), n.tolist()))
 
     def heights(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """True seabed height (m, world frame) under points (x, y) — the GT surface."""
