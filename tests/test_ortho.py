@@ -77,10 +77,10 @@ def _max_apart(a: dict, b: dict) -> tuple[float, str]:
     return gap, C.CORALSCAPES.by_id(cid).name
 
 
-# the paper's vote, the old default, the default. At the default this dive is 1.05 pp off (algae
+# the paper's vote, the old default, the default. At the default this dive is 1.02 pp off (algae
 # covered substrate): a perfect cloud's 5 cm majority vote is itself 0.89 off (test below)
 @pytest.mark.parametrize("top_fraction", [0.3, 0.7, pytest.param(1.0, marks=pytest.mark.xfail(
-    strict=True, reason="1.05 pp: the 5 cm majority vote alone is 0.89 pp off on this dive"))])
+    strict=True, reason="1.02 pp: the 5 cm majority vote alone is 0.89 pp off on this dive"))])
 def test_cover_from_ground_truth_matches_within_1pp(dive, gt_cloud, top_fraction):
     grid = _corridor_grid(dive, gt_cloud, top_fraction)
     assert grid.occupied.mean() > 0.9  # the corridor was seen
@@ -103,7 +103,7 @@ def test_cover_from_ground_truth_is_what_the_video_saw_by_the_cell_vote(dive, gt
     seen, vote = seen_truth(grid, load_truth(dive))
     assert _max_apart(seen, truth)[0] < 0.5  # the corridor starts where the first frame holds its width
     assert _max_apart(vote, truth)[0] < 1.0  # measured 0.89: thin patches lost to 5 cm cells
-    assert _max_apart(est, vote)[0] < 0.6  # measured 0.48: the code reproduces a perfect cloud's vote
+    assert _max_apart(est, vote)[0] < 0.6  # measured 0.47: the code reproduces a perfect cloud's vote
 
 
 def test_gravity_from_grav_within_2_degrees(dive):
