@@ -4,7 +4,7 @@
     python -m bench.cover_sources --dives D [D ...] --no-write
     python -m bench.cover_sources --depth-model runs/dp/cand.onnx --no-write   # a candidate network
     python -m bench.cover_sources --dives D [D ...] --tops 0.3,0.5,0.7,1 --no-write  # other ortho votes
-    python -m bench.cover_sources --dives D [D ...] --max-depth-factor 1.0 --no-write  # another far-pixel rule
+    python -m bench.cover_sources --dives D [D ...] --set depth.max_depth_factor=1.0 --no-write  # other settings
 
 Dives: bench.cover_bench's validation and test dives, those rendered here (the others are named and
 skipped), or --dives.
@@ -64,11 +64,11 @@ class Runtime:
     """The balanced preset's networks, sessions and frame adapters for one video size."""
 
     def __init__(self, video: Dive, depth_model: str | None = None, segment_model: str | None = None,
-                 max_depth_factor: float | None = None):
+                 overrides: dict | None = None):
         """depth_model, segment_model: a manifest name or .onnx path instead of the shipped network;
-        max_depth_factor: another far-pixel rule than the preset's (None: the preset's)."""
+        overrides: other settings than the preset's, as dotted names (``{"fusion.voxel_per_depth": 0.004}``)."""
         self.cfg = with_overrides(preset("balanced"), **{"depth.model": depth_model, "segment.model": segment_model,
-                                                         "depth.max_depth_factor": max_depth_factor})
+                                                         **(overrides or {})})
         cfg = self.cfg
         self.dp = resolve(cfg.depth.model, "depthpose")
         self.seg_info = resolve(cfg.segment.model, "segment")
@@ -200,11 +200,11 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
 
 
 def measure(dive: Path, depth_model: str | None = None, segment_model: str | None = None,
-            tops: tuple[float, ...] = (), max_depth_factor: float | None = None) -> dict:
+            tops: tuple[float, ...] = (), overrides: dict | None = None) -> dict:
     """Worst major class per source at the balanced preset's vote fraction; with ``tops``, also
     per source at each of those fractions (``out["tops"][source][top]``)."""
     truth = load_truth(dive)
-    rt = Runtime(Dive.open([dive / "dive.mp4"]), depth_model, segment_model, max_depth_factor)
+    rt = Runtime(Dive.open([dive / "dive.mp4"]), depth_model, segment_model, overrides)
     top, drop = rt.cfg.ortho.top_fraction, rt.cfg.fusion.drop_uncertain_points
     out = {"tops": {}}
     clouds = [(name, pts, 0.0, None) for name, pts in gt_geometry(dive, truth, rt).items()]
@@ -244,6 +244,25 @@ def table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``["fusion.voxel_per_depth=0.0035", ...]`` -> dotted overrides of the balanced preset, each
+    value of its field's type; one error line for a malformed item or an unknown setting."""
+    cfg = preset("balanced")
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, _, name = key.partition(".")
+        if not sep or not hasattr(getattr(cfg, section, None), name or "\0"):
+            raise SystemExit(f"error: --set {item!r}: give SECTION.NAME=VALUE of a map setting, "
+                             "e.g. fusion.voxel_per_depth=0.0035")
+        kind = type(getattr(getattr(cfg, section), name))
+        try:
+            out[key] = kind(value) if kind in (int, float, str) else float(value)
+        except ValueError:
+            raise SystemExit(f"error: --set {item!r}: {value!r} is not a {kind.__name__}") from None
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dives", nargs="+", type=Path, default=None)
@@ -252,12 +271,13 @@ def main() -> None:
     ap.add_argument("--segment-model", default=None, help="a segmentation network (.onnx) instead of the shipped one")
     ap.add_argument("--tops", default="", help="also re-vote every cloud with these fractions of each cell's highest "
                                                "points, e.g. 0.3,0.5,0.7,1 (printed only)")
-    ap.add_argument("--max-depth-factor", type=float, default=None,
-                    help="fuse only pixels nearer than this x the frame's median depth (the preset's is 2.5; printed only)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="another setting than the balanced preset's, e.g. depth.max_depth_factor=1.0 or "
+                         "fusion.voxel_per_depth=0.0035 (repeatable; printed only)")
     args = ap.parse_args()
-    if args.max_depth_factor is not None and not (args.max_depth_factor > 0 and args.no_write):
-        raise SystemExit("error: --max-depth-factor must be positive and comes with --no-write (the results file "
-                         "describes the preset)")
+    overrides = parse_overrides(args.set)
+    if overrides and not args.no_write:
+        raise SystemExit("error: the results file describes the preset — add --no-write to measure with --set")
     try:
         tops = tuple(float(t) for t in args.tops.split(",") if t.strip())
     except ValueError:
@@ -287,8 +307,7 @@ def main() -> None:
                   "--camera-val / --test / --test-oblique)", flush=True)
     rows = []
     for role, dive in dives:
-        rows.append((f"{dive.name} ({role})", measure(dive, args.depth_model, args.segment_model, tops,
-                                                      args.max_depth_factor)))
+        rows.append((f"{dive.name} ({role})", measure(dive, args.depth_model, args.segment_model, tops, overrides)))
         print(table(rows[-1:]), flush=True)
     body = table(rows)
     if tops:
