@@ -126,9 +126,13 @@ def seen_truth(grid: OrthoGrid, truth, table: ClassTable = CORALSCAPES) -> tuple
     j = np.clip(np.floor((x - grid.origin[0]) / grid.cell).astype(np.int64), 0, W - 1)
     i = np.clip(np.floor((y - grid.origin[1]) / grid.cell).astype(np.int64), 0, H - 1)
     seen = grid.occupied[i, j]
-    per_cell = np.zeros((H * W, 256), np.int64)
-    np.add.at(per_cell, ((i * W + j)[seen], cls[seen].astype(np.int64)), 1)
-    majority = per_cell.argmax(1)[per_cell.sum(1) > 0]
+    # nodes per (cell, class), then per cell the class with the most (the lowest id on a tie):
+    # memory follows the nodes, not cells x classes
+    keys, n = np.unique((i * W + j)[seen] * 256 + cls[seen], return_counts=True)
+    cell_of, class_of = keys // 256, keys % 256
+    order = np.lexsort((class_of, -n, cell_of))
+    first = np.r_[True, cell_of[order][1:] != cell_of[order][:-1]]
+    majority = class_of[order][first]
 
     def percent(labels: np.ndarray) -> dict[int, float]:
         ids, n = np.unique(labels, return_counts=True)

@@ -14,6 +14,7 @@ import pytest
 from reeffield import classes as C
 from reeffield.camera import Camera
 from reeffield.config import FusionConfig, OrthoConfig
+from reeffield.errors import InputError
 from reeffield.evaluate import gt_frames, load_truth, seen_truth
 from reeffield.gravity import from_gravity, from_plane, heading, rotation_between, view_elevation_deg
 from reeffield.io.cover_csv import read_cover
@@ -104,6 +105,14 @@ def test_cover_from_ground_truth_is_what_the_video_saw_by_the_cell_vote(dive, gt
     assert _max_apart(seen, truth)[0] < 0.5  # the corridor starts where the first frame holds its width
     assert _max_apart(vote, truth)[0] < 1.0  # measured 0.89: thin patches lost to 5 cm cells
     assert _max_apart(est, vote)[0] < 0.6  # measured 0.47: the code reproduces a perfect cloud's vote
+
+
+def test_the_truth_split_refuses_a_dive_drawn_with_another_corridor(dive, gt_cloud):
+    truth = load_truth(dive)
+    grid = _corridor_grid(dive, gt_cloud, 1.0)
+    moved = {**truth, "scene": {**truth["scene"], "corridor": {**truth["scene"]["corridor"], "x0": truth["scene"]["corridor"]["x0"] - 0.3}}}
+    with pytest.raises(InputError, match="another corridor"):
+        seen_truth(grid, moved)
 
 
 def test_gravity_from_grav_within_2_degrees(dive):

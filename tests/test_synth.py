@@ -95,8 +95,7 @@ def _depth_by_small_steps(rays, R, o, vis, step, lut, tx0, ty0, heights, T, cell
             # R @ (rx, ry, 1) by hand: numba's @ needs scipy's BLAS
             d = (R[0, 0] * rx + R[0, 1] * ry + R[0, 2], R[1, 0] * rx + R[1, 1] * ry + R[1, 2],
                  R[2, 0] * rx + R[2, 1] * ry + R[2, 2])
-            norm = math.sqrt(rays[v, u, 0] ** 2 + rays[v, u, 1] ** 2 + 1.0)
-            dt = step / norm
+            dt = step / math.sqrt(rx * rx + ry * ry + 1.0)
             t0 = 0.0
             for n in range(1, int(vis / step) + 1):
                 t = n * dt

@@ -172,7 +172,7 @@ class Dive:
         Z = np.array([ground(float(x), float(y), self.scene.seed, P)[0] for x, y in zip(X.ravel(), Y.ravel())])
         pc = (np.stack([X.ravel(), Y.ravel(), Z], 1) - T[:3, 3]) @ T[:3, :3]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = pc[:, :2] / pc[:, 2:] @ np.diag([rect.fx, rect.fy]) + (rect.cx, rect.cy)
+            uv = rect.project(pc)
         inside = (pc[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= rect.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= rect.height - 1)
         full = inside.reshape(X.shape).all(axis=0)
         return float(xs[np.argmax(full)]) if full.any() else float(xs[-1])

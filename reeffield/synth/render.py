@@ -273,8 +273,9 @@ def cone_start(ox, oy, oz, ax, ay, az, tan_theta, smax, lut, tx0, ty0, mips, off
     The axis walks the max-mipmap like ``march``, but a node is skipped only if the lowest point of
     the cone's cross-section stays above the highest point of every node under its footprint (the
     axis' segment in the node, grown by the radius r <= one node: at most the node and its 8
-    neighbours). The walk stops at the level where r outgrows a node. Returns (distance, level): every ray inside the cone meets
-    nothing closer than that distance, and may start its own walk there at that level.
+    neighbours). The walk stops at the level where r outgrows a node. Returns (distance, level):
+    every ray inside the cone meets nothing closer than that distance, and may start its own walk
+    there at that level.
     A cone inside another may go on from the outer cone's (distance, level): ``s0``, ``level0``.
     """
     inv_c = 1.0 / cell
