@@ -26,7 +26,7 @@ from .io.cover_csv import cover_rows, read_cover
 from .io.ply import ply_points, read_header
 from .io.trajectory import read_tum
 from . import metrics as M
-from .ortho import OrthoGrid, cover, ortho_grid_chunked
+from .ortho import OrthoGrid, cover, ortho_grid_chunked, tie_ranks
 
 
 def _require(path: Path, what: str) -> Path:
@@ -126,11 +126,13 @@ def seen_truth(grid: OrthoGrid, truth, table: ClassTable = CORALSCAPES) -> tuple
     j = np.clip(np.floor((x - grid.origin[0]) / grid.cell).astype(np.int64), 0, W - 1)
     i = np.clip(np.floor((y - grid.origin[1]) / grid.cell).astype(np.int64), 0, H - 1)
     seen = grid.occupied[i, j]
-    # nodes per (cell, class), then per cell the class with the most (the lowest id on a tie):
-    # memory follows the nodes, not cells x classes
+    # nodes per (cell, class), then per cell the class with the most, a tie broken as the ortho grid
+    # breaks it: memory follows the nodes, not cells x classes
     keys, n = np.unique((i * W + j)[seen] * 256 + cls[seen], return_counts=True)
     cell_of, class_of = keys // 256, keys % 256
-    order = np.lexsort((class_of, -n, cell_of))
+    rank = tie_ranks(np.round(grid.origin[0] / grid.cell).astype(np.int64) + cell_of % W,
+                     np.round(grid.origin[1] / grid.cell).astype(np.int64) + cell_of // W, class_of)
+    order = np.lexsort((~rank, -n, cell_of))  # ~: the highest rank first
     first = np.r_[True, cell_of[order][1:] != cell_of[order][:-1]]
     majority = class_of[order][first]
 

@@ -1,8 +1,9 @@
 """Gravity-aligned ortho grid of a levelled cloud (+z up), and benthic cover.
 
 Per cell of the grid (5 cm when metric): the cell's points vote — all of them by default, the
-highest 30% in the paper's preset (see OrthoConfig) — class by majority, RGB and height by mean, so
-the map shows the reef from above, as a photo would. Cover is
+highest 30% in the paper's preset (see OrthoConfig) — class by majority (a tie broken by a hash of
+the cell and the class, not towards any class: see tie_rank), RGB and height by mean, so the map
+shows the reef from above, as a photo would. Cover is
 cells per class over the occupied cells of classes that count for cover; empty cells the occupied
 map encloses are reported as holes (what the video did not see).
 
@@ -129,7 +130,9 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
     if len(occ):
         height[occ] = sums[:, 3] / k
         mean_rgb[occ] = np.round(sums[:, :3] / k[:, None])
-        lab[occ] = classes[np.argmax(votes, axis=1)]  # ties: the lower class id, as np.argmax
+        ci = np.round(x0 / cell).astype(np.int64) + occ % W  # cells counted from the world's origin,
+        cj = np.round(y0 / cell).astype(np.int64) + occ // W  # so a crop keeps each cell's tie-break
+        lab[occ] = classes[_majority(votes, ci, cj, classes.astype(np.int64))]
     return OrthoGrid((float(x0), float(y0)), float(cell), lab.reshape(H, W), mean_rgb.reshape(H, W, 3),
                      height.reshape(H, W), count.reshape(H, W).astype(np.int32))
 
@@ -192,6 +195,49 @@ def _vote(flat, z, rgb, label, slot, lower, upper, need, class_slot, votes, sums
         sums[s, 1] += rgb[i, 1]
         sums[s, 2] += rgb[i, 2]
         sums[s, 3] += z[i]
+
+
+@njit(cache=True)
+def tie_rank(ci, cj, cid):
+    """A pseudo-random rank of class ``cid`` in world cell (ci, cj) (integers), for breaking a tied
+    majority vote. Ties are common where a 5 cm cell holds 4-9 points; giving them to the lower class
+    id (np.argmax) moved 0.5-1.5 points of cover to the low ids on the synthetic dives. A hash of
+    (cell, class) favours no class and gives the same map for the same cloud."""
+    h = np.uint64(ci) * np.uint64(0x9E3779B97F4A7C15) ^ np.uint64(cj) * np.uint64(0xC2B2AE3D27D4EB4F) \
+        ^ np.uint64(cid) * np.uint64(0x165667B19E3779F9)
+    h ^= h >> np.uint64(31)  # splitmix64's finaliser: every input bit reaches every output bit
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(27)
+    h *= np.uint64(0x94D049BB133111EB)
+    h ^= h >> np.uint64(31)
+    return h
+
+
+@njit(cache=True)
+def tie_ranks(ci, cj, cid):
+    """:func:`tie_rank` of arrays (n,) -> (n,) u8."""
+    out = np.empty(ci.shape[0], np.uint64)
+    for k in range(ci.shape[0]):
+        out[k] = tie_rank(ci[k], cj[k], cid[k])
+    return out
+
+
+@njit(cache=True)
+def _majority(votes, ci, cj, classes):
+    """Per occupied cell (row of votes (n, C)) the column with the most votes; a tie goes to the
+    tied class of highest :func:`tie_rank`."""
+    out = np.zeros(votes.shape[0], np.int64)
+    for s in range(votes.shape[0]):
+        best, rank = 0, np.uint64(0)
+        for c in range(votes.shape[1]):
+            if votes[s, c] > votes[s, best] or c == 0:
+                best, rank = c, tie_rank(ci[s], cj[s], classes[c])
+            elif votes[s, c] == votes[s, best]:
+                r = tie_rank(ci[s], cj[s], classes[c])
+                if r > rank:
+                    best, rank = c, r
+        out[s] = best
+    return out
 
 
 def enclosed_holes(occupied: np.ndarray) -> np.ndarray:

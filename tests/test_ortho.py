@@ -18,7 +18,7 @@ from reeffield.errors import InputError
 from reeffield.evaluate import gt_frames, load_truth, seen_truth
 from reeffield.gravity import from_gravity, from_plane, heading, rotation_between, view_elevation_deg
 from reeffield.io.cover_csv import read_cover
-from reeffield.ortho import cover, enclosed_holes, group_cover, ortho_grid, ortho_grid_chunked
+from reeffield.ortho import cover, enclosed_holes, group_cover, ortho_grid, ortho_grid_chunked, tie_rank
 from reeffield.pipeline import Fuser
 from reeffield.scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from reeffield.synth import DiveSpec, write_dive
@@ -78,10 +78,11 @@ def _max_apart(a: dict, b: dict) -> tuple[float, str]:
     return gap, C.CORALSCAPES.by_id(cid).name
 
 
-# the paper's vote, the old default, the default. At the default this dive is 1.02 pp off (algae
-# covered substrate): a perfect cloud's 5 cm majority vote is itself 0.89 off (test below)
-@pytest.mark.parametrize("top_fraction", [0.3, 0.7, pytest.param(1.0, marks=pytest.mark.xfail(
-    strict=True, reason="1.02 pp: the 5 cm majority vote alone is 0.89 pp off on this dive"))])
+# the paper's vote, the old default, the default: measured 1.20, 0.39 and 0.63 pp. The highest 30%
+# of a cell's points favour raised classes where a cell straddles a colony's edge (table acropora
+# +0.57, the algae-covered substrate around it -1.20), which is why the default votes with all points
+@pytest.mark.parametrize("top_fraction", [pytest.param(0.3, marks=pytest.mark.xfail(
+    strict=True, reason="1.20 pp: the top 30% favour colony tops over the substrate at their edges")), 0.7, 1.0])
 def test_cover_from_ground_truth_matches_within_1pp(dive, gt_cloud, top_fraction):
     grid = _corridor_grid(dive, gt_cloud, top_fraction)
     assert grid.occupied.mean() > 0.9  # the corridor was seen
@@ -103,8 +104,8 @@ def test_cover_from_ground_truth_is_what_the_video_saw_by_the_cell_vote(dive, gt
     truth = {r.id: r.percent for r in read_cover(dive / "gt/cover.csv")[0]}
     seen, vote = seen_truth(grid, load_truth(dive))
     assert _max_apart(seen, truth)[0] < 0.5  # the corridor starts where the first frame holds its width
-    assert _max_apart(vote, truth)[0] < 1.0  # measured 0.89: thin patches lost to 5 cm cells
-    assert _max_apart(est, vote)[0] < 0.6  # measured 0.47: the code reproduces a perfect cloud's vote
+    assert _max_apart(vote, truth)[0] < 0.7  # measured 0.50: thin patches lost to 5 cm cells
+    assert _max_apart(est, vote)[0] < 0.5  # measured 0.32: the code reproduces a perfect cloud's vote
 
 
 def test_the_truth_split_refuses_a_dive_drawn_with_another_corridor(dive, gt_cloud):
@@ -233,7 +234,10 @@ def _exact_top_fraction(xyz, label, cell, top_fraction=0.3):
         idx = np.array(idx)
         top = idx[np.argsort(-xyz[idx, 2])][: max(1, int(np.ceil(top_fraction * len(idx))))]
         ids, n = np.unique(label[top], return_counts=True)
-        out[(j, i)] = (ids[np.argmax(n)], xyz[top, 2].mean(), len(idx))
+        tied = ids[n == n.max()]  # a tie: the tied class of highest rank in this world cell
+        ci, cj = int(round(x0 / cell)) + i, int(round(y0 / cell)) + j  # (i, j): x and y cell
+        best = max(tied, key=lambda cid: tie_rank(ci, cj, int(cid)))
+        out[(j, i)] = (best, xyz[top, 2].mean(), len(idx))
     return out
 
 
@@ -256,6 +260,30 @@ def test_chunked_grid_matches_exact_top_fraction(top_fraction):
     # one chunk or seven: the same grid
     whole = ortho_grid(xyz, rgb, label, 0.05, top_fraction)
     assert np.array_equal(whole.label, grid.label) and np.allclose(whole.height, grid.height, equal_nan=True)
+
+
+def test_a_tied_vote_favours_no_class():
+    """A 5 cm cell holds 4-9 points of a fused cloud, so ties are common; given to the lower class
+    id, they moved 0.5-1.5 points of cover to the low ids on the synthetic dives."""
+    cell, nx, ny = 0.05, 60, 40
+    jj, ii = np.meshgrid(np.arange(nx), np.arange(ny))
+    centre = np.c_[(jj.ravel() + 0.5) * cell, (ii.ravel() + 0.5) * cell, np.zeros(nx * ny)]
+    xyz = np.concatenate([centre, centre + (0.01, 0.01, 0.0), centre - (0.01, 0.01, 0.0)])
+    for classes in ((3, 9), (3, 9, 20)):  # every cell: one point of each class
+        label = np.repeat(np.array(classes, np.uint8), nx * ny)[: len(classes) * nx * ny]
+        pts = xyz[: len(label)]
+        grid = ortho_grid(pts, np.zeros((len(pts), 3), np.uint8), label, cell, 1.0, bounds=(0, 0, nx * cell, ny * cell))
+        share = np.array([np.mean(grid.label == c) for c in classes])
+        # within 4 points of 1/k (2400 fair coins stray that far once in 10^4; the ranks are fixed)
+        assert np.all(np.abs(share - 1 / len(classes)) < 0.04), share
+        # a crop by whole cells breaks each tie the same way (the rank follows the world's cells)
+        crop = ortho_grid(pts, np.zeros((len(pts), 3), np.uint8), label, cell, 1.0,
+                          bounds=(10 * cell, 5 * cell, nx * cell, ny * cell))
+        assert np.array_equal(crop.label, grid.label[5:, 10:])
+    # one more vote is a majority, whatever the ranks
+    label = np.repeat(np.array([20, 3, 3], np.uint8), nx * ny)
+    grid = ortho_grid(xyz, np.zeros((len(xyz), 3), np.uint8), label, cell, 1.0, bounds=(0, 0, nx * cell, ny * cell))
+    assert np.all(grid.label == 3)
 
 
 def test_chunked_grid_of_a_flat_cell_and_bounds():
