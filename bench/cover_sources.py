@@ -48,7 +48,7 @@ from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, se
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import ortho_grid
 from reeffield.models import create_session, resolve
-from reeffield.pipeline import Fuser, fusion_mask, load_camera
+from reeffield.pipeline import Fuser, far_pixels_kept, fusion_mask, load_camera
 from reeffield.segment import Segmenter
 from reeffield.tsdf import Points
 from reeffield.video import Dive
@@ -150,8 +150,10 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
         seg = rt.segment(f.rgb)
         for name, labels, prob in (("truth", gt_labels, np.ones_like(depth)), ("segmentation", seg.labels, seg.prob)):
             valid = (depth > 0) & rt.in_cloud[labels]
-            if valid.any():  # the map's far-pixel rule, on the true depth
-                valid &= depth < cfg.depth.max_depth_factor * float(np.median(depth[valid]))
+            if valid.any():  # the map's far-pixel rules, on the true depth
+                med = float(np.median(depth[valid]))
+                valid &= depth < cfg.depth.max_depth_factor * med
+                valid &= far_pixels_kept(depth, med, cfg.depth.far_keep_power, f.index)
             fusers[name].add(depth, rgb, labels, prob, np.zeros_like(depth), rt.K, T, valid)
     for fu in fusers.values():
         fu.close()

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from reeffield import classes as C
-from reeffield.config import MapConfig
+from reeffield.config import MapConfig, with_overrides
 from reeffield.depthpose import DepthFrame, in_scene_units
-from reeffield.pipeline import fusion_mask
+from reeffield.pipeline import far_pixels_kept, fusion_mask
 
 
 def _oblique_depth(H=40, W=30):
@@ -37,12 +37,34 @@ def test_equal_relative_error_drops_the_far_part_of_the_frame():
     rel[-5:] = 0.15  # the closest rows: 1.5 times the relative error, still a smaller metric error
     df = DepthFrame(0, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, in_scene_units(rel, depth), np.eye(4))
     labels = np.full(depth.shape, C.SAND, np.uint8)
-    valid = fusion_mask(df, labels, C.CORALSCAPES.lut("in_point_cloud"), MapConfig())
+    uncertainty_alone = with_overrides(MapConfig(), **{"depth.far_keep_power": 0.0})
+    valid = fusion_mask(df, labels, C.CORALSCAPES.lut("in_point_cloud"), uncertainty_alone)
     kept_rows = np.flatnonzero(valid.all(1))
     dropped_rows = np.flatnonzero(~valid.any(1))
     assert abs(valid.mean() - 0.65) < 0.03
     assert dropped_rows.max() < kept_rows.min()  # dropped: the top (far) rows only
     assert valid[-5:].all()  # the close rows stay in, for all their relative error
+
+
+
+def test_far_pixels_are_kept_in_proportion_to_how_near_they_are():
+    """depth.far_keep_power: beyond the median depth m a pixel stays with probability (m / depth)^p,
+    the same pixels every run; nearer pixels and power 0 keep everything."""
+    depth = np.repeat(np.linspace(8.0, 1.0, 400, dtype=np.float32)[:, None], 500, 1)
+    med = float(np.median(depth))
+    kept = far_pixels_kept(depth, med, 2.0, frame_index=5)
+    assert kept[depth <= med].all()
+    for d in (1.3 * med, 1.7 * med):
+        band = np.abs(depth - d) < 0.05 * med
+        assert abs(kept[band].mean() - (med / d) ** 2) < 0.03
+    assert np.array_equal(kept, far_pixels_kept(depth, med, 2.0, frame_index=5))
+    assert not np.array_equal(kept, far_pixels_kept(depth, med, 2.0, frame_index=6))  # a draw per frame
+    assert far_pixels_kept(depth, med, 0.0, frame_index=5).all()
+    # through fusion_mask, with the preset's other rules off
+    df = DepthFrame(5, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, np.zeros_like(depth), np.eye(4))
+    cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.far_keep_power": 2.0})
+    valid = fusion_mask(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), cfg)
+    assert np.array_equal(valid, kept & (depth < cfg.depth.max_depth_factor * med))
 
 
 class ObliqueSeabed:
