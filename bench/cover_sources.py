@@ -26,6 +26,13 @@ map's own Fuser and voted by its own ortho code, that differ in where depth, pos
   GT on every 3rd frame: at most one video frame away, reported);
 - map: both networks, as `reeffield map --preset balanced` fuses them.
 
+and, to split the geometry's error between depth and poses, three clouds of only those keyframes
+that have a GT frame (every 12th video frame at 30 fps; GT labels of that frame, no offset):
+
+- net geometry at GT frames: the network's depth and poses (the geometry source on fewer frames);
+- net depth, GT poses: the network's depth, scaled by the Sim(3), on the true camera poses;
+- GT depth, net poses: the true depth on the network's poses moved by the Sim(3).
+
 The network clouds are moved into the truth by the Sim(3) of the camera poses (reeffield.evaluate.align),
 as bench.cover_bench does. A column near "map" says that source alone explains the map's error.
 """
@@ -57,6 +64,7 @@ from .colmap_bench import MAJOR_PERCENT
 from .common import write_section
 from .cover_bench import SYNTH, worst_major
 SOURCES = ("seen", "vote", "truth", "segmentation", "geometry", "map")
+SPLIT = ("net geometry at GT frames", "net depth, GT poses", "GT depth, net poses")
 CELL = 0.05  # m, the metric ortho cell
 
 
@@ -160,10 +168,11 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
     return {k: Points.concat(v) for k, v in parts.items()}
 
 
-def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points], tuple, int]:
+def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points], tuple, int, list]:
     """Clouds of the depth-pose network on the balanced preset's frames, with GT labels (nearest GT
-    frame) and with the network's; the Sim(3) that moves them into the truth; and how many video
-    frames at most the GT labels were away from their keyframe."""
+    frame) and with the network's; the Sim(3) that moves them into the truth; how many video
+    frames at most the GT labels were away from their keyframe; and the keyframes (DepthFrames)
+    that have a GT frame, with their fusion mask for GT labels."""
     cfg = rt.cfg
     video = Dive.open([dive / "dive.mp4"])
     step = max(1, int(round(video.fps / cfg.depth.rate_fps)))
@@ -184,7 +193,7 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
 
     parts = {"geometry": [], "map": []}
     fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in parts}
-    times, poses = [], []
+    times, poses, at_gt = [], [], []
     for df in estimator.run(frames()):
         times.append(df.t)
         poses.append(df.T_world_cam)
@@ -195,10 +204,46 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
             valid = fusion_mask(df, labels, rt.in_cloud, cfg)
             if valid.any():
                 fusers[name].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid)
+        if df.index % gt_every == 0:  # the payload's labels are this frame's own
+            at_gt.append((df, fusion_mask(df, gt_labels, rt.in_cloud, cfg)))
     for fu in fusers.values():
         fu.close()
     _, sim, _, _ = align(np.array(times), np.stack(poses), truth)
-    return {k: Points.concat(v) for k, v in parts.items()}, sim, max(offsets)
+    return {k: Points.concat(v) for k, v in parts.items()}, sim, max(offsets), at_gt
+
+
+def split_geometry(dive: Path, truth, rt: Runtime, at_gt: list, sim) -> dict[str, Points]:
+    """The SPLIT clouds (truth frame) of the keyframes that have a GT frame: the network's depth
+    and poses, its depth on the true poses, the true depth on its poses."""
+    cfg = rt.cfg
+    s, R, t = sim
+
+    def moved(T):  # a network pose in the truth frame: rotated, its centre moved by the similarity
+        out = np.eye(4)
+        out[:3, :3] = R @ T[:3, :3]
+        out[:3, 3] = s * R @ T[:3, 3] + t
+        return out
+
+    parts = {k: [] for k in SPLIT}
+    fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in SPLIT}
+    for df, valid in at_gt:
+        labels = rt.gt(dive, df.index, "labels")
+        gt_depth = rt.gt(dive, df.index, "depth").astype(np.float32)
+        gt_valid = (gt_depth > 0) & rt.in_cloud[labels]
+        if gt_valid.any():  # the GT path's rules on the true depth
+            med = float(np.median(gt_depth[gt_valid]))
+            gt_valid &= gt_depth < cfg.depth.max_depth_factor * med
+            gt_valid &= far_pixels_kept(gt_depth, med, cfg.depth.far_keep_power, df.index)
+        ones, none = np.ones_like(df.depth), np.zeros_like(df.depth)
+        # the true depth has no uncertainty: the final drop of uncertain points keeps all of its cloud
+        for name, depth, unc, T, v in ((SPLIT[0], df.depth * s, df.uncertainty, moved(df.T_world_cam), valid),
+                                       (SPLIT[1], df.depth * s, df.uncertainty, truth["poses"][df.index], valid),
+                                       (SPLIT[2], gt_depth, none, moved(df.T_world_cam), gt_valid)):
+            if v.any():
+                fusers[name].add(depth.astype(np.float32), df.rgb, labels, ones, unc, rt.K, T, v)
+    for fu in fusers.values():
+        fu.close()
+    return {k: Points.concat(v) for k, v in parts.items()}
 
 
 def measure(dive: Path, depth_model: str | None = None, segment_model: str | None = None,
@@ -214,8 +259,9 @@ def measure(dive: Path, depth_model: str | None = None, segment_model: str | Non
         out[name] = err
         out["tops"][name] = {t: err for t in tops}  # no points vote: the same at every fraction
     out["truth_any"] = worst_major_error(clouds[0][1], truth, 0.0, top, None, major_only=False)
-    net, sim, offset = network_geometry(dive, truth, rt)
+    net, sim, offset, at_gt = network_geometry(dive, truth, rt)
     clouds += [(name, pts, drop, sim) for name, pts in net.items()]
+    clouds += [(name, pts, drop, None) for name, pts in split_geometry(dive, truth, rt, at_gt, sim).items()]
     for name, pts, dropped, moved in clouds:
         out[name] = worst_major_error(pts, truth, dropped, top, moved)
         out["tops"][name] = {t: worst_major_error(pts, truth, dropped, t, moved) for t in tops}
@@ -236,7 +282,7 @@ def tops_table(rows: list[tuple[str, dict]], tops: tuple[float, ...]) -> str:
 
 
 def table(rows: list[tuple[str, dict]]) -> str:
-    cols = [*SOURCES[:3], "truth_any", *SOURCES[3:]]
+    cols = [*SOURCES[:3], "truth_any", *SOURCES[3:], *SPLIT]
     head = [c if c != "truth_any" else "truth, any class" for c in cols]
     lines = ["| dive | " + " | ".join(head) + " | GT labels' distance from the keyframes |",
              "|---|" + "---|" * (len(cols) + 1)]
@@ -324,7 +370,9 @@ def main() -> None:
             "depth-pose network's depth and poses on the balanced preset's frames, GT labels of the GT frame "
             "nearest each keyframe (last column); map = both networks. Where a column is close to the map's, that "
             "source alone explains the map's error. \"truth, any class\": the GT path's worst class of all "
-            "(the issue's 1-point check is per class)."
+            "(the issue's 1-point check is per class). The last three split the geometry's error, on only the "
+            "keyframes that have a GT frame: the network's depth and poses there, its depth on the true poses, the "
+            "true depth on its poses; where \"GT depth, net poses\" is small, the network's depth is the error."
             + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
             + "\n\n" + body)
     write_section("cover_sources", "Where the cover error comes from: segmentation or geometry",
