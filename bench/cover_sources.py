@@ -26,8 +26,10 @@ map's own Fuser and voted by its own ortho code, that differ in where depth, pos
   GT on every 3rd frame: at most one video frame away, reported);
 - map: both networks, as `reeffield map --preset balanced` fuses them.
 
-and, to split the geometry's error between depth and poses, three clouds of only those keyframes
-that have a GT frame (every 12th video frame at 30 fps; GT labels of that frame, no offset):
+and, to split the geometry's error between depth and poses, three clouds of only those depth frames
+that have a GT frame (every 12th video frame at 30 fps, 2.5 a second, where the map fuses 3.75
+keyframes a second; GT labels of that frame, no offset). Fewer frames see each cell fewer times, so
+compare these three with each other, not with the columns above:
 
 - net geometry at GT frames: the network's depth and poses (the geometry source on fewer frames);
 - net depth, GT poses: the network's depth, scaled by the Sim(3), on the true camera poses;
@@ -171,8 +173,8 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
 def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points], tuple, int, list]:
     """Clouds of the depth-pose network on the balanced preset's frames, with GT labels (nearest GT
     frame) and with the network's; the Sim(3) that moves them into the truth; how many video
-    frames at most the GT labels were away from their keyframe; and the keyframes (DepthFrames)
-    that have a GT frame, with their fusion mask for GT labels."""
+    frames at most the GT labels were away from their keyframe; and the depth frames (DepthFrames)
+    that have a GT frame."""
     cfg = rt.cfg
     video = Dive.open([dive / "dive.mp4"])
     step = max(1, int(round(video.fps / cfg.depth.rate_fps)))
@@ -197,6 +199,8 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
     for df in estimator.run(frames()):
         times.append(df.t)
         poses.append(df.T_world_cam)
+        if df.index % gt_every == 0:
+            at_gt.append(df)
         if df.payload is None:
             continue
         gt_labels, seg = df.payload
@@ -204,8 +208,6 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
             valid = fusion_mask(df, labels, rt.in_cloud, cfg)
             if valid.any():
                 fusers[name].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid)
-        if df.index % gt_every == 0:  # the payload's labels are this frame's own
-            at_gt.append((df, fusion_mask(df, gt_labels, rt.in_cloud, cfg)))
     for fu in fusers.values():
         fu.close()
     _, sim, _, _ = align(np.array(times), np.stack(poses), truth)
@@ -213,7 +215,7 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
 
 
 def split_geometry(dive: Path, truth, rt: Runtime, at_gt: list, sim) -> dict[str, Points]:
-    """The SPLIT clouds (truth frame) of the keyframes that have a GT frame: the network's depth
+    """The SPLIT clouds (truth frame) of the depth frames that have a GT frame: the network's depth
     and poses, its depth on the true poses, the true depth on its poses."""
     cfg = rt.cfg
     s, R, t = sim
@@ -226,8 +228,9 @@ def split_geometry(dive: Path, truth, rt: Runtime, at_gt: list, sim) -> dict[str
 
     parts = {k: [] for k in SPLIT}
     fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in SPLIT}
-    for df, valid in at_gt:
+    for df in at_gt:
         labels = rt.gt(dive, df.index, "labels")
+        valid = fusion_mask(df, labels, rt.in_cloud, cfg)
         gt_depth = rt.gt(dive, df.index, "depth").astype(np.float32)
         gt_valid = (gt_depth > 0) & rt.in_cloud[labels]
         if gt_valid.any():  # the GT path's rules on the true depth
@@ -371,8 +374,9 @@ def main() -> None:
             "nearest each keyframe (last column); map = both networks. Where a column is close to the map's, that "
             "source alone explains the map's error. \"truth, any class\": the GT path's worst class of all "
             "(the issue's 1-point check is per class). The last three split the geometry's error, on only the "
-            "keyframes that have a GT frame: the network's depth and poses there, its depth on the true poses, the "
-            "true depth on its poses; where \"GT depth, net poses\" is small, the network's depth is the error."
+            "depth frames that have a GT frame (2.5 a second, where the map fuses 3.75 keyframes: compare them with "
+            "each other): the network's depth and poses there, its depth on the true poses, the true depth on its "
+            "poses; where \"GT depth, net poses\" is small, the network's depth is the error."
             + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
             + "\n\n" + body)
     write_section("cover_sources", "Where the cover error comes from: segmentation or geometry",
