@@ -145,6 +145,17 @@ def seen_cover_errors(points: Points, truth) -> dict[str, tuple[str, float]]:
     return {"seen": _worst_against_truth(seen, truth), "vote": _worst_against_truth(vote, truth)}
 
 
+def gt_fusion_mask(depth: np.ndarray, labels: np.ndarray, index: int, rt: Runtime) -> np.ndarray:
+    """Pixels of a true depth map to fuse: a depth, a class that belongs in the cloud, and the map's
+    far-pixel rules (the cut and the thinning; the true depth has no uncertainty to rank by)."""
+    valid = (depth > 0) & rt.in_cloud[labels]
+    if valid.any():
+        med = float(np.median(depth[valid]))
+        valid &= depth < rt.cfg.depth.max_depth_factor * med
+        valid &= far_pixels_kept(depth, med, rt.cfg.depth.far_keep_power, index)
+    return valid
+
+
 def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
     """Clouds of GT depth and poses at every GT frame, with GT labels and with the network's."""
     cfg = rt.cfg
@@ -159,11 +170,7 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
         T = truth["poses"][f.index]
         seg = rt.segment(f.rgb)
         for name, labels, prob in (("truth", gt_labels, np.ones_like(depth)), ("segmentation", seg.labels, seg.prob)):
-            valid = (depth > 0) & rt.in_cloud[labels]
-            if valid.any():  # the map's far-pixel rules, on the true depth
-                med = float(np.median(depth[valid]))
-                valid &= depth < cfg.depth.max_depth_factor * med
-                valid &= far_pixels_kept(depth, med, cfg.depth.far_keep_power, f.index)
+            valid = gt_fusion_mask(depth, labels, f.index, rt)
             fusers[name].add(depth, rgb, labels, prob, np.zeros_like(depth), rt.K, T, valid)
     for fu in fusers.values():
         fu.close()
@@ -232,11 +239,7 @@ def split_geometry(dive: Path, truth, rt: Runtime, at_gt: list, sim) -> dict[str
         labels = rt.gt(dive, df.index, "labels")
         valid = fusion_mask(df, labels, rt.in_cloud, cfg)
         gt_depth = rt.gt(dive, df.index, "depth").astype(np.float32)
-        gt_valid = (gt_depth > 0) & rt.in_cloud[labels]
-        if gt_valid.any():  # the GT path's rules on the true depth
-            med = float(np.median(gt_depth[gt_valid]))
-            gt_valid &= gt_depth < cfg.depth.max_depth_factor * med
-            gt_valid &= far_pixels_kept(gt_depth, med, cfg.depth.far_keep_power, df.index)
+        gt_valid = gt_fusion_mask(gt_depth, labels, df.index, rt)
         ones, none = np.ones_like(df.depth), np.zeros_like(df.depth)
         # the true depth has no uncertainty: the final drop of uncertain points keeps all of its cloud
         for name, depth, unc, T, v in ((SPLIT[0], df.depth * s, df.uncertainty, moved(df.T_world_cam), valid),
