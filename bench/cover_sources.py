@@ -152,7 +152,7 @@ def gt_fusion_mask(depth: np.ndarray, labels: np.ndarray, index: int, rt: Runtim
     if valid.any():
         med = float(np.median(depth[valid]))
         valid &= depth < rt.cfg.depth.max_depth_factor * med
-        valid &= far_pixels_kept(depth, med, rt.cfg.depth.far_keep_power, index)
+        valid &= far_pixels_kept(depth, med, rt.cfg.depth.far_keep_power, index + rt.cfg.depth.far_keep_seed)
     return valid
 
 

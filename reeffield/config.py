@@ -30,6 +30,7 @@ class DepthConfig:
     # in expectation a TSDF weighted by (m / depth)^p, whose far views yield where nearer ones saw.
     # 4 chosen on the validation dives 2100-2105 over 0 and 2 (bench.cover_sources, README)
     far_keep_power: float = 4.0
+    far_keep_seed: int = 0  # added to the frame index that seeds the thinning's draw (another draw)
 
 
 @dataclass(frozen=True)

@@ -388,16 +388,16 @@ def find_scale(cfg: MapConfig, transect_points: np.ndarray, observations: Marker
     return 1.0, None
 
 
-def far_pixels_kept(depth: np.ndarray, median: float, power: float, frame_index: int) -> np.ndarray:
+def far_pixels_kept(depth: np.ndarray, median: float, power: float, seed: int) -> np.ndarray:
     """Pixels (H, W) kept by the far-pixel thinning: beyond the median depth, each with probability
-    (median / depth)^power, drawn from a generator seeded by the frame's index (the same map every
-    run). A monocular network's depth error grows with depth, so a far view of the seabed is worth
+    (median / depth)^power, drawn from a generator seeded by ``seed`` (the frame's index plus
+    ``depth.far_keep_seed``: the same map every run). A monocular network's depth error grows with depth, so a far view of the seabed is worth
     less than a near one; thinning in proportion weights the TSDF in expectation, and far seabed no
     nearer view saw is still fused (a cut at the median lost it: bench.cover_sources, README)."""
     if power <= 0:
         return np.ones(depth.shape, bool)
     keep = np.minimum(1.0, (median / np.maximum(depth, 1e-9)) ** power)
-    return np.random.default_rng(frame_index).random(depth.shape) < keep
+    return np.random.default_rng(seed).random(depth.shape) < keep
 
 
 def fusion_mask(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray, cfg: MapConfig) -> np.ndarray:
@@ -408,7 +408,7 @@ def fusion_mask(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray, cfg: M
         return valid
     med = float(np.median(df.depth[valid]))
     valid &= df.depth < cfg.depth.max_depth_factor * med
-    valid &= far_pixels_kept(df.depth, med, cfg.depth.far_keep_power, df.index)
+    valid &= far_pixels_kept(df.depth, med, cfg.depth.far_keep_power, df.index + cfg.depth.far_keep_seed)
     if cfg.depth.drop_uncertain > 0 and valid.sum() > 10:
         thr = np.quantile(df.uncertainty[valid], 1.0 - cfg.depth.drop_uncertain)
         valid &= df.uncertainty <= thr

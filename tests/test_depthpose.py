@@ -52,19 +52,22 @@ def test_far_pixels_are_kept_in_proportion_to_how_near_they_are():
     the same pixels every run; nearer pixels and power 0 keep everything."""
     depth = np.repeat(np.linspace(8.0, 1.0, 400, dtype=np.float32)[:, None], 500, 1)
     med = float(np.median(depth))
-    kept = far_pixels_kept(depth, med, 2.0, frame_index=5)
+    kept = far_pixels_kept(depth, med, 2.0, seed=5)
     assert kept[depth <= med].all()
     for d in (1.3 * med, 1.7 * med):
         band = np.abs(depth - d) < 0.05 * med
         assert abs(kept[band].mean() - (med / d) ** 2) < 0.03
-    assert np.array_equal(kept, far_pixels_kept(depth, med, 2.0, frame_index=5))
-    assert not np.array_equal(kept, far_pixels_kept(depth, med, 2.0, frame_index=6))  # a draw per frame
-    assert far_pixels_kept(depth, med, 0.0, frame_index=5).all()
+    assert np.array_equal(kept, far_pixels_kept(depth, med, 2.0, seed=5))
+    assert not np.array_equal(kept, far_pixels_kept(depth, med, 2.0, seed=6))  # a draw per frame
+    assert far_pixels_kept(depth, med, 0.0, seed=5).all()
     # through fusion_mask, with the preset's other rules off
     df = DepthFrame(5, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, np.zeros_like(depth), np.eye(4))
     cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.far_keep_power": 2.0})
     valid = fusion_mask(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), cfg)
     assert np.array_equal(valid, kept & (depth < cfg.depth.max_depth_factor * med))
+    other = with_overrides(cfg, **{"depth.far_keep_seed": 1})  # another draw: the next frame's
+    valid = fusion_mask(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), other)
+    assert np.array_equal(valid, far_pixels_kept(depth, med, 2.0, seed=6) & (depth < cfg.depth.max_depth_factor * med))
 
 
 class ObliqueSeabed:
