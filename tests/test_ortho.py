@@ -108,6 +108,25 @@ def test_cover_from_ground_truth_is_what_the_video_saw_by_the_cell_vote(dive, gt
     assert _max_apart(est, vote)[0] < 0.5  # measured 0.32: the code reproduces a perfect cloud's vote
 
 
+
+def test_the_perfect_vote_is_the_grids_vote_of_the_true_nodes(dive):
+    """seen_truth's "vote" (a perfect cloud's 5 cm vote) breaks ties as the ortho grid does: a cloud
+    of exactly the true corridor nodes, gridded by ortho_grid, gives the same cover to the last cell."""
+    from reeffield.synth import Dive
+    from reeffield.synth.dive import spec_from_record
+
+    truth = load_truth(dive)
+    c = truth["scene"]["corridor"]
+    x, y, cls = Dive(spec_from_record(truth["scene"])).corridor_nodes()
+    xyz = np.c_[x, y, np.zeros_like(x)]
+    grid = ortho_grid(xyz, np.zeros((len(x), 3), np.uint8), cls.astype(np.uint8), 0.05, 1.0,
+                      bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    _, vote = seen_truth(grid, truth)
+    est = {r.id: r.percent for r in cover(grid, C.CORALSCAPES)}
+    assert set(est) == set(vote)
+    assert all(abs(est[k] - vote[k]) < 1e-9 for k in est)
+
+
 def test_the_truth_split_refuses_a_dive_drawn_with_another_corridor(dive, gt_cloud):
     truth = load_truth(dive)
     grid = _corridor_grid(dive, gt_cloud, 1.0)
