@@ -57,7 +57,7 @@ from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, se
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import ortho_grid
 from reeffield.models import create_session, resolve
-from reeffield.pipeline import Fuser, far_pixels_kept, fusion_mask, load_camera
+from reeffield.pipeline import Fuser, far_pixel_rules, fusion_mask, load_camera
 from reeffield.segment import Segmenter
 from reeffield.tsdf import Points
 from reeffield.video import Dive
@@ -147,13 +147,8 @@ def seen_cover_errors(points: Points, truth) -> dict[str, tuple[str, float]]:
 
 def gt_fusion_mask(depth: np.ndarray, labels: np.ndarray, index: int, rt: Runtime) -> np.ndarray:
     """Pixels of a true depth map to fuse: a depth, a class that belongs in the cloud, and the map's
-    far-pixel rules (the cut and the thinning; the true depth has no uncertainty to rank by)."""
-    valid = (depth > 0) & rt.in_cloud[labels]
-    if valid.any():
-        med = float(np.median(depth[valid]))
-        valid &= depth < rt.cfg.depth.max_depth_factor * med
-        valid &= far_pixels_kept(depth, med, rt.cfg.depth.far_keep_power, index + rt.cfg.depth.far_keep_seed)
-    return valid
+    far-pixel rules (the true depth has no uncertainty to rank by)."""
+    return far_pixel_rules(depth, (depth > 0) & rt.in_cloud[labels], rt.cfg, index)
 
 
 def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:

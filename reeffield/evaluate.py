@@ -26,7 +26,7 @@ from .io.cover_csv import cover_rows, read_cover
 from .io.ply import ply_points, read_header
 from .io.trajectory import read_tum
 from . import metrics as M
-from .ortho import OrthoGrid, cover, ortho_grid_chunked, tie_ranks
+from .ortho import OrthoGrid, cover, ortho_grid_chunked, tie_ranks, world_cells
 
 
 def _require(path: Path, what: str) -> Path:
@@ -130,8 +130,7 @@ def seen_truth(grid: OrthoGrid, truth, table: ClassTable = CORALSCAPES) -> tuple
     # breaks it: memory follows the nodes, not cells x classes
     keys, n = np.unique((i * W + j)[seen] * 256 + cls[seen], return_counts=True)
     cell_of, class_of = keys // 256, keys % 256
-    rank = tie_ranks(np.round(grid.origin[0] / grid.cell).astype(np.int64) + cell_of % W,
-                     np.round(grid.origin[1] / grid.cell).astype(np.int64) + cell_of // W, class_of)
+    rank = tie_ranks(*world_cells(grid.origin, grid.cell, W, cell_of), class_of)
     order = np.lexsort((~rank, -n, cell_of))  # ~: the highest rank first
     first = np.r_[True, cell_of[order][1:] != cell_of[order][:-1]]
     majority = class_of[order][first]

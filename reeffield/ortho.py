@@ -130,8 +130,7 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
     if len(occ):
         height[occ] = sums[:, 3] / k
         mean_rgb[occ] = np.round(sums[:, :3] / k[:, None])
-        ci = np.round(x0 / cell).astype(np.int64) + occ % W  # cells counted from the world's origin,
-        cj = np.round(y0 / cell).astype(np.int64) + occ // W  # so a crop keeps each cell's tie-break
+        ci, cj = world_cells((x0, y0), cell, W, occ)
         lab[occ] = classes[_majority(votes, ci, cj, classes.astype(np.int64))]
     return OrthoGrid((float(x0), float(y0)), float(cell), lab.reshape(H, W), mean_rgb.reshape(H, W, 3),
                      height.reshape(H, W), count.reshape(H, W).astype(np.int32))
@@ -195,6 +194,13 @@ def _vote(flat, z, rgb, label, slot, lower, upper, need, class_slot, votes, sums
         sums[s, 1] += rgb[i, 1]
         sums[s, 2] += rgb[i, 2]
         sums[s, 3] += z[i]
+
+
+def world_cells(origin: tuple[float, float], cell: float, W: int, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat cell indices (n,) of a grid W cells wide with corner ``origin`` -> the cells' (column,
+    row) counted from the world's origin, int64: what ties are broken by, so a crop by whole
+    cells keeps each cell's tie-break."""
+    return (int(round(origin[0] / cell)) + flat % W, int(round(origin[1] / cell)) + flat // W)
 
 
 @njit(cache=True)

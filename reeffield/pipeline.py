@@ -391,24 +391,30 @@ def find_scale(cfg: MapConfig, transect_points: np.ndarray, observations: Marker
 def far_pixels_kept(depth: np.ndarray, median: float, power: float, seed: int) -> np.ndarray:
     """Pixels (H, W) kept by the far-pixel thinning: beyond the median depth, each with probability
     (median / depth)^power, drawn from a generator seeded by ``seed`` (the frame's index plus
-    ``depth.far_keep_seed``: the same map every run). A monocular network's depth error grows with depth, so a far view of the seabed is worth
-    less than a near one; thinning in proportion weights the TSDF in expectation, and far seabed no
-    nearer view saw is still fused (a cut at the median lost it: bench.cover_sources, README)."""
+    ``depth.far_keep_seed``: the same map every run). A monocular network's depth error grows with
+    depth, so a far view of the seabed is worth less than a near one; thinning in proportion weights
+    the TSDF in expectation, and far seabed no nearer view saw is still fused (a cut at the median
+    lost it: bench.cover_sources, README)."""
     if power <= 0:
         return np.ones(depth.shape, bool)
     keep = np.minimum(1.0, (median / np.maximum(depth, 1e-9)) ** power)
     return np.random.default_rng(seed).random(depth.shape) < keep
 
 
-def fusion_mask(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray, cfg: MapConfig) -> np.ndarray:
-    """Pixels to fuse: a depth, a class that belongs in the cloud, not among the most uncertain
-    ``drop_uncertain`` of the frame, and not farther than ``max_depth_factor`` x the median depth."""
-    valid = (df.depth > 0) & in_cloud[labels]
+def far_pixel_rules(depth: np.ndarray, valid: np.ndarray, cfg: MapConfig, frame_index: int) -> np.ndarray:
+    """``valid`` (H, W) without the pixels farther than ``max_depth_factor`` x the median depth of
+    the valid ones, and thinned beyond that median (:func:`far_pixels_kept`)."""
     if not valid.any():
         return valid
-    med = float(np.median(df.depth[valid]))
-    valid &= df.depth < cfg.depth.max_depth_factor * med
-    valid &= far_pixels_kept(df.depth, med, cfg.depth.far_keep_power, df.index + cfg.depth.far_keep_seed)
+    med = float(np.median(depth[valid]))
+    valid = valid & (depth < cfg.depth.max_depth_factor * med)
+    return valid & far_pixels_kept(depth, med, cfg.depth.far_keep_power, frame_index + cfg.depth.far_keep_seed)
+
+
+def fusion_mask(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray, cfg: MapConfig) -> np.ndarray:
+    """Pixels to fuse: a depth, a class that belongs in the cloud, the far-pixel rules
+    (:func:`far_pixel_rules`), and not among the most uncertain ``drop_uncertain`` of the frame."""
+    valid = far_pixel_rules(df.depth, (df.depth > 0) & in_cloud[labels], cfg, df.index)
     if cfg.depth.drop_uncertain > 0 and valid.sum() > 10:
         thr = np.quantile(df.uncertainty[valid], 1.0 - cfg.depth.drop_uncertain)
         valid &= df.uncertainty <= thr
