@@ -57,7 +57,7 @@ from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, se
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import ortho_grid
 from reeffield.models import create_session, resolve
-from reeffield.pipeline import Fuser, far_pixel_rules, fusion_mask, load_camera
+from reeffield.pipeline import Fuser, far_pixel_rules, fusion_pixels, load_camera
 from reeffield.segment import Segmenter
 from reeffield.tsdf import Points
 from reeffield.video import Dive
@@ -145,10 +145,10 @@ def seen_cover_errors(points: Points, truth) -> dict[str, tuple[str, float]]:
     return {"seen": _worst_against_truth(seen, truth), "vote": _worst_against_truth(vote, truth)}
 
 
-def gt_fusion_mask(depth: np.ndarray, labels: np.ndarray, index: int, rt: Runtime) -> np.ndarray:
-    """Pixels of a true depth map to fuse: a depth, a class that belongs in the cloud, and the map's
-    far-pixel rules (the true depth has no uncertainty to rank by)."""
-    return far_pixel_rules(depth, (depth > 0) & rt.in_cloud[labels], rt.cfg, index)
+def gt_fusion_pixels(depth: np.ndarray, labels: np.ndarray, rt: Runtime) -> tuple[np.ndarray, np.ndarray]:
+    """(valid, weight) of a true depth map's pixels: a depth, a class that belongs in the cloud, and
+    the map's far-pixel rules (the true depth has no uncertainty to rank by)."""
+    return far_pixel_rules(depth, (depth > 0) & rt.in_cloud[labels], rt.cfg)
 
 
 def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
@@ -165,8 +165,8 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
         T = truth["poses"][f.index]
         seg = rt.segment(f.rgb)
         for name, labels, prob in (("truth", gt_labels, np.ones_like(depth)), ("segmentation", seg.labels, seg.prob)):
-            valid = gt_fusion_mask(depth, labels, f.index, rt)
-            fusers[name].add(depth, rgb, labels, prob, np.zeros_like(depth), rt.K, T, valid)
+            valid, weight = gt_fusion_pixels(depth, labels, rt)
+            fusers[name].add(depth, rgb, labels, prob, np.zeros_like(depth), rt.K, T, valid, weight)
     for fu in fusers.values():
         fu.close()
     return {k: Points.concat(v) for k, v in parts.items()}
@@ -207,9 +207,9 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
             continue
         gt_labels, seg = df.payload
         for name, labels, prob in (("geometry", gt_labels, np.ones_like(df.depth)), ("map", seg.labels, seg.prob)):
-            valid = fusion_mask(df, labels, rt.in_cloud, cfg)
+            valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg)
             if valid.any():
-                fusers[name].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid)
+                fusers[name].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid, weight)
     for fu in fusers.values():
         fu.close()
     _, sim, _, _ = align(np.array(times), np.stack(poses), truth)
@@ -232,16 +232,17 @@ def split_geometry(dive: Path, truth, rt: Runtime, at_gt: list, sim) -> dict[str
     fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in SPLIT}
     for df in at_gt:
         labels = rt.gt(dive, df.index, "labels")
-        valid = fusion_mask(df, labels, rt.in_cloud, cfg)
+        valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg)
         gt_depth = rt.gt(dive, df.index, "depth").astype(np.float32)
-        gt_valid = gt_fusion_mask(gt_depth, labels, df.index, rt)
+        gt_valid, gt_weight = gt_fusion_pixels(gt_depth, labels, rt)
         ones, none = np.ones_like(df.depth), np.zeros_like(df.depth)
         # the true depth has no uncertainty: the final drop of uncertain points keeps all of its cloud
-        for name, depth, unc, T, v in ((SPLIT[0], df.depth * s, df.uncertainty, moved(df.T_world_cam), valid),
-                                       (SPLIT[1], df.depth * s, df.uncertainty, truth["poses"][df.index], valid),
-                                       (SPLIT[2], gt_depth, none, moved(df.T_world_cam), gt_valid)):
+        for name, depth, unc, T, v, w in (
+                (SPLIT[0], df.depth * s, df.uncertainty, moved(df.T_world_cam), valid, weight),
+                (SPLIT[1], df.depth * s, df.uncertainty, truth["poses"][df.index], valid, weight),
+                (SPLIT[2], gt_depth, none, moved(df.T_world_cam), gt_valid, gt_weight)):
             if v.any():
-                fusers[name].add(depth.astype(np.float32), df.rgb, labels, ones, unc, rt.K, T, v)
+                fusers[name].add(depth.astype(np.float32), df.rgb, labels, ones, unc, rt.K, T, v, w)
     for fu in fusers.values():
         fu.close()
     return {k: Points.concat(v) for k, v in parts.items()}

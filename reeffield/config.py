@@ -26,11 +26,12 @@ class DepthConfig:
     refine: bool = True  # polish each pair's pose by photometric alignment with the predicted depth
     drop_uncertain: float = 0.35  # per frame, this fraction of the most uncertain pixels is not fused
     max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
-    # a pixel beyond the frame's median depth m is fused with probability (m / depth)^p (0: all):
-    # in expectation a TSDF weighted by (m / depth)^p, whose far views yield where nearer ones saw.
-    # 4 chosen on the validation dives 2100-2105 over 0 and 2 (bench.cover_sources, README)
-    far_keep_power: float = 4.0
-    far_keep_seed: int = 0  # added to the frame index that seeds the thinning's draw (another draw)
+    # a pixel beyond the frame's median depth m is fused with weight (m / depth)^p (0: all alike),
+    # so far views yield where nearer ones saw. Chosen on the validation dives 2100-2105 by a rule
+    # written before the runs (python -m bench.cover_sources --set depth.far_weight_power=P,
+    # 2026-12-17): mean worst major-class map error 5.16 / 5.07 / 5.02 with p = 2 / 4 / 6, 4 kept
+    # unless another is lower by more than 0.1; the ground-truth path within 1 point on all six
+    far_weight_power: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,7 @@ PRESETS = {
     "balanced": MapConfig(preset="balanced"),
     # the paper's settings: SfM frames at 20 fps, every pixel fused, 800x500 segmentation patches
     # (no flip averaging), the highest 30% of each ortho cell's points vote
-    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0, far_keep_power=0.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
+    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0, far_weight_power=0.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
                        ortho=OrthoConfig(top_fraction=0.3), preset="paper"),
 }
 

@@ -111,12 +111,12 @@ class Fuser:
         self.volume: TsdfVolume | None = None
         self.fused = 0
 
-    def add(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid) -> None:
+    def add(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid, weight=None) -> None:
         with self.timer("fusion"):
             if self.volume is None:
                 voxel = self.cfg.voxel or float(np.median(depth[valid])) * self.cfg.voxel_per_depth
                 self.volume = TsdfVolume(voxel, self.cfg.trunc_voxels * voxel)
-            self.volume.integrate(depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid)
+            self.volume.integrate(depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid, weight)
             self.fused += 1
             pts = self.volume.finalize(self.cfg.idle_frames) if self.fused % 10 == 0 else None
         if pts is not None:
@@ -239,11 +239,11 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             if markers is not None:
                 with timer("scale"):
                     markers(full, df.depth, df.T_world_cam, observations)
-            valid = fusion_mask(df, seg.labels, in_cloud, cfg)
+            valid, weight = fusion_pixels(df, seg.labels, in_cloud, cfg)
             if not valid.any():
                 skipped_empty += 1
                 continue
-            fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, K, df.T_world_cam, valid)
+            fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, K, df.T_world_cam, valid, weight)
             depths_seen.append(float(np.median(df.depth[valid])))
         if fuser.volume is None:
             raise InputError("no frame could be fused (every pixel was masked or had no depth)",
@@ -388,34 +388,35 @@ def find_scale(cfg: MapConfig, transect_points: np.ndarray, observations: Marker
     return 1.0, None
 
 
-def far_pixels_kept(depth: np.ndarray, median: float, power: float, seed: int) -> np.ndarray:
-    """Pixels (H, W) kept by the far-pixel thinning: beyond the median depth, each with probability
-    (median / depth)^power, drawn from a generator seeded by ``seed`` (the frame's index plus
-    ``depth.far_keep_seed``: the same map every run). A monocular network's depth error grows with
-    depth, so a far view of the seabed is worth less than a near one; thinning in proportion weights
-    the TSDF in expectation, and far seabed no nearer view saw is still fused (a cut at the median
-    lost it: bench.cover_sources, README)."""
+def far_pixel_weight(depth: np.ndarray, median: float, power: float) -> np.ndarray:
+    """Fusion weight (H, W) f4 of each pixel: 1 up to the frame's median depth, (median / depth)^power
+    beyond (1 everywhere when power is 0). A monocular network's depth error grows with depth, so a
+    far view of the seabed is worth less than a near one; a weight (not a cut) still fuses far
+    seabed that no nearer view saw (a cut at the median lost it: bench.cover_sources, README)."""
     if power <= 0:
-        return np.ones(depth.shape, bool)
-    keep = np.minimum(1.0, (median / np.maximum(depth, 1e-9)) ** power)
-    return np.random.default_rng(seed).random(depth.shape) < keep
+        return np.ones(depth.shape, np.float32)
+    # the ratio capped before the power: pixels without depth would overflow it
+    return (np.minimum(1.0, median / np.maximum(depth, 1e-9)) ** power).astype(np.float32)
 
 
-def far_pixel_rules(depth: np.ndarray, valid: np.ndarray, cfg: MapConfig, frame_index: int) -> np.ndarray:
-    """``valid`` (H, W) without the pixels farther than ``max_depth_factor`` x the median depth of
-    the valid ones, and thinned beyond that median (:func:`far_pixels_kept`)."""
+def far_pixel_rules(depth: np.ndarray, valid: np.ndarray, cfg: MapConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(valid, weight): ``valid`` (H, W) without the pixels farther than ``max_depth_factor`` x the
+    median depth of the valid ones, and each pixel's weight by that median
+    (:func:`far_pixel_weight`, power ``depth.far_weight_power``)."""
     if not valid.any():
-        return valid
+        return valid, np.ones(depth.shape, np.float32)
     med = float(np.median(depth[valid]))
     valid = valid & (depth < cfg.depth.max_depth_factor * med)
-    return valid & far_pixels_kept(depth, med, cfg.depth.far_keep_power, frame_index + cfg.depth.far_keep_seed)
+    return valid, far_pixel_weight(depth, med, cfg.depth.far_weight_power)
 
 
-def fusion_mask(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray, cfg: MapConfig) -> np.ndarray:
-    """Pixels to fuse: a depth, a class that belongs in the cloud, the far-pixel rules
-    (:func:`far_pixel_rules`), and not among the most uncertain ``drop_uncertain`` of the frame."""
-    valid = far_pixel_rules(df.depth, (df.depth > 0) & in_cloud[labels], cfg, df.index)
+def fusion_pixels(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray,
+                  cfg: MapConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(valid, weight) of the pixels to fuse: a depth, a class that belongs in the cloud, the
+    far-pixel rules (:func:`far_pixel_rules`), and not among the most uncertain ``drop_uncertain``
+    of the frame; weight (H, W) f4 in (0, 1]."""
+    valid, weight = far_pixel_rules(df.depth, (df.depth > 0) & in_cloud[labels], cfg)
     if cfg.depth.drop_uncertain > 0 and valid.sum() > 10:
         thr = np.quantile(df.uncertainty[valid], 1.0 - cfg.depth.drop_uncertain)
         valid &= df.uncertainty <= thr
-    return valid
+    return valid, weight

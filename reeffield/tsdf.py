@@ -8,9 +8,12 @@ Voxels live in blocks of B³ (B = 4: blocks that hug the surface band, since eve
 touched block is visited each frame); blocks are found through an open-addressing hash table of
 packed block coordinates. Integration is the classic projective TSDF (Curless & Levoy): each voxel
 of the blocks near the observed surface is projected into the frame, ``sdf = depth - z`` along the
-optical axis, truncated at ``trunc``, and averaged with weights. Class votes are a weighted
-Boyer–Moore majority per voxel (one label and one running margin: the majority label wins whenever
-one holds more than half the weight), with the mean softmax confidence of the votes for it.
+optical axis, truncated at ``trunc``, and averaged with weights: each pixel brings its own weight
+in (0, 1] (1 by default; the map gives far pixels less, whose learned depth is worse), stored in
+1/255ths, and each voxel also counts its observations, which the extraction's ``min_weight`` rule
+reads (a voxel seen twice from afar is as real as one seen twice from near). Class votes are a
+weighted Boyer–Moore majority per voxel (one label and one running margin: the majority label wins
+whenever one holds more than half the weight), with the mean softmax confidence of the votes for it.
 
 Frames: depth ``(H, W)`` float32 (0 = no measurement) in the units of the volume; ``K`` of that
 image; ``T_world_cam`` 4x4.
@@ -196,10 +199,11 @@ def _unpack(key):
 
 
 @njit(parallel=True, cache=True)
-def _pixel_records(depth, valid, rgb, labels, prob, uncertainty, pix, pix_u8):
+def _pixel_records(depth, valid, weight, rgb, labels, prob, uncertainty, pix, pix_u16, pix_u8):
     """Fill the (H, W, 4) f4 per-pixel records ``pix`` read by ``_integrate``: depth (0 where not
-    to fuse), prob, uncertainty, then (through ``pix_u8``, the same memory as (H, W, 16) bytes)
-    colour and class id in bytes 12-15."""
+    to fuse), prob; then through ``pix_u16`` and ``pix_u8`` (the same memory as (H, W, 8) uint16
+    and (H, W, 16) bytes) the uncertainty (uint16 8-9, the voxels' encoding), the pixel's weight
+    in 1/255ths (byte 10, at least 1), colour and class id (bytes 12-15)."""
     H, W = depth.shape
     for v in prange(H):
         for u in range(W):
@@ -207,7 +211,10 @@ def _pixel_records(depth, valid, rgb, labels, prob, uncertainty, pix, pix_u8):
             # NaN > 0 is False: an invalid depth becomes 0, never NaN
             pix[v, u, 0] = d if (valid[v, u] and d > 0) else np.float32(0)
             pix[v, u, 1] = prob[v, u]
-            pix[v, u, 2] = uncertainty[v, u]
+            pix_u16[v, u, 4] = _unc_encode(uncertainty[v, u])
+            w = weight[v, u]
+            # not(w > 0) also catches NaN
+            pix_u8[v, u, 10] = np.uint8(1) if not w > 0.0 else np.uint8(max(1.0, min(255.0, w * 255.0 + 0.5)))
             pix_u8[v, u, 12] = rgb[v, u, 0]
             pix_u8[v, u, 13] = rgb[v, u, 1]
             pix_u8[v, u, 14] = rgb[v, u, 2]
@@ -224,7 +231,7 @@ def _lookup_all(wanted, keys, vals, found):
 
 @njit(cache=True)
 def _allocate(wanted, found, start, keys, vals, block_xyz, last_seen, frame, n_blocks, free, n_free, touched, nt,
-              tsdf, weight, aweight, rgb, label, vote, conf, unc):
+              tsdf, weight, count, aweight, rgb, label, vote, conf, unc):
     """Insert the blocks of packed keys ``wanted[start:]`` that are missing (duplicates are fine)
     and list each block seen at ``frame`` once in ``touched``. ``found`` holds the slots that
     ``_lookup_all`` found before any insertion (-1: look again, a duplicate may have made it).
@@ -247,6 +254,7 @@ def _allocate(wanted, found, start, keys, vals, block_xyz, last_seen, frame, n_b
             _insert(keys, vals, key, s)
             tsdf[s, :] = _TSDF_ONE
             weight[s, :] = 0
+            count[s, :] = 0
             aweight[s, :] = 0
             rgb[s, :, :] = 0
             label[s, :] = 0
@@ -263,14 +271,16 @@ def _allocate(wanted, found, start, keys, vals, block_xyz, last_seen, frame, n_b
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
-def _integrate(slots, block_xyz, tsdf, weight, aweight, rgb, label, vote, conf, unc, pix, pix_u8, K, R_cw, t_cw,
-               voxel, trunc, attr_band, max_weight, recip):
+def _integrate(slots, block_xyz, tsdf, weight, count, aweight, rgb, label, vote, conf, unc, pix, pix_u16, pix_u8, K,
+               R_cw, t_cw, voxel, trunc, attr_band, max_weight_q):
     """Projective TSDF update of every voxel of the given blocks. R_cw, t_cw map world -> camera.
 
     pix (H, W, 4) f4 holds each pixel's depth (0 wherever it is not to be fused; never NaN:
-    fastmath), label probability and uncertainty; pix_u8 (H, W, 16) is the same memory as bytes,
-    with the colour in bytes 12-14 and the class id in byte 15 — one cache line per pixel, since
-    the voxels' projections gather from the image in no particular order."""
+    fastmath) and label probability; pix_u16 / pix_u8 are the same memory as (H, W, 8) uint16 and
+    (H, W, 16) bytes: the uncertainty (uint16 4), the pixel's weight in 1/255ths (byte 10), colour
+    (bytes 12-14) and class id (byte 15) — 16 bytes a pixel, since the voxels' projections gather
+    from the image in no particular order. Weights are summed in 1/255ths, capped at
+    ``max_weight_q``; running means step by (pixel weight / new sum)."""
     H, W = pix.shape[0], pix.shape[1]
     inv_trunc = 1.0 / trunc
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -309,63 +319,75 @@ def _integrate(slots, block_xyz, tsdf, weight, aweight, rgb, label, vote, conf, 
             sdf = d - czw
             if sdf < -trunc:
                 continue
-            w_old = np.int64(weight[s, i])
-            w_new = min(w_old + 1, max_weight)
-            weight[s, i] = np.uint8(w_new)
-            # running means by reciprocal table: the weights are small integers
-            r_old = recip[w_old + 1]
+            wq = np.int64(pix_u8[v, u, 10])
+            w_sum = np.int64(weight[s, i]) + wq
+            weight[s, i] = np.uint16(min(w_sum, max_weight_q))
+            count[s, i] = np.uint8(min(np.int64(count[s, i]) + 1, 255))
+            r = np.float32(wq) / np.float32(w_sum)  # this observation's share of the running mean
             if sdf > trunc:
                 # free space in front of the surface: carve, but no colour or vote; a voxel that
                 # is already free stays exactly 1 (the common case: skip the arithmetic)
                 if tsdf[s, i] != _TSDF_ONE:
-                    tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + 1.0) * r_old * _TSDF_SCALE)
+                    t0 = tsdf[s, i] * _TSDF_INV
+                    tsdf[s, i] = _q16((t0 + (1.0 - t0) * r) * _TSDF_SCALE)
                 continue
             f = sdf * inv_trunc
-            tsdf[s, i] = _q16((tsdf[s, i] * _TSDF_INV * w_old + f) * r_old * _TSDF_SCALE)
+            t0 = tsdf[s, i] * _TSDF_INV
+            tsdf[s, i] = _q16((t0 + (f - t0) * r) * _TSDF_SCALE)
             if abs(sdf) > attr_band:
                 continue
             # colour, class vote, confidence and uncertainty only from frames that saw the voxel
             # near their surface: extraction reads the voxel nearest each zero crossing, and
             # observations 2-4 voxels away would only blur it
-            aw_new = min(np.int64(aweight[s, i]) + 1, max_weight)
-            aweight[s, i] = np.uint8(aw_new)
-            a = recip[aw_new]
+            aw_sum = np.int64(aweight[s, i]) + wq
+            aweight[s, i] = np.uint16(min(aw_sum, max_weight_q))
+            a = np.float32(wq) / np.float32(aw_sum)
             for c in range(3):
                 # in float: uint8 - uint8 wraps around (a darker pixel would brighten the voxel)
                 old = np.float32(rgb[s, i, c])
                 rgb[s, i, c] = np.uint8(min(255.0, max(0.0, old + (np.float32(pix_u8[v, u, 12 + c]) - old) * a + 0.5)))
-            # weighted Boyer-Moore vote (the margin in 1/64ths, capped so it cannot overflow)
+            # weighted Boyer-Moore vote: each vote weighs its probability times the pixel's weight
+            # (the margin in 1/1024ths, so that a far pixel's vote still counts; capped so it
+            # cannot overflow)
             lab = pix_u8[v, u, 15]
             p = pix[v, u, 1]
+            pw = p * (np.float32(wq) * np.float32(1.0 / 255.0))
             margin = vote[s, i] * _VOTE_INV
             if margin <= 0.0:
                 label[s, i] = lab
-                margin = p
+                margin = pw
                 conf[s, i] = np.uint8(p * 255.0 + 0.5)
             elif label[s, i] == lab:
-                margin = min(margin + p, _VOTE_MAX)
+                margin = min(margin + pw, _VOTE_MAX)
                 c0 = conf[s, i] * (1.0 / 255.0)
                 conf[s, i] = np.uint8((c0 + (p - c0) * a) * 255.0 + 0.5)
             else:
-                margin -= p
+                margin -= pw
+                if margin < 0.0:
+                    # the vote outweighs the held label's margin: it takes over with the excess
+                    # (left negative, a later vote of any class would take a label that had won)
+                    label[s, i] = lab
+                    margin = -margin
+                    conf[s, i] = np.uint8(p * 255.0 + 0.5)
             vote[s, i] = _q16(margin * _VOTE_SCALE)
             u_old = _unc_decode(unc[s, i])
-            unc[s, i] = _unc_encode(u_old + (pix[v, u, 2] - u_old) * a)
+            unc[s, i] = _unc_encode(u_old + (_unc_decode(pix_u16[v, u, 4]) - u_old) * a)
 
 
-# quantised voxel storage: 13 bytes a voxel (tsdf i2, weight u1, attribute weight u1, rgb 3xu1,
-# label u1, vote i2, confidence u1, uncertainty u2: linear over [0, 4) — uncertainties are errors
-# in units of the scene's depth, see depthpose.in_scene_units)
+# quantised voxel storage: 16 bytes a voxel (tsdf i2, weight u2 and attribute weight u2 in
+# 1/255ths, observation count u1, rgb 3xu1, label u1, vote i2, confidence u1, uncertainty u2:
+# linear over [0, 4) — uncertainties are errors in units of the scene's depth, see
+# depthpose.in_scene_units)
 _TSDF_SCALE = 32767.0
 _TSDF_INV = 1.0 / 32767.0
 _TSDF_ONE = np.int16(32767)
-_VOTE_SCALE = 64.0
-_VOTE_INV = 1.0 / 64.0
-_VOTE_MAX = 511.0
+_VOTE_SCALE = 1024.0
+_VOTE_INV = 1.0 / 1024.0
+_VOTE_MAX = 31.0
+_W_UNIT = 255  # stored weights are in 1/255ths of a full (weight 1) observation
 
 
 _UNC_SCALE = 16384.0
-_RECIP = np.concatenate([[0.0], 1.0 / np.arange(1, 258)])  # 1/w for the integer weights
 
 
 @njit(cache=True, inline="always")
@@ -395,7 +417,7 @@ def _voxel(keys, vals, bx, by, bz, ix, iy, iz):
 
 
 @njit(cache=True)
-def _extract(slots, block_xyz, keys, vals, tsdf, weight, aweight, rgb, label, conf, unc, voxel, min_weight):
+def _extract(slots, block_xyz, keys, vals, tsdf, count, aweight, rgb, label, conf, unc, voxel, min_weight):
     """Zero crossings of the TSDF along +x, +y, +z from each voxel of ``slots``.
     Returns arrays xyz (N, 3) f4, rgb (N, 3) u1, label (N,) u1, conf (N,) f4, unc (N,) f4."""
     cap = 1024
@@ -408,8 +430,7 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, aweight, rgb, label, co
     for s in slots:
         bx, by, bz = block_xyz[s, 0], block_xyz[s, 1], block_xyz[s, 2]
         for i in range(B3):
-            w0 = weight[s, i]
-            if w0 < min_weight:
+            if count[s, i] < min_weight:
                 continue
             f0 = tsdf[s, i] * _TSDF_INV
             if abs(f0) >= 1.0:
@@ -422,7 +443,7 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, aweight, rgb, label, co
                 jy = iy + (1 if axis == 1 else 0)
                 jz = iz + (1 if axis == 2 else 0)
                 s2, j = _voxel(keys, vals, bx, by, bz, jx, jy, jz)
-                if s2 < 0 or weight[s2, j] < min_weight:
+                if s2 < 0 or count[s2, j] < min_weight:
                     continue
                 f1 = tsdf[s2, j] * _TSDF_INV
                 if (f0 > 0) == (f1 > 0) or abs(f1) >= 1.0:
@@ -452,7 +473,8 @@ def _extract(slots, block_xyz, keys, vals, tsdf, weight, aweight, rgb, label, co
                     col[n, c] = rgb[src_s, src_i, c]
                 lab[n] = label[src_s, src_i]
                 cf[n] = conf[src_s, src_i] / 255.0
-                un[n] = _unc_decode(unc[src_s, src_i]) / math.sqrt(max(np.float64(aweight[src_s, src_i]), 1.0))
+                # the mean of n full-weight observations is sqrt(n) surer; far (light) ones count less
+                un[n] = _unc_decode(unc[src_s, src_i]) / math.sqrt(max(aweight[src_s, src_i] / _W_UNIT, 1.0))
                 n += 1
     return xyz[:n], col[:n], lab[:n], cf[:n], un[:n]
 
@@ -461,7 +483,8 @@ class TsdfVolume:
     """A sparse TSDF that grows where the surface is seen and can release what is out of view.
 
     voxel: edge length (volume units); trunc: truncation distance (default 4 voxels);
-    max_weight caps the running average so the map keeps adapting.
+    max_weight caps the running average so the map keeps adapting; min_weight: observations a
+    voxel (and its neighbour across the surface) needs to yield a point.
     """
 
     def __init__(self, voxel: float, trunc: float | None = None, max_weight: float = 64.0,
@@ -469,8 +492,8 @@ class TsdfVolume:
         if voxel <= 0:
             raise ValueError("voxel size must be positive")
         if not 1 <= max_weight <= 255 or max_weight != int(max_weight):
-            raise ValueError("max_weight must be a whole number in 1..255 (weights are stored as "
-                             "uint8)")
+            raise ValueError("max_weight must be a whole number in 1..255 (weights are stored in "
+                             "1/255ths as uint16)")
         self.voxel = float(voxel)
         self.trunc = float(trunc if trunc is not None else 4.0 * voxel)
         self.max_weight = float(max_weight)
@@ -486,7 +509,8 @@ class TsdfVolume:
     def _alloc(self, capacity: int) -> None:
         old = getattr(self, "tsdf", None)
         n = self.n_blocks
-        fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint8), "aweight": ((B3,), np.uint8),
+        fields = {"tsdf": ((B3,), np.int16), "weight": ((B3,), np.uint16), "count": ((B3,), np.uint8),
+                  "aweight": ((B3,), np.uint16),
                   "rgb": ((B3, 3), np.uint8), "label": ((B3,), np.uint8), "vote": ((B3,), np.int16),
                   "conf": ((B3,), np.uint8), "unc": ((B3,), np.uint16), "block_xyz": ((3,), np.int64),
                   "last_seen": ((), np.int64)}
@@ -513,8 +537,9 @@ class TsdfVolume:
         return np.flatnonzero(~free).astype(np.int64)
 
     def voxels(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
-        """Decoded (tsdf, weight) of one block's B³ voxels, float64 (for inspection and tests)."""
-        return self.tsdf[slot] * _TSDF_INV, self.weight[slot].astype(np.float64)
+        """Decoded (tsdf, weight) of one block's B³ voxels, float64 (for inspection and tests);
+        the weight in full (weight 1) observations."""
+        return self.tsdf[slot] * _TSDF_INV, self.weight[slot] / float(_W_UNIT)
 
     @property
     def n_live(self) -> int:
@@ -522,16 +547,19 @@ class TsdfVolume:
 
     @property
     def nbytes(self) -> int:
-        return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "aweight", "rgb", "label", "vote", "conf", "unc",
-                                                      "block_xyz", "last_seen", "keys", "vals"))
+        return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "count", "aweight", "rgb", "label", "vote",
+                                                      "conf", "unc", "block_xyz", "last_seen", "keys", "vals"))
 
     # --- the three calls ----------------------------------------------------------------------
-    def integrate(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid=None) -> None:
+    def integrate(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid=None, weight=None) -> None:
         """Fuse one frame. depth (H, W) f4; rgb (H, W, 3) u1; labels (H, W) u1 class ids;
         prob (H, W) f4 softmax probability of that label; uncertainty (H, W) f4; K 3x3;
-        valid (H, W) bool — pixels to fuse (masked classes and the most uncertain pixels off)."""
+        valid (H, W) bool — pixels to fuse (masked classes and the most uncertain pixels off);
+        weight (H, W) f4 in (0, 1] — each pixel's weight in the running means and the vote
+        (default 1; stored in 1/255ths, so at least 1/255)."""
         depth = np.ascontiguousarray(depth, np.float32)
         valid = np.ones(depth.shape, np.bool_) if valid is None else np.ascontiguousarray(valid, np.bool_)
+        weight = np.ones(depth.shape, np.float32) if weight is None else np.ascontiguousarray(weight, np.float32)
         K = np.asarray(K, np.float64)
         T = np.asarray(T_world_cam, np.float64)
         R, t = T[:3, :3].copy(), T[:3, 3].copy()
@@ -541,8 +569,9 @@ class TsdfVolume:
         if self._pix.shape[:2] != (H, W):
             self._pix = np.empty((H, W, 4), np.float32)
         pix = self._pix
-        _pixel_records(depth, valid, np.asarray(rgb, np.uint8), np.asarray(labels, np.uint8),
-                       np.asarray(prob, np.float32), np.asarray(uncertainty, np.float32), pix, pix.view(np.uint8))
+        _pixel_records(depth, valid, weight, np.asarray(rgb, np.uint8), np.asarray(labels, np.uint8),
+                       np.asarray(prob, np.float32), np.asarray(uncertainty, np.float32), pix, pix.view(np.uint16),
+                       pix.view(np.uint8))
         wanted, self._scratch = _touched_keys(pix, K, R, t, self.voxel, self.trunc, 4 * get_num_threads(),
                                               self._scratch)
         self.frame += 1
@@ -553,8 +582,8 @@ class TsdfVolume:
         while True:
             i, self.n_blocks, n_free, nt = _allocate(wanted, found, i, self.keys, self.vals, self.block_xyz,
                                                      self.last_seen, self.frame, self.n_blocks, self._free,
-                                                     n_free, touched, nt, self.tsdf, self.weight, self.aweight,
-                                                     self.rgb, self.label, self.vote, self.conf, self.unc)
+                                                     n_free, touched, nt, self.tsdf, self.weight, self.count,
+                                                     self.aweight, self.rgb, self.label, self.vote, self.conf, self.unc)
             if i == len(wanted):
                 break
             self._free = self._free[:n_free]
@@ -565,14 +594,14 @@ class TsdfVolume:
         slots = touched[:nt]
         R_cw = R.T.copy()
         t_cw = -R_cw @ t
-        _integrate(slots, self.block_xyz, self.tsdf, self.weight, self.aweight, self.rgb, self.label, self.vote,
-                   self.conf, self.unc, pix, pix.view(np.uint8), K, R_cw, t_cw, self.voxel, self.trunc,
-                   0.5 * self.trunc, int(self.max_weight), _RECIP)
+        _integrate(slots, self.block_xyz, self.tsdf, self.weight, self.count, self.aweight, self.rgb, self.label,
+                   self.vote, self.conf, self.unc, pix, pix.view(np.uint16), pix.view(np.uint8), K, R_cw, t_cw,
+                   self.voxel, self.trunc, 0.5 * self.trunc, int(self.max_weight) * _W_UNIT)
 
     def extract(self, slots: np.ndarray | None = None) -> Points:
         """Surface points of the given blocks (default: all live blocks)."""
         slots = self.live_slots() if slots is None else np.asarray(slots, np.int64)
-        out = _extract(slots, self.block_xyz, self.keys, self.vals, self.tsdf, self.weight, self.aweight, self.rgb,
+        out = _extract(slots, self.block_xyz, self.keys, self.vals, self.tsdf, self.count, self.aweight, self.rgb,
                        self.label, self.conf, self.unc, self.voxel, self.min_weight)
         return Points(*out)
 

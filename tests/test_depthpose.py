@@ -7,7 +7,7 @@ import numpy as np
 from reeffield import classes as C
 from reeffield.config import MapConfig, with_overrides
 from reeffield.depthpose import DepthFrame, in_scene_units
-from reeffield.pipeline import far_pixels_kept, fusion_mask
+from reeffield.pipeline import far_pixel_weight, fusion_pixels
 
 
 def _oblique_depth(H=40, W=30):
@@ -37,8 +37,7 @@ def test_equal_relative_error_drops_the_far_part_of_the_frame():
     rel[-5:] = 0.15  # the closest rows: 1.5 times the relative error, still a smaller metric error
     df = DepthFrame(0, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, in_scene_units(rel, depth), np.eye(4))
     labels = np.full(depth.shape, C.SAND, np.uint8)
-    uncertainty_alone = with_overrides(MapConfig(), **{"depth.far_keep_power": 0.0})
-    valid = fusion_mask(df, labels, C.CORALSCAPES.lut("in_point_cloud"), uncertainty_alone)
+    valid, _ = fusion_pixels(df, labels, C.CORALSCAPES.lut("in_point_cloud"), MapConfig())
     kept_rows = np.flatnonzero(valid.all(1))
     dropped_rows = np.flatnonzero(~valid.any(1))
     assert abs(valid.mean() - 0.65) < 0.03
@@ -47,27 +46,23 @@ def test_equal_relative_error_drops_the_far_part_of_the_frame():
 
 
 
-def test_far_pixels_are_kept_in_proportion_to_how_near_they_are():
-    """depth.far_keep_power: beyond the median depth m a pixel stays with probability (m / depth)^p,
-    the same pixels every run; nearer pixels and power 0 keep everything."""
+def test_far_pixels_weigh_by_how_near_they_are():
+    """depth.far_weight_power: beyond the median depth m a pixel weighs (m / depth)^p; nearer pixels
+    and power 0 weigh 1; every valid pixel is still fused (a weight, not a cut)."""
     depth = np.repeat(np.linspace(8.0, 1.0, 400, dtype=np.float32)[:, None], 500, 1)
     med = float(np.median(depth))
-    kept = far_pixels_kept(depth, med, 2.0, seed=5)
-    assert kept[depth <= med].all()
-    for d in (1.3 * med, 1.7 * med):
-        band = np.abs(depth - d) < 0.05 * med
-        assert abs(kept[band].mean() - (med / d) ** 2) < 0.03
-    assert np.array_equal(kept, far_pixels_kept(depth, med, 2.0, seed=5))
-    assert not np.array_equal(kept, far_pixels_kept(depth, med, 2.0, seed=6))  # a draw per frame
-    assert far_pixels_kept(depth, med, 0.0, seed=5).all()
-    # through fusion_mask, with the preset's other rules off
+    w = far_pixel_weight(depth, med, 2.0)
+    assert w.dtype == np.float32
+    assert (w[depth <= med] == 1).all()
+    far = depth > med
+    assert np.allclose(w[far], (med / depth[far]) ** 2, rtol=1e-5)
+    assert (far_pixel_weight(depth, med, 0.0) == 1).all()
+    # through fusion_pixels, with the preset's uncertainty rule off: only the depth cut drops pixels
     df = DepthFrame(5, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, np.zeros_like(depth), np.eye(4))
-    cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.far_keep_power": 2.0})
-    valid = fusion_mask(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), cfg)
-    assert np.array_equal(valid, kept & (depth < cfg.depth.max_depth_factor * med))
-    other = with_overrides(cfg, **{"depth.far_keep_seed": 1})  # another draw: the next frame's
-    valid = fusion_mask(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), other)
-    assert np.array_equal(valid, far_pixels_kept(depth, med, 2.0, seed=6) & (depth < cfg.depth.max_depth_factor * med))
+    cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.far_weight_power": 2.0})
+    valid, weight = fusion_pixels(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), cfg)
+    assert np.array_equal(valid, depth < cfg.depth.max_depth_factor * med)
+    assert np.array_equal(weight, w)
 
 
 class ObliqueSeabed:

@@ -42,11 +42,13 @@ def reference_blocks(depth, K, T, voxel, trunc):
 
 
 def reference_tsdf(vol: TsdfVolume, frames):
-    """Dense numpy TSDF over the same voxels, same allocation and update rules."""
+    """Dense numpy TSDF over the same voxels, same allocation and update rules; frames are
+    (depth, K, T) or (depth, K, T, pixel weights), weights in 1/255ths as the volume stores them."""
     blocks = {}
     idx = np.arange(B ** 3)
     local = np.stack([idx % B, (idx // B) % B, idx // (B * B)], 1)
-    for depth, K, T in frames:
+    for depth, K, T, *pixel_weight in frames:
+        pw = np.maximum(1, np.round(pixel_weight[0] * 255)) / 255 if pixel_weight else np.ones(depth.shape)
         touched = reference_blocks(depth, K, T, vol.voxel, vol.trunc)
         for b in touched:
             blocks.setdefault(b, [np.ones(B ** 3), np.zeros(B ** 3)])
@@ -61,17 +63,20 @@ def reference_tsdf(vol: TsdfVolume, frames):
             ok = (z > 1e-6) & (u >= 0) & (v >= 0) & (u < depth.shape[1]) & (v < depth.shape[0])
             d = np.zeros_like(z)
             d[ok] = depth[v[ok], u[ok]]
+            w = np.zeros_like(z)
+            w[ok] = pw[v[ok], u[ok]]
             sdf = d - z
             upd = ok & (d > 0) & (sdf >= -vol.trunc)
             f = np.minimum(1.0, sdf / vol.trunc)
-            w_new = weight + 1
-            blocks[b] = [np.where(upd, (tsdf * weight + f) / w_new, tsdf),
+            w_new = weight + w
+            blocks[b] = [np.where(upd, (tsdf * weight + f * w) / np.maximum(w_new, 1e-9), tsdf),
                          np.where(upd, np.minimum(w_new, vol.max_weight), weight)]
     return blocks
 
 
-@pytest.mark.parametrize("tilt", [0.0, 0.3])
-def test_matches_numpy_reference(tilt):
+@pytest.mark.parametrize("tilt, weighted", [(0.0, False), (0.3, False), (0.3, True)])
+def test_matches_numpy_reference(tilt, weighted):
+    """Weighted: every frame brings its own pixel weights (a ramp over the image, one frame at 0.2)."""
     vol = TsdfVolume(voxel=0.05)
     frames = []
     for k in range(3):
@@ -79,8 +84,12 @@ def test_matches_numpy_reference(tilt):
         T = np.eye(4)
         T[:3, 3] = (0.05 * k, 0.02 * k, 0.0)
         lab = np.full(depth.shape, 5, np.uint8)
-        vol.integrate(depth, rgb, lab, np.full(depth.shape, 0.9, np.float32), np.zeros_like(depth), K, T)
-        frames.append((depth, K, T))
+        w = None
+        if weighted:
+            w = np.broadcast_to(np.linspace(0.05, 1.0, depth.shape[1], dtype=np.float32), depth.shape)
+            w = np.full_like(w, 0.2) if k == 1 else w
+        vol.integrate(depth, rgb, lab, np.full(depth.shape, 0.9, np.float32), np.zeros_like(depth), K, T, weight=w)
+        frames.append((depth, K, T) if w is None else (depth, K, T, w))
     ref = reference_tsdf(vol, frames)
     slots = vol.live_slots()
     assert len(slots) == len(ref) > 10
@@ -90,7 +99,7 @@ def test_matches_numpy_reference(tilt):
         got_tsdf, got_weight = vol.voxels(s)
         # int16 storage rounds at every update; a voxel whose centre projects exactly onto a pixel
         # boundary may pick the neighbour pixel (float rounding), so allow a rare mismatch
-        same = (got_weight == weight) & (np.abs(got_tsdf - tsdf) < 2e-4)
+        same = (np.abs(got_weight - weight) < 1e-6) & (np.abs(got_tsdf - tsdf) < 2e-4)
         mismatched += int((~same).sum())
         total += same.size
     assert mismatched <= 1e-2 * total
@@ -123,6 +132,37 @@ def test_votes_follow_the_majority():
         vol.integrate(depth, rgb, np.full(depth.shape, lab, np.uint8), ones, 0 * ones, K, np.eye(4))
     pts = vol.extract()
     assert (pts.label == 5).mean() > 0.99
+
+
+def test_a_light_pixel_yields_to_heavy_ones_but_still_makes_surface():
+    """Pixel weights: votes and colour follow the weight, not the number of frames; a voxel seen
+    only by light (far) pixels still yields its point, since extraction counts observations."""
+    depth, _, K = plane_frame()
+    ones = np.ones(depth.shape, np.float32)
+    vol = TsdfVolume(voxel=0.05)
+    for lab, grey, w in ((9, 200, 0.1), (9, 200, 0.1), (5, 40, 1.0)):
+        rgb = np.full(depth.shape + (3,), grey, np.uint8)
+        vol.integrate(depth, rgb, np.full(depth.shape, lab, np.uint8), ones, 0 * ones, K, np.eye(4),
+                      weight=np.full(depth.shape, w, np.float32))
+    pts = vol.extract()
+    assert len(pts) > 100
+    assert (pts.label == 5).mean() > 0.99  # one heavy vote beats two light ones
+    assert np.abs(np.median(pts.rgb[:, 0].astype(int)) - 65) <= 2  # (0.1*200*2 + 40) / 1.2 = 66.7, rounded per step
+    # the same three frames unweighted: two votes beat one, colour the plain mean
+    vol = TsdfVolume(voxel=0.05)
+    for lab, grey in ((9, 200), (9, 200), (5, 40)):
+        rgb = np.full(depth.shape + (3,), grey, np.uint8)
+        vol.integrate(depth, rgb, np.full(depth.shape, lab, np.uint8), ones, 0 * ones, K, np.eye(4))
+    pts = vol.extract()
+    assert (pts.label == 9).mean() > 0.99
+    # light frames alone, twice: as many points as heavy ones give
+    light, heavy = TsdfVolume(voxel=0.05), TsdfVolume(voxel=0.05)
+    for _ in range(2):
+        rgb = np.full(depth.shape + (3,), 100, np.uint8)
+        light.integrate(depth, rgb, np.full(depth.shape, 5, np.uint8), ones, 0 * ones, K, np.eye(4),
+                        weight=np.full(depth.shape, 1 / 255, np.float32))
+        heavy.integrate(depth, rgb, np.full(depth.shape, 5, np.uint8), ones, 0 * ones, K, np.eye(4))
+    assert len(light.extract()) == len(heavy.extract()) > 100
 
 
 def test_masked_pixels_are_not_fused():
@@ -192,7 +232,7 @@ def test_attributes_come_from_frames_that_saw_the_voxel_near_their_surface():
 
 
 @pytest.mark.parametrize("max_weight", [0, 256, 10.5])
-def test_max_weight_must_fit_the_uint8_weights(max_weight):
+def test_max_weight_must_fit_the_stored_weights(max_weight):
     with pytest.raises(ValueError, match="max_weight"):
         TsdfVolume(voxel=0.05, max_weight=max_weight)
 
