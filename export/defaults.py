@@ -4,6 +4,7 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
+    python -m export.defaults tried     # the depth-pose fine-tune tried on 2026-12-17, not shipped
 
 Each training command is recorded verbatim in models/manifest.json.
 """
@@ -32,6 +33,12 @@ SEGMENT = ("python -m export.train_segment --dives {train} --val {val} --out run
 SEGMENT_FT = ("python -m export.train_segment --dives {train_ft} --val {val_ft} --out runs/segment_cam "
               "--size 384x224 --backbone light --batch 8 --lr 5e-4 --steps 3000 --balance 0.5 --threads 2 "
               "--save-every 250 --init runs/segment/best.pt --minutes 80")
+# a depth-pose fine-tune on the camera-like dives, tried and not shipped (README, "Tried again on
+# 2026-12-17"): its cover on the validation dives was worse (python -m export.defaults tried)
+DEPTHPOSE_CAM_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
+                       "--val data/synth/val_camera/* --out runs/depthpose_cam --window 5 --size 320x192 "
+                       "--backbone light --batch 4 --lr 2e-4 --steps 2000 --minutes 50 --sup-depth 1 --sup-pose 10 "
+                       "--threads 2 --save-every 100")
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
@@ -73,6 +80,8 @@ def main() -> None:
         subprocess.run([sys.executable, "-c", _SAVE_TORCH], check=True)
         subprocess.run([sys.executable, "-m", "export.accuracy", "--dives", *sorted(glob.glob("data/synth/test/*"))],
                        check=True)
+    elif what == "tried":
+        subprocess.run(argv(DEPTHPOSE_CAM_TRIED), check=True)
     else:
         sys.exit(__doc__)
 
