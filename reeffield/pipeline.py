@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import platform
 import time
@@ -37,7 +36,7 @@ from .camera import Camera, FrameAdapter, profile
 from .classes import ClassTable
 from .config import MapConfig
 from .depthpose import DepthFrame, DepthPoseEstimator
-from .errors import InputError, OutputError
+from .errors import InputError
 from .io.atomic import check_writable, write_text_atomic
 from .io.ply import PlyStreamWriter
 from .io.trajectory import format_tum
