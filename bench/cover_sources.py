@@ -57,7 +57,7 @@ from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, se
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import ortho_grid
 from reeffield.models import create_session, resolve
-from reeffield.pipeline import Fuser, far_pixel_rules, fusion_pixels, load_camera
+from reeffield.pipeline import Fuser, depth_stream, far_pixel_rules, fusion_pixels, load_camera
 from reeffield.segment import Segmenter
 from reeffield.tsdf import Points
 from reeffield.video import Dive
@@ -198,7 +198,9 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
     parts = {"geometry": [], "map": []}
     fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in parts}
     times, poses, at_gt = [], [], []
-    for df in estimator.run(frames()):
+    # the split below uses the depth frames at GT frames too: the map's sweep refines them alike
+    wanted = lambda df: df.payload is not None or df.index % gt_every == 0  # noqa: E731
+    for df in depth_stream(estimator.run(frames()), rt.K, cfg, wanted):
         times.append(df.t)
         poses.append(df.T_world_cam)
         if df.index % gt_every == 0:

@@ -203,6 +203,7 @@ def map_(
     depth_model: Annotated[Optional[str], typer.Option(help="Depth/pose model: manifest name or .onnx path.")] = None,
     segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
     refine: Annotated[Optional[bool], typer.Option("--refine/--no-refine", help="Polish poses by photometric alignment (default: on).")] = None,
+    sweep: Annotated[Optional[float], typer.Option(help="Refine each fused frame's depth against the frames this many seconds before and after it; 0: off (default 0.53, paper preset 0).")] = None,
     flip: Annotated[Optional[bool], typer.Option("--flip/--no-flip", help="Average each segmentation with the mirrored frame's (default: on in balanced).")] = None,
     seg_zoom: Annotated[Optional[float], typer.Option(help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
@@ -217,7 +218,7 @@ def map_(
 
         cfg = with_overrides(get_preset(preset), **{
             "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
-            "depth.refine": refine, "segment.flip": flip, "segment.zoom": seg_zoom,
+            "depth.refine": refine, "depth.sweep_baseline_s": sweep, "segment.flip": flip, "segment.zoom": seg_zoom,
             "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
             "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
             "device": device, "threads": threads})

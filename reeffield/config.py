@@ -24,6 +24,11 @@ class DepthConfig:
     rate_fps: float = 7.5  # frames per second of video fed to the depth-pose network
     stride: int | None = None  # window step in frames (None: N-1, windows share one frame)
     refine: bool = True  # polish each pair's pose by photometric alignment with the predicted depth
+    # refine each fused frame's depth against the frames this many seconds before and after it,
+    # with the network's poses (reeffield.mvs); 0: the network's depth as is. Adopted on the
+    # validation dives 2100-2105 by a rule written before the run (mean worst major-class error
+    # down by >= 0.3 points, no dive worse by > 1.0; bench.cover_bench, 2026-12-17): 5.08 -> 4.67
+    sweep_baseline_s: float = 0.53
     drop_uncertain: float = 0.35  # per frame, this fraction of the most uncertain pixels is not fused
     max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
     # a pixel beyond the frame's median depth m is fused with weight (m / depth)^p (0: all alike),
@@ -108,7 +113,7 @@ PRESETS = {
     "balanced": MapConfig(preset="balanced"),
     # the paper's settings: SfM frames at 20 fps, every pixel fused, 800x500 segmentation patches
     # (no flip averaging), the highest 30% of each ortho cell's points vote
-    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0, far_weight_power=0.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
+    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0, far_weight_power=0.0, sweep_baseline_s=0.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
                        ortho=OrthoConfig(top_fraction=0.3), preset="paper"),
 }
 

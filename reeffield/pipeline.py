@@ -1,8 +1,8 @@
 """The only module that knows the order of the stages.
 
-    video ─► rectify + resize ─► depth/pose windows ─► (keyframes) segmentation ─► mask ─► TSDF
-                                        │                                                  │
-                                        └────────────── trajectory              finalised points ─► PLY
+    video ─► rectify + resize ─► depth/pose windows ─► depth sweep ─► (keyframes) segmentation ─► mask ─► TSDF
+                                        │                                                               │
+                                        └────────────── trajectory                           finalised points ─► PLY
 
 Three threads: the decoder (video.prefetch), the segmentation of keyframes (a worker thread, fed
 as frames are decoded) and this one (depth/pose, masks, fusion, outputs). Each network session gets
@@ -41,6 +41,7 @@ from .io.atomic import check_writable, write_text_atomic
 from .io.ply import PlyStreamWriter
 from .io.trajectory import format_tum
 from .models import create_session, resolve
+from .mvs import neighbour_offsets, swept
 from .segment import Segmenter, zoom_patch
 from .classes import TRANSECT_LINE
 from .gravity import Levelling, from_gravity, from_plane, heading, view_elevation_deg
@@ -71,7 +72,8 @@ def output_paths(out: Path) -> dict[str, Path]:
 @dataclass
 class StageTimer:
     seconds: dict = field(default_factory=lambda: {k: 0.0 for k in
-                                                   ("decode", "depth_pose", "segmentation", "fusion", "scale", "levelling",
+                                                   ("decode", "depth_pose", "depth_sweep", "segmentation", "fusion",
+                                                    "scale", "levelling",
                                                     "writing", "ortho")})
 
     @contextmanager
@@ -219,14 +221,15 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     trajectory: list[tuple[float, np.ndarray]] = []
     skipped_empty = 0
     frame_stream = frames()
-    stream = estimator.run(frame_stream)
+    stream = depth_stream(estimator.run(frame_stream), K, cfg, lambda df: df.payload is not None, timer)
     try:
         while True:
             # the frame generator decodes inside next(): book that time to decode, not depth_pose
-            decode_before = timer.seconds["decode"]
+            before = timer.seconds["decode"] + timer.seconds["depth_sweep"]
             t_next = time.perf_counter()
             df = next(stream, None)
-            timer.seconds["depth_pose"] += time.perf_counter() - t_next - (timer.seconds["decode"] - decode_before)
+            inside = timer.seconds["decode"] + timer.seconds["depth_sweep"] - before
+            timer.seconds["depth_pose"] += time.perf_counter() - t_next - inside
             if df is None:
                 break
             trajectory.append((df.t, df.T_world_cam))
@@ -385,6 +388,15 @@ def find_scale(cfg: MapConfig, transect_points: np.ndarray, observations: Marker
     if sc.factor:
         return float(sc.factor), "given factor (--scale)"
     return 1.0, None
+
+
+def depth_stream(frames, K: np.ndarray, cfg: MapConfig, wanted, timer=None):
+    """The depth-pose network's frames, the ``wanted`` ones (those to fuse) with their depth
+    refined against their neighbours (reeffield.mvs) unless ``depth.sweep_baseline_s`` is 0."""
+    if cfg.depth.sweep_baseline_s <= 0:
+        return frames
+    offsets = neighbour_offsets(cfg.depth.rate_fps, cfg.depth.sweep_baseline_s)
+    return swept(frames, K, offsets, wanted, timer=timer)
 
 
 def far_pixel_weight(depth: np.ndarray, median: float, power: float) -> np.ndarray:
