@@ -209,7 +209,7 @@ def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points],
             continue
         gt_labels, seg = df.payload
         for name, labels, prob in (("geometry", gt_labels, np.ones_like(df.depth)), ("map", seg.labels, seg.prob)):
-            valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg)
+            valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg, rt.K)
             if valid.any():
                 fusers[name].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid, weight)
     for fu in fusers.values():
@@ -234,7 +234,7 @@ def split_geometry(dive: Path, truth, rt: Runtime, at_gt: list, sim) -> dict[str
     fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in SPLIT}
     for df in at_gt:
         labels = rt.gt(dive, df.index, "labels")
-        valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg)
+        valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg, rt.K)
         gt_depth = rt.gt(dive, df.index, "depth").astype(np.float32)
         gt_valid, gt_weight = gt_fusion_pixels(gt_depth, labels, rt)
         ones, none = np.ones_like(df.depth), np.zeros_like(df.depth)

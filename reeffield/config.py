@@ -29,6 +29,15 @@ class DepthConfig:
     # validation dives 2100-2105 by a rule written before the run (mean worst major-class error
     # down by >= 0.3 points, no dive worse by > 1.0; bench.cover_bench, 2026-12-17): 5.08 -> 4.67
     sweep_baseline_s: float = 0.53
+    # pixels whose surface (from the depth map's own gradient) the ray meets more obliquely than
+    # this cosine are not fused (0: all kept): a network's depth smears a colony's edge along the
+    # ray into points between it and the seabed behind, and a grazing view's depth error runs
+    # along the seabed. Chosen on the validation dives 2100-2105 by a rule written before each
+    # run (bench.cover_sources --set depth.min_incidence=C, 2026-12-17: mean worst major-class
+    # map error down by >= 0.3 points from the sweep's 4.66, no dive worse by > 1.0): 0.4 -> 4.07
+    # (2105 +1.08), 0.45 -> 3.79 (worst +0.90), 0.5 -> 3.46 (2105 +1.29: dome tops seen at 26
+    # degrees are cut); a weight (cos / 0.5)^p instead of the cut did nothing on 2103 (p = 2, 4)
+    min_incidence: float = 0.45
     drop_uncertain: float = 0.35  # per frame, this fraction of the most uncertain pixels is not fused
     max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
     # a pixel beyond the frame's median depth m is fused with weight (m / depth)^p (0: all alike),
@@ -113,7 +122,8 @@ PRESETS = {
     "balanced": MapConfig(preset="balanced"),
     # the paper's settings: SfM frames at 20 fps, every pixel fused, 800x500 segmentation patches
     # (no flip averaging), the highest 30% of each ortho cell's points vote
-    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0, far_weight_power=0.0, sweep_baseline_s=0.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
+    "paper": MapConfig(depth=DepthConfig(rate_fps=20.0, far_weight_power=0.0, sweep_baseline_s=0.0,
+                                         min_incidence=0.0), segment=SegmentConfig(every=4, patch=(800, 500), flip=False),
                        ortho=OrthoConfig(top_fraction=0.3), preset="paper"),
 }
 

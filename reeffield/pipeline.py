@@ -241,7 +241,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             if markers is not None:
                 with timer("scale"):
                     markers(full, df.depth, df.T_world_cam, observations)
-            valid, weight = fusion_pixels(df, seg.labels, in_cloud, cfg)
+            valid, weight = fusion_pixels(df, seg.labels, in_cloud, cfg, K)
             if not valid.any():
                 skipped_empty += 1
                 continue
@@ -421,12 +421,36 @@ def far_pixel_rules(depth: np.ndarray, valid: np.ndarray, cfg: MapConfig) -> tup
     return valid, far_pixel_weight(depth, med, cfg.depth.far_weight_power)
 
 
+def incidence(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) f4: |cos| of the angle between each pixel's ray and the surface its depth map shows
+    there (the normal from central differences of the back-projected points; 1 where a neighbour
+    has no depth, so a frame's border and holes keep their pixels)."""
+    H, W = depth.shape
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    P = ray * depth[..., None]
+    dx = np.zeros_like(P)
+    dy = np.zeros_like(P)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1) * np.linalg.norm(ray, axis=-1)
+    cos = np.abs(np.sum(n * ray, axis=-1)) / np.maximum(norm, 1e-12)
+    ok = depth > 0
+    have = np.zeros((H, W), bool)
+    have[1:-1, 1:-1] = ok[1:-1, 2:] & ok[1:-1, :-2] & ok[2:, 1:-1] & ok[:-2, 1:-1]
+    return np.where(have & (norm > 0), cos, 1.0).astype(np.float32)
+
+
 def fusion_pixels(df: DepthFrame, labels: np.ndarray, in_cloud: np.ndarray,
-                  cfg: MapConfig) -> tuple[np.ndarray, np.ndarray]:
+                  cfg: MapConfig, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(valid, weight) of the pixels to fuse: a depth, a class that belongs in the cloud, the
-    far-pixel rules (:func:`far_pixel_rules`), and not among the most uncertain ``drop_uncertain``
-    of the frame; weight (H, W) f4 in (0, 1]."""
+    far-pixel rules (:func:`far_pixel_rules`), a surface the ray meets at least as steeply as
+    ``depth.min_incidence`` (:func:`incidence`; K: the depth map's intrinsics), and not among the
+    most uncertain ``drop_uncertain`` of the frame; weight (H, W) f4 in (0, 1]."""
     valid, weight = far_pixel_rules(df.depth, (df.depth > 0) & in_cloud[labels], cfg)
+    if cfg.depth.min_incidence > 0:
+        valid &= incidence(df.depth, K) >= cfg.depth.min_incidence
     if cfg.depth.drop_uncertain > 0 and valid.sum() > 10:
         thr = np.quantile(df.uncertainty[valid], 1.0 - cfg.depth.drop_uncertain)
         valid &= df.uncertainty <= thr

@@ -7,7 +7,7 @@ import numpy as np
 from reeffield import classes as C
 from reeffield.config import MapConfig, with_overrides
 from reeffield.depthpose import DepthFrame, in_scene_units
-from reeffield.pipeline import far_pixel_weight, fusion_pixels
+from reeffield.pipeline import far_pixel_weight, fusion_pixels, incidence
 
 
 def _oblique_depth(H=40, W=30):
@@ -37,7 +37,8 @@ def test_equal_relative_error_drops_the_far_part_of_the_frame():
     rel[-5:] = 0.15  # the closest rows: 1.5 times the relative error, still a smaller metric error
     df = DepthFrame(0, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, in_scene_units(rel, depth), np.eye(4))
     labels = np.full(depth.shape, C.SAND, np.uint8)
-    valid, _ = fusion_pixels(df, labels, C.CORALSCAPES.lut("in_point_cloud"), MapConfig())
+    no_cut = with_overrides(MapConfig(), **{"depth.min_incidence": 0.0})  # the uncertainty rule alone
+    valid, _ = fusion_pixels(df, labels, C.CORALSCAPES.lut("in_point_cloud"), no_cut, np.eye(3))
     kept_rows = np.flatnonzero(valid.all(1))
     dropped_rows = np.flatnonzero(~valid.any(1))
     assert abs(valid.mean() - 0.65) < 0.03
@@ -59,10 +60,60 @@ def test_far_pixels_weigh_by_how_near_they_are():
     assert (far_pixel_weight(depth, med, 0.0) == 1).all()
     # through fusion_pixels, with the preset's uncertainty rule off: only the depth cut drops pixels
     df = DepthFrame(5, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, np.zeros_like(depth), np.eye(4))
-    cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.far_weight_power": 2.0})
-    valid, weight = fusion_pixels(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), cfg)
+    cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.far_weight_power": 2.0,
+                                         "depth.min_incidence": 0.0})
+    valid, weight = fusion_pixels(df, np.full(depth.shape, C.SAND, np.uint8), C.CORALSCAPES.lut("in_point_cloud"), cfg,
+                                  np.eye(3))
     assert np.array_equal(valid, depth < cfg.depth.max_depth_factor * med)
     assert np.array_equal(weight, w)
+
+
+def _plane_depth(K, H, W, normal, dist):
+    """Depth (H, W) of the plane n . X = dist seen by camera K (rays (u - cx) / fx, (v - cy) / fy, 1)."""
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    return (dist / (ray @ normal)).astype(np.float32), ray
+
+
+def test_incidence_is_the_cosine_between_ray_and_surface():
+    K = np.array([[100.0, 0, 39.5], [0, 100.0, 29.5], [0, 0, 1]])
+    H, W = 60, 80
+    facing, _ = _plane_depth(K, H, W, np.array([0, 0, 1.0]), 3.0)
+    c = incidence(facing, K)
+    assert c.dtype == np.float32 and c.shape == (H, W)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    on_axis = 1 / np.sqrt(1 + ((u - 39.5) / 100) ** 2 + ((v - 29.5) / 100) ** 2)
+    assert np.allclose(c[1:-1, 1:-1], on_axis[1:-1, 1:-1], atol=1e-4)
+    # a seabed tilted 70 degrees away from the camera: cos = |n . ray| / |ray| everywhere
+    n = np.array([0, np.sin(np.radians(70)), np.cos(np.radians(70))])
+    tilted, ray = _plane_depth(K, H, W, n, 3.0)
+    expect = np.abs(ray @ n) / np.linalg.norm(ray, axis=-1)
+    assert np.allclose(incidence(tilted, K)[1:-1, 1:-1], expect[1:-1, 1:-1], atol=1e-3)
+    # a colony's edge smeared along the ray: the pixels of the step meet it at a grazing angle
+    step = facing.copy()
+    step[:, 40:] *= 1.5
+    assert (incidence(step, K)[1:-1, 39:41] < 0.2).all()
+    # the border and pixels beside a hole keep cos 1 (they are not judged)
+    step[20, 20] = 0
+    c = incidence(step, K)
+    assert (c[0] == 1).all() and (c[:, -1] == 1).all() and c[20, 21] == 1
+
+
+def test_pixels_seen_too_obliquely_are_not_fused():
+    K = np.array([[100.0, 0, 39.5], [0, 100.0, 29.5], [0, 0, 1]])
+    n = np.array([0, np.sin(np.radians(60)), np.cos(np.radians(60))])
+    depth, _ = _plane_depth(K, 60, 80, n, 3.0)
+    df = DepthFrame(0, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, np.zeros_like(depth), np.eye(4))
+    sand = np.full(depth.shape, C.SAND, np.uint8)
+    lut = C.CORALSCAPES.lut("in_point_cloud")
+    cfg = with_overrides(MapConfig(), **{"depth.drop_uncertain": 0.0, "depth.max_depth_factor": 100.0,
+                                         "depth.min_incidence": 0.45})
+    valid, _ = fusion_pixels(df, sand, lut, cfg, K)
+    c = incidence(depth, K)
+    assert 0.1 < valid.mean() < 0.9
+    assert np.array_equal(valid, c >= 0.45)
+    off = with_overrides(cfg, **{"depth.min_incidence": 0.0})
+    assert fusion_pixels(df, sand, lut, off, K)[0].all()
 
 
 class ObliqueSeabed:
