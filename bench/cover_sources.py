@@ -309,6 +309,11 @@ def parse_overrides(items: list[str]) -> dict:
                              "e.g. fusion.voxel_per_depth=0.0035")
         kind = type(getattr(getattr(cfg, section), name))
         try:
+            if kind is bool:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                out[key] = value.lower() in ("true", "1")
+                continue
             out[key] = kind(value) if kind in (int, float, str) else float(value)
         except ValueError:
             raise SystemExit(f"error: --set {item!r}: {value!r} is not a {kind.__name__}") from None

@@ -68,6 +68,12 @@ class FusionConfig:
     voxel_per_depth: float = 1.0 / 200.0
     trunc_voxels: float = 4.0
     idle_frames: int = 40  # fused frames after which a block out of view is finalised and released
+    # every frame also carves the blocks it sees through (not only those around its own surface),
+    # so a surface made of one frame's wrong depth goes once later frames see past it. Not adopted:
+    # on the validation dives 2100-2105 the mean worst major-class map error went 3.79 -> 3.68
+    # (bench.cover_sources --set fusion.carve=true, 2026-12-17; the rule written before the run
+    # asked for 0.3), the ground-truth path unchanged
+    carve: bool = False
     drop_uncertain_points: float = 0.2  # fraction of the most uncertain points dropped at the end
 
 

@@ -116,7 +116,7 @@ class Fuser:
         with self.timer("fusion"):
             if self.volume is None:
                 voxel = self.cfg.voxel or float(np.median(depth[valid])) * self.cfg.voxel_per_depth
-                self.volume = TsdfVolume(voxel, self.cfg.trunc_voxels * voxel)
+                self.volume = TsdfVolume(voxel, self.cfg.trunc_voxels * voxel, carve=self.cfg.carve)
             self.volume.integrate(depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid, weight)
             self.fused += 1
             pts = self.volume.finalize(self.cfg.idle_frames) if self.fused % 10 == 0 else None

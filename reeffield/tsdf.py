@@ -270,6 +270,36 @@ def _allocate(wanted, found, start, keys, vals, block_xyz, last_seen, frame, n_b
     return wanted.shape[0], n_blocks, n_free, nt
 
 
+@njit(cache=True)
+def _seen_through(live, last_seen, frame, block_xyz, pix, K, R_cw, t_cw, voxel, margin, out):
+    """Of the ``live`` blocks this frame did not touch, those whose centre the frame sees through:
+    it projects onto a fused pixel whose depth lies more than ``margin`` beyond the centre, so every
+    voxel of the block is in the free space in front of the surface. Fills out; returns the count."""
+    H, W = pix.shape[0], pix.shape[1]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    n = 0
+    for s in live:
+        if last_seen[s] == frame:
+            continue
+        vx = (block_xyz[s, 0] * B + 0.5 * B) * voxel
+        vy = (block_xyz[s, 1] * B + 0.5 * B) * voxel
+        vz = (block_xyz[s, 2] * B + 0.5 * B) * voxel
+        z = R_cw[2, 0] * vx + R_cw[2, 1] * vy + R_cw[2, 2] * vz + t_cw[2]
+        if z <= margin:
+            continue
+        x = R_cw[0, 0] * vx + R_cw[0, 1] * vy + R_cw[0, 2] * vz + t_cw[0]
+        y = R_cw[1, 0] * vx + R_cw[1, 1] * vy + R_cw[1, 2] * vz + t_cw[1]
+        fu = fx * x / z + cx + 0.5
+        fv = fy * y / z + cy + 0.5
+        if fu < 0.0 or fv < 0.0 or fu >= W or fv >= H:
+            continue
+        d = pix[int(fv), int(fu), 0]
+        if d > 0.0 and d - z > margin:
+            out[n] = s
+            n += 1
+    return n
+
+
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def _integrate(slots, block_xyz, tsdf, weight, count, aweight, rgb, label, vote, conf, unc, pix, pix_u16, pix_u8, K,
                R_cw, t_cw, voxel, trunc, attr_band, max_weight_q):
@@ -488,7 +518,7 @@ class TsdfVolume:
     """
 
     def __init__(self, voxel: float, trunc: float | None = None, max_weight: float = 64.0,
-                 min_weight: float = 2.0, capacity: int = 32768):
+                 min_weight: float = 2.0, capacity: int = 32768, carve: bool = False):
         if voxel <= 0:
             raise ValueError("voxel size must be positive")
         if not 1 <= max_weight <= 255 or max_weight != int(max_weight):
@@ -498,6 +528,7 @@ class TsdfVolume:
         self.trunc = float(trunc if trunc is not None else 4.0 * voxel)
         self.max_weight = float(max_weight)
         self.min_weight = float(min_weight)
+        self.carve = bool(carve)
         self.frame = 0
         self.n_blocks = 0
         self._free = np.zeros(0, np.int64)
@@ -594,6 +625,16 @@ class TsdfVolume:
         slots = touched[:nt]
         R_cw = R.T.copy()
         t_cw = -R_cw @ t
+        if self.carve:
+            # blocks this frame sees through (a surface made of wrong depth, earlier): carved too,
+            # not only the free space of the blocks around this frame's own surface
+            live = self.live_slots()
+            through = np.empty(len(live), np.int64)
+            # the block's half diagonal plus the truncation: all of its voxels lie in free space
+            margin = self.trunc + 0.87 * B * self.voxel
+            n = _seen_through(live, self.last_seen, self.frame, self.block_xyz, pix, K, R_cw, t_cw, self.voxel,
+                              margin, through)
+            slots = np.concatenate([slots, through[:n]])
         _integrate(slots, self.block_xyz, self.tsdf, self.weight, self.count, self.aweight, self.rgb, self.label,
                    self.vote, self.conf, self.unc, pix, pix.view(np.uint16), pix.view(np.uint8), K, R_cw, t_cw,
                    self.voxel, self.trunc, 0.5 * self.trunc, int(self.max_weight) * _W_UNIT)

@@ -165,6 +165,29 @@ def test_a_light_pixel_yields_to_heavy_ones_but_still_makes_surface():
     assert len(light.extract()) == len(heavy.extract()) > 100
 
 
+@pytest.mark.parametrize("carve", [False, True])
+def test_a_surface_later_frames_see_through_is_carved_only_with_carving(carve):
+    """Two frames put a wrong surface at 1 m; six see through it to the seabed at 2 m. Without
+    carving only the blocks around each frame's own surface hear of free space, so the wrong
+    surface stays; with it, every block a frame sees through is carved."""
+    H = W = 100
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1.0]])
+    vol = TsdfVolume(0.02, carve=carve)
+    zeros = np.zeros((H, W), np.uint8)
+    rgb, prob, unc = np.zeros((H, W, 3), np.uint8), np.ones((H, W), np.float32), np.zeros((H, W), np.float32)
+    for d, n in ((1.0, 2), (2.0, 6)):
+        for _ in range(n):
+            vol.integrate(np.full((H, W), d, np.float32), rgb, zeros, prob, unc, K, np.eye(4))
+    z = vol.extract().xyz[:, 2]
+    near, far = np.sum(np.abs(z - 1) < 0.1), np.sum(np.abs(z - 2) < 0.1)
+    assert far > 9000  # the seabed, either way
+    if carve:
+        # what is left of the wall: blocks whose centre falls outside the view, at its border
+        assert near < 0.45 * 2500
+    else:
+        assert near == 2500
+
+
 def test_masked_pixels_are_not_fused():
     depth, rgb, K = plane_frame()
     valid = np.zeros(depth.shape, bool)
