@@ -21,7 +21,7 @@ from pathlib import Path
 
 from .common import median, write_section
 
-STAGES = ("decode", "depth_pose", "segmentation", "fusion", "levelling", "writing", "ortho")
+STAGES = ("decode", "depth_pose", "depth_sweep", "segmentation", "fusion", "levelling", "writing", "ortho")
 
 
 def make_dive(cache: Path, name: str, args: list[str]) -> Path:
