@@ -94,13 +94,14 @@ class OrthoConfig:
     # validation dives 2100-2105 (bench.cover_bench --roles validation, 2026-12-17): the mean worst
     # major-class error is 7.0 / 6.2 / 5.9 / 5.3 points with 0.3 / 0.5 / 0.7 / 1.0 (1.0 better on
     # five dives, 0.2 worse on 2101). Through the ground-truth path (GT depth, poses, labels) 1.0
-    # and 0.7 are alike (mean 0.99 / 0.88 points; bench.cover_sources' truth column)
+    # and 0.7 are alike (mean 0.99 / 0.88 points; bench.cover_sources' truth column). With the depth
+    # sweep and the incidence cut (13:52) 4.4 / 4.2 / 3.9 / 3.8: still 1.0
     top_fraction: float = 1.0
     # a map whose camera looked less steeply down than this (median over the dive, degrees below
     # the horizon) gets a warning: seen that obliquely, depth errors run along the seabed and
-    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench, 2026-12-17:
-    # the nine dives filmed 25-40 degrees down are within 4.5 points, three of the four filmed 11-20
-    # degrees down 5.2-11.2 points off)
+    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench, 2026-12-17
+    # 13:52: the nine dives filmed 25-40 degrees down are within 4.4 points, two of the four filmed
+    # 11-20 degrees down 5.04 and 6.2 points off)
     oblique_deg: float = 20.0
 
 
