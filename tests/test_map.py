@@ -84,6 +84,22 @@ def test_plane_and_straight_line(setup):
         assert out.with_suffix("." + key).exists()
 
 
+def test_the_depth_sweep_runs_on_the_fused_frames_and_can_be_turned_off(setup):
+    """Each fused frame's depth is swept against its neighbours (its own stage in run.json); the
+    test graph's depth is exact, so the plane stays where it is; --sweep 0 skips the stage."""
+    times = {}
+    for sweep in ("0.2", "0"):
+        out = setup["dir"] / f"sweep{sweep}.ply"
+        r = _map(setup, out, "--sweep", sweep)
+        assert r.exit_code == 0, r.output
+        run = json.loads(out.with_suffix(".run.json").read_text())
+        assert run["config"]["depth"]["sweep_baseline_s"] == float(sweep)
+        times[sweep] = run["timings_s"]["depth_sweep"]
+        v, _ = read_ply(out)
+        assert np.abs(v["z"] + D).max() < 0.01
+    assert times["0.2"] > 0 and times["0"] == 0
+
+
 def test_most_uncertain_pixels_are_not_fused(setup):
     """The graph's uncertainty grows with the column: the right 35% of every frame stay out."""
     out = setup["dir"] / "unc.ply"
