@@ -57,10 +57,11 @@ class SweepSettings:
     correction fades to none.
 
     Chosen with bench.depth_sweep on validation dives 2102-2104 and test dive 3004 (2026-12-17): a
-    half-resolution pass (5-pixel window) has a noise floor of 2.8% on true depth, as large as
-    the network's whole error on 2104 (and it made 2102 and 2104's cover worse); at full
-    resolution 11 scales over exp(+-0.25) are as good as 21 over exp(+-0.2), two neighbours
-    (+-0.53 s) as four (+-0.27, +-0.53 s) within 0.002, at a third of the time."""
+    half-resolution pass (5-pixel window) has a noise floor of 2.7% on true depth (0.8% at full
+    resolution; tests/test_mvs.py), as large as the network's whole error on 2104 (and it made
+    2102 and 2104's cover worse); at full resolution 11 scales over exp(+-0.25) are as good as 21
+    over exp(+-0.2), two neighbours (+-0.53 s) as four (+-0.27, +-0.53 s) within 0.002, at a third
+    of the time."""
 
     levels: tuple[SweepLevel, ...] = (SweepLevel(1.0, 0.25, 11, 7),)
     min_zncc: float = 0.7

@@ -25,6 +25,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable
 
@@ -421,13 +422,21 @@ def far_pixel_rules(depth: np.ndarray, valid: np.ndarray, cfg: MapConfig) -> tup
     return valid, far_pixel_weight(depth, med, cfg.depth.far_weight_power)
 
 
+@lru_cache(maxsize=4)
+def _pixel_rays(H: int, W: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(H, W, 3) f8 rays (x/z, y/z, 1) of the pixels; one per image size and camera, not per frame."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1)
+    ray.flags.writeable = False
+    return ray
+
+
 def incidence(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W) f4: |cos| of the angle between each pixel's ray and the surface its depth map shows
     there (the normal from central differences of the back-projected points; 1 where a neighbour
     has no depth, so a frame's border and holes keep their pixels)."""
     H, W = depth.shape
-    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    ray = _pixel_rays(H, W, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     P = ray * depth[..., None]
     dx = np.zeros_like(P)
     dy = np.zeros_like(P)

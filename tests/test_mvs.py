@@ -40,22 +40,28 @@ def test_the_sweep_takes_out_a_smooth_depth_error(rendered):
     fixed, sure = mvs.refine_depth(rgb, wrong, K, T, nb)
     before, after = _rel_error(wrong, truth, mask), _rel_error(fixed, truth, mask)
     assert before > 0.15
-    assert after < 0.4 * before, (before, after)
+    assert after < 0.15 * before, (before, after)  # 0.213 -> 0.019
     assert 0.2 < sure <= 1.0
     # the sweep never invents depth where there was none
     assert np.all(fixed[wrong == 0] == 0)
 
 
-def test_the_right_depth_stays_right(rendered):
+HALF = mvs.SweepSettings(levels=(mvs.SweepLevel(0.5, 0.4, 11, 5),))
+
+
+@pytest.mark.parametrize("settings, noise", [(mvs.SweepSettings(), 0.015), (HALF, 0.04)], ids=["full", "half"])
+def test_the_right_depth_stays_right(rendered, settings, noise):
+    """The sweep's own noise on true depth and poses: 0.8% at full resolution (the default), 2.7%
+    for a pass at half resolution — as large as the network's whole error on validation dive
+    2104, which is why the default sweeps at full resolution."""
     frames, K = rendered
     rgb, truth, _, T = frames[40]
     truth = truth.astype(np.float32)
     mask = (truth > 0) & (truth < 8)
     depth = np.where(mask, truth, 0).astype(np.float32)
     nb = [(frames[k][0], frames[k][3]) for k in (24, 56)]
-    fixed, _ = mvs.refine_depth(rgb, depth, K, T, nb)
-    # the half-resolution sweep's own noise: 2.8% here (1.4% at full resolution, 4x the time)
-    assert _rel_error(fixed, truth, mask) < 0.04
+    fixed, _ = mvs.refine_depth(rgb, depth, K, T, nb, settings)
+    assert _rel_error(fixed, truth, mask) < noise
 
 
 def test_without_texture_the_depth_is_left_alone(rendered):
