@@ -214,8 +214,11 @@ def map_(
     with user_errors():
         from .config import preset as get_preset
         from .config import with_overrides
+        from .errors import InputError
         from .pipeline import run
 
+        if sweep is not None and sweep < 0:
+            raise InputError(f"--sweep {sweep:g} is not a time", "give seconds >= 0 (0 turns the depth sweep off)")
         cfg = with_overrides(get_preset(preset), **{
             "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
             "depth.refine": refine, "depth.sweep_baseline_s": sweep, "segment.flip": flip, "segment.zoom": seg_zoom,

@@ -24,11 +24,10 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Iterable, Iterator
 
-import cv2
 import numpy as np
 
 from .models import ModelInfo
-from .refine import refine_pose
+from .refine import gray, refine_pose
 
 log = logging.getLogger("reeffield")
 
@@ -138,9 +137,9 @@ class DepthPoseEstimator:
         pose = pose.copy()
         pose[:, :3, 3] *= scale
         if self.refine:
-            gray = [cv2.cvtColor(p.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0 for p in win[:n_real]]
+            images = [gray(p.rgb) for p in win[:n_real]]
             for i in range(n_real - 1):
-                pose[i] = refine_pose(gray[i], gray[i + 1], depth[i], self._K(), pose[i])
+                pose[i] = refine_pose(images[i], images[i + 1], depth[i], self._K(), pose[i])
         for i in range(anchor, n_real - 1):
             if win[i + 1].T is None:
                 win[i + 1].T = win[i].T @ pose[i]

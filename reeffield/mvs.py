@@ -35,6 +35,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from .refine import gray
+
 
 @dataclass(frozen=True)
 class SweepLevel:
@@ -297,8 +299,3 @@ def swept(frames: Iterable, K: np.ndarray, offsets: tuple[int, ...], wanted: Cal
             yield emit(len(window) - 1 - ahead)
     for pos in range(max(0, len(window) - min(ahead, n_in)), len(window)):
         yield emit(pos)
-
-
-def gray(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) u1 RGB -> (H, W) f4 in [0, 1]."""
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0

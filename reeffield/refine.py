@@ -22,6 +22,11 @@ import cv2
 import numpy as np
 from numba import njit
 
+def gray(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) u1 RGB -> (H, W) f4 in [0, 1]: the images photometric alignment compares."""
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+
+
 # a refined pose must keep in frame k+1's view at least this share of the points the pose it
 # started from kept there (see refine_pose)
 MIN_VIEW_KEPT = 0.9

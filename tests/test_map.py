@@ -98,6 +98,11 @@ def test_the_depth_sweep_runs_on_the_fused_frames_and_can_be_turned_off(setup):
         v, _ = read_ply(out)
         assert np.abs(v["z"] + D).max() < 0.01
     assert times["0.2"] > 0 and times["0"] == 0
+    # a negative baseline is one clear error line, and nothing is written
+    out = setup["dir"] / "sweep_bad.ply"
+    r = _map(setup, out, "--sweep", "-1")
+    assert r.exit_code != 0 and "--sweep -1 is not a time" in r.output
+    assert not out.exists()
 
 
 def test_most_uncertain_pixels_are_not_fused(setup):
