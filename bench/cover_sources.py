@@ -172,42 +172,48 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
     return {k: Points.concat(v) for k, v in parts.items()}
 
 
+def keyframe_inputs(dive: Path, truth, rt: Runtime, offsets: list[int] | None = None):
+    """The depth-pose estimator's input at the balanced preset's rate: (index, t, model-size RGB,
+    payload), the payload of each keyframe (GT frame k nearest it, k's GT labels, the shipped segment
+    network's output) and None for the other frames; how many video frames each k lies from its
+    keyframe is appended to ``offsets``."""
+    video = Dive.open([dive / "dive.mp4"])
+    step = max(1, int(round(video.fps / rt.cfg.depth.rate_fps)))
+    gt_every = truth["scene"]["spec"]["gt_every"]
+    last = (len(truth["times"]) - 1) // gt_every * gt_every
+    for n, f in enumerate(video.frames(step)):
+        payload = None
+        if n % rt.cfg.segment.every == 0:
+            k = min(int(round(f.index / gt_every)) * gt_every, last)
+            if offsets is not None:
+                offsets.append(abs(f.index - k))
+            payload = (k, rt.gt(dive, k, "labels"), rt.segment(f.rgb))
+        yield f.index, f.t, rt.depth_adapter(f.rgb), payload
+
+
 def network_geometry(dive: Path, truth, rt: Runtime) -> tuple[dict[str, Points], tuple, int, list]:
     """Clouds of the depth-pose network on the balanced preset's frames, with GT labels (nearest GT
     frame) and with the network's; the Sim(3) that moves them into the truth; how many video
     frames at most the GT labels were away from their keyframe; and the depth frames (DepthFrames)
     that have a GT frame."""
     cfg = rt.cfg
-    video = Dive.open([dive / "dive.mp4"])
-    step = max(1, int(round(video.fps / cfg.depth.rate_fps)))
     gt_every = truth["scene"]["spec"]["gt_every"]
-    n_frames = len(truth["times"])
     estimator = DepthPoseEstimator(rt.dp, rt.dp_sess, cfg.depth.stride, K=rt.K, refine=cfg.depth.refine)
 
     offsets = [0]
-
-    def frames():
-        for n, f in enumerate(video.frames(step)):
-            payload = None
-            if n % cfg.segment.every == 0:
-                k = min(int(round(f.index / gt_every)) * gt_every, (n_frames - 1) // gt_every * gt_every)
-                offsets.append(abs(f.index - k))
-                payload = (rt.gt(dive, k, "labels"), rt.segment(f.rgb))
-            yield f.index, f.t, rt.depth_adapter(f.rgb), payload
-
     parts = {"geometry": [], "map": []}
     fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in parts}
     times, poses, at_gt = [], [], []
     # the split below uses the depth frames at GT frames too: the map's sweep refines them alike
     wanted = lambda df: df.payload is not None or df.index % gt_every == 0  # noqa: E731
-    for df in depth_stream(estimator.run(frames()), rt.K, cfg, wanted):
+    for df in depth_stream(estimator.run(keyframe_inputs(dive, truth, rt, offsets)), rt.K, cfg, wanted):
         times.append(df.t)
         poses.append(df.T_world_cam)
         if df.index % gt_every == 0:
             at_gt.append(df)
         if df.payload is None:
             continue
-        gt_labels, seg = df.payload
+        _, gt_labels, seg = df.payload
         for name, labels, prob in (("geometry", gt_labels, np.ones_like(df.depth)), ("map", seg.labels, seg.prob)):
             valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg, rt.K)
             if valid.any():

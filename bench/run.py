@@ -21,8 +21,9 @@ SECTIONS = {
     "colmap": ["-m", "bench.colmap_bench"],
     "cover": ["-m", "bench.cover_bench"],
     "cover_sources": ["-m", "bench.cover_sources"],
+    "depth_oracles": ["-m", "bench.depth_oracles"],
 }
-ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "cover", "cover_sources", "accuracy"]
+ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "cover", "cover_sources", "depth_oracles", "accuracy"]
 
 
 def assemble() -> Path:
