@@ -33,7 +33,7 @@ SEGMENT = ("python -m export.train_segment --dives {train} --val {val} --out run
 SEGMENT_FT = ("python -m export.train_segment --dives {train_ft} --val {val_ft} --out runs/segment_cam "
               "--size 384x224 --backbone light --batch 8 --lr 5e-4 --steps 3000 --balance 0.5 --threads 2 "
               "--save-every 250 --init runs/segment/best.pt --minutes 80")
-# a depth-pose fine-tune on the camera-like dives, tried and not shipped (README, "Tried again on
+# a depth-pose fine-tune on the camera-like dives, tried and not shipped (docs/decisions.md, "Tried again on
 # 2026-12-17"): its cover on the validation dives was worse (python -m export.defaults tried)
 DEPTHPOSE_CAM_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
                        "--val data/synth/val_camera/* --out runs/depthpose_cam --window 5 --size 320x192 "

@@ -8,7 +8,7 @@ Three threads: the decoder (video.prefetch), the segmentation of keyframes (a wo
 as frames are decoded) and this one (depth/pose, masks, fusion, outputs). Each network session gets
 half the CPU threads, one each on 2 cores: on 2 cores the stages running side by side on one
 thread each use less CPU than each network in turn on both (the 60 s 1080p bench dive, balanced:
-105.3 s instead of 112.7 s, interleaved runs, README). Masks are joined to their frames in order,
+105.3 s instead of 112.7 s, interleaved runs, docs/decisions.md). Masks are joined to their frames in order,
 so the map is the one a serial run makes.
 
 Outputs (all next to ``out``, written atomically; existing ones are refused without ``force``):
@@ -404,7 +404,7 @@ def far_pixel_weight(depth: np.ndarray, median: float, power: float) -> np.ndarr
     """Fusion weight (H, W) f4 of each pixel: 1 up to the frame's median depth, (median / depth)^power
     beyond (1 everywhere when power is 0). A monocular network's depth error grows with depth, so a
     far view of the seabed is worth less than a near one; a weight (not a cut) still fuses far
-    seabed that no nearer view saw (a cut at the median lost it: bench.cover_sources, README)."""
+    seabed that no nearer view saw (a cut at the median lost it: bench.cover_sources, docs/decisions.md)."""
     if power <= 0:
         return np.ones(depth.shape, np.float32)
     # the ratio capped before the power: pixels without depth would overflow it
