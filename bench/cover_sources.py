@@ -302,6 +302,22 @@ def table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def chosen_dives(given: list[Path] | None) -> tuple[list[tuple[str, Path]], list[str]]:
+    """(role, dive) pairs to measure and the default dives not rendered here: the given dives (each
+    must be a rendered dive: one error line if not), else bench.cover_bench's validation and test
+    dives that exist (those missing named once)."""
+    if given:
+        for d in given:
+            if not (d / "scene.json").exists():
+                raise SystemExit(f"error: {d} is not a rendered dive — give the folder `reeffield synth` wrote")
+        return [("given", d) for d in given], []
+    missing = [str(d) for _, d in SYNTH if not (d / "scene.json").exists()]
+    if missing:
+        print(f"skipping dives not rendered here: {', '.join(missing)} (python -m export.make_dataset "
+              "--camera-val / --test / --test-oblique)", flush=True)
+    return [(role, d) for role, d in SYNTH if (d / "scene.json").exists()], missing
+
+
 def parse_overrides(items: list[str]) -> dict:
     """``["fusion.voxel_per_depth=0.0035", ...]`` -> dotted overrides of the balanced preset, each
     value of its field's type; one error line for a malformed item or an unknown setting."""
@@ -356,18 +372,7 @@ def main() -> None:
             resolve(path or kind, kind)
         except ReeffieldError as e:
             raise SystemExit(f"error: {e}") from None
-    missing = []
-    if args.dives:
-        dives = [("given", d) for d in args.dives]
-        for _, d in dives:
-            if not (d / "scene.json").exists():
-                raise SystemExit(f"error: {d} is not a rendered dive — give the folder `reeffield synth` wrote")
-    else:
-        dives = [(role, d) for role, d in SYNTH if (d / "scene.json").exists()]
-        missing = [str(d) for _, d in SYNTH if not (d / "scene.json").exists()]
-        if missing:
-            print(f"skipping dives not rendered here: {', '.join(missing)} (python -m export.make_dataset "
-                  "--camera-val / --test / --test-oblique)", flush=True)
+    dives, missing = chosen_dives(args.dives)
     rows = []
     for role, dive in dives:
         rows.append((f"{dive.name} ({role})", measure(dive, args.depth_model, args.segment_model, tops, overrides)))

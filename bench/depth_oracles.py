@@ -42,8 +42,8 @@ from reeffield.tsdf import Points
 from reeffield.video import Dive
 
 from .common import write_section
-from .cover_bench import SYNTH
-from .cover_sources import Runtime, gt_fusion_pixels, keyframe_inputs, parse_overrides, worst_major_error
+from .cover_sources import (Runtime, chosen_dives, gt_fusion_pixels, keyframe_inputs, parse_overrides,
+                            worst_major_error)
 
 CLOUDS = ("map", "swept on true poses", "true depth at keyframes", "true depth at keyframes, every pixel")
 LABELS = ("GT labels", "network labels")
@@ -131,16 +131,10 @@ def main() -> None:
     overrides = parse_overrides(args.set)
     if overrides and not args.no_write:
         raise SystemExit("error: the results file describes the preset — add --no-write to measure with --set")
-    if args.dives:
-        dives = [("given", d) for d in args.dives]
-        for _, d in dives:
-            if not (d / "scene.json").exists():
-                raise SystemExit(f"error: {d} is not a rendered dive — give the folder `reeffield synth` wrote")
-    else:
-        dives = [(role, d) for role, d in SYNTH if (d / "scene.json").exists()]
-        if not dives:
-            raise SystemExit("error: no rendered dives here — python -m export.make_dataset --out data/synth "
-                             "--camera-val (and --test, --test-oblique)")
+    dives, missing = chosen_dives(args.dives)
+    if not dives:
+        raise SystemExit("error: no rendered dives here — python -m export.make_dataset --out data/synth "
+                         "--camera-val (and --test, --test-oblique)")
     head = [f"{c}, {lab}" for c in CLOUDS for lab in LABELS]
     lines = ["| dive | " + " | ".join(head) + " | AbsRel: network / swept / swept on true poses |",
              "|---|" + "---|" * (len(head) + 1)]
@@ -161,7 +155,8 @@ def main() -> None:
             "keyframe, with the map's pixel selection (a perfect depth network); ..., every pixel = the same with "
             "the far-pixel rules only (the selection's own share). AbsRel: mean absolute relative error of the "
             "keyframes' depth that are GT frames, as the network gives it, swept on its poses, swept on the true poses."
-            "\n\n" + "\n".join(lines))
+            + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
+            + "\n\n" + "\n".join(lines))
     write_section("depth_oracles", "What perfect poses or a perfect depth would buy the cover",
                   "python -m bench.depth_oracles", text)
 
