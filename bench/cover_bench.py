@@ -6,7 +6,7 @@ distance to the true seabed.
     python -m bench.cover_bench --src /tmp/old --no-write       # maps by an older checkout
     python -m bench.cover_bench --roles validation --no-write --map-args "--seg-zoom 1.9"  # a candidate
 
-Dives: validation 2100-2105 (`python -m export.make_dataset --camera-val`), test 3001-3003
+Dives: validation 2100-2111 (`python -m export.make_dataset --camera-val`), test 3001-3003
 (`python -m export.make_dataset --test`) and 3004-3005 (filmed 10-20 degrees down; `--test-oblique`),
 and the bench dives 3101-3102 (made here when missing, as bench.colmap_bench makes them). Choices
 are made on the validation dives and checked on the others.

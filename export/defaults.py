@@ -22,7 +22,7 @@ VAL = "data/synth/val/*"
 # lens, rectified), about as many labelled frames of each; chosen on the camera-like validation dives
 TRAIN_FT = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)), "data/synth/train_camera/*"])
 # the two camera-like validation dives the shipped segmentation net was chosen on (the manifest's
-# `val_camera/*` held only these then; make_dataset --camera-val now renders 2100-2105)
+# `val_camera/*` held only these then; make_dataset --camera-val now renders 2100-2111)
 VAL_FT = "data/synth/val_camera/dive2100 data/synth/val_camera/dive2101"
 
 DEPTHPOSE = ("python -m export.train_depthpose --dives {train} --val {val} --out runs/depthpose --window 5 "

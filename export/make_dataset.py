@@ -29,8 +29,10 @@ VAL_SEEDS = range(2000, 2004)
 TEST_SEEDS = range(3001, 3004)  # held out: the accuracy reported in the manifest and README
 # validation dives recorded like the test ones (1280x720, HERO10 housing lens, rectified by the
 # runtime): the pinhole validation dives show objects larger than the wider HERO10 lens does, so
-# choices about the deployed model (input size, which fine-tune) are made on these instead
-CAMERA_VAL_SEEDS = range(2100, 2106)
+# choices about the deployed model (input size, which fine-tune) are made on these instead.
+# 2106-2111 were added on 2026-12-17 (fifth session) because six dives could not tell settings
+# apart that differ by less than their dive-to-dive noise (docs/decisions.md)
+CAMERA_VAL_SEEDS = range(2100, 2112)
 # training dives recorded like the camera too (HERO10 lens, 1280x720), so the segmentation net sees
 # objects at the size the deployed lens shows them; rendered at 10 fps with GT on every frame (the
 # same 10 labelled frames a second as the 30 fps dives, a third of the rendering)
@@ -62,7 +64,7 @@ def main() -> None:
     ap.add_argument("--test", action="store_true", help="render the held-out test dives instead (1280x720, "
                                                         "HERO10 housing lens, as a camera would record them)")
     ap.add_argument("--camera-val", action="store_true", help="render the validation dives recorded like the test "
-                                                              "ones (seeds 2100-2105, 12 s, 1280x720, HERO10 lens)")
+                                                              "ones (seeds 2100-2111, 12 s, 1280x720, HERO10 lens)")
     ap.add_argument("--camera-train", action="store_true", help="render training dives recorded like the test ones "
                                                                 "(seeds 1100-1107, 30 s at 10 fps, 1280x720, HERO10 lens)")
     ap.add_argument("--test-oblique", action="store_true", help="render the held-out dives filmed obliquely "

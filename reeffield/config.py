@@ -100,8 +100,9 @@ class OrthoConfig:
     # a map whose camera looked less steeply down than this (median over the dive, degrees below
     # the horizon) gets a warning: seen that obliquely, depth errors run along the seabed and
     # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench, 2026-12-17
-    # 13:52: the nine dives filmed 25-40 degrees down are within 4.4 points, two of the four filmed
-    # 11-20 degrees down 5.04 and 6.2 points off)
+    # 16:25: two of the four dives filmed 11-20 degrees down are 5.04 and 6.2 points off; of the 15
+    # filmed 24-40 degrees down 13 are within 4.4, and 2108 and 2111 miss for other reasons: the
+    # depth network's worst dive, dead massive coral read as alive)
     oblique_deg: float = 20.0
 
 
