@@ -318,6 +318,20 @@ def chosen_dives(given: list[Path] | None) -> tuple[list[tuple[str, Path]], list
     return [(role, d) for role, d in SYNTH if (d / "scene.json").exists()], missing
 
 
+def add_set_option(ap: argparse.ArgumentParser, example: str) -> None:
+    """The ``--set KEY=VALUE`` option (repeatable) of the benches that measure other settings."""
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help=f"another setting than the balanced preset's, e.g. {example} (repeatable; printed only)")
+
+
+def overrides_from(args: argparse.Namespace) -> dict:
+    """The parsed ``--set`` overrides; one error line if they would go into a results file."""
+    overrides = parse_overrides(args.set)
+    if overrides and not args.no_write:
+        raise SystemExit("error: the results file describes the preset — add --no-write to measure with --set")
+    return overrides
+
+
 def parse_overrides(items: list[str]) -> dict:
     """``["fusion.voxel_per_depth=0.0035", ...]`` -> dotted overrides of the balanced preset, each
     value of its field's type; one error line for a malformed item or an unknown setting."""
@@ -350,13 +364,9 @@ def main() -> None:
     ap.add_argument("--segment-model", default=None, help="a segmentation network (.onnx) instead of the shipped one")
     ap.add_argument("--tops", default="", help="also re-vote every cloud with these fractions of each cell's highest "
                                                "points, e.g. 0.3,0.5,0.7,1 (printed only)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="another setting than the balanced preset's, e.g. depth.max_depth_factor=1.0 or "
-                         "fusion.voxel_per_depth=0.0035 (repeatable; printed only)")
+    add_set_option(ap, "depth.max_depth_factor=1.0 or fusion.voxel_per_depth=0.0035")
     args = ap.parse_args()
-    overrides = parse_overrides(args.set)
-    if overrides and not args.no_write:
-        raise SystemExit("error: the results file describes the preset — add --no-write to measure with --set")
+    overrides = overrides_from(args)
     try:
         tops = tuple(float(t) for t in args.tops.split(",") if t.strip())
     except ValueError:

@@ -42,8 +42,8 @@ from reeffield.tsdf import Points
 from reeffield.video import Dive
 
 from .common import write_section
-from .cover_sources import (Runtime, chosen_dives, gt_fusion_pixels, keyframe_inputs, parse_overrides,
-                            worst_major_error)
+from .cover_sources import (Runtime, add_set_option, chosen_dives, gt_fusion_pixels, keyframe_inputs,
+                            overrides_from, worst_major_error)
 
 CLOUDS = ("map", "swept on true poses", "true depth at keyframes", "true depth at keyframes, every pixel")
 LABELS = ("GT labels", "network labels")
@@ -124,13 +124,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dives", nargs="+", type=Path, default=None)
     ap.add_argument("--no-write", action="store_true", help="print only")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="another setting than the balanced preset's, e.g. depth.min_incidence=0 (repeatable; "
-                         "printed only)")
+    add_set_option(ap, "depth.min_incidence=0")
     args = ap.parse_args()
-    overrides = parse_overrides(args.set)
-    if overrides and not args.no_write:
-        raise SystemExit("error: the results file describes the preset — add --no-write to measure with --set")
+    overrides = overrides_from(args)
     dives, missing = chosen_dives(args.dives)
     if not dives:
         raise SystemExit("error: no rendered dives here — python -m export.make_dataset --out data/synth "
