@@ -115,6 +115,8 @@ def measure(dive: Path, overrides: dict | None = None) -> dict:
     out = {name: {lab: worst_major_error(pts, truth, drop, cfg.ortho.top_fraction, moved)
                   for lab, pts in by_label.items()} for name, (by_label, moved, drop) in clouds.items()}
     # depth_stream swept the keyframes' depth in place
+    spec = truth["scene"]["spec"]
+    out["filmed"] = (-float(spec["path"]["pitch_deg"]), float(spec["optics"]["turbidity"]))
     out["absrel"] = {"network": abs_rel(frames, dive, rt, s), "swept": abs_rel(own, dive, rt, s),
                      "swept on true poses": abs_rel(on_truth, dive, rt, s)}
     return out
@@ -132,13 +134,13 @@ def main() -> None:
         raise SystemExit("error: no rendered dives here — python -m export.make_dataset --out data/synth "
                          "--camera-val (and --test, --test-oblique)")
     head = [f"{c}, {lab}" for c in CLOUDS for lab in LABELS]
-    lines = ["| dive | " + " | ".join(head) + " | AbsRel: network / swept / swept on true poses |",
-             "|---|" + "---|" * (len(head) + 1)]
+    lines = ["| dive | filmed: degrees down, turbidity | " + " | ".join(head)
+             + " | AbsRel: network / swept / swept on true poses |", "|---|" + "---|" * (len(head) + 2)]
     print("\n".join(lines), flush=True)
     for role, dive in dives:
         r = measure(dive, overrides)
         a = r["absrel"]
-        lines.append(f"| {dive.name} ({role}) | " + " | ".join(f"{r[c][lab][1]:.2f} pp ({r[c][lab][0]})" for c in CLOUDS
+        lines.append(f"| {dive.name} ({role}) | {r['filmed'][0]:.1f}, {r['filmed'][1]:.2f} | " + " | ".join(f"{r[c][lab][1]:.2f} pp ({r[c][lab][0]})" for c in CLOUDS
                                                              for lab in LABELS)
                      + f" | {a['network']:.3f} / {a['swept']:.3f} / {a['swept on true poses']:.3f} |")
         print(lines[-1], flush=True)
@@ -150,7 +152,8 @@ def main() -> None:
             "poses (perfect poses); true depth at keyframes = the depth and pose of the GT frame nearest each "
             "keyframe, with the map's pixel selection (a perfect depth network); ..., every pixel = the same with "
             "the far-pixel rules only (the selection's own share). AbsRel: mean absolute relative error of the "
-            "keyframes' depth that are GT frames, as the network gives it, swept on its poses, swept on the true poses."
+            "keyframes' depth that are GT frames, as the network gives it, swept on its poses, swept on the true poses; "
+            "filmed: the dive's camera pitch below the horizon and water turbidity (scene.json)."
             + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
             + "\n\n" + "\n".join(lines))
     write_section("depth_oracles", "What perfect poses or a perfect depth would buy the cover",
