@@ -102,8 +102,10 @@ def measure(dive: Path, overrides: dict | None = None) -> dict:
     def wanted(df):
         return df.payload is not None
 
-    own = [replace(df, depth=df.depth.copy()) for df in frames]
-    on_truth = [replace(df, depth=df.depth.copy(), T_world_cam=true_pose(df.index)) for df in frames]
+    # copies of the frames, so the sweep (which sets each keyframe's depth anew) leaves ``frames``'
+    # network depth as it was
+    own = [replace(df) for df in frames]
+    on_truth = [replace(df, T_world_cam=true_pose(df.index)) for df in frames]
     true_depth = [replace(df, depth=rt.gt(dive, df.payload[0], "depth").astype(np.float32) / s,
                           T_world_cam=true_pose(df.payload[0])) for df in frames if df.payload is not None]
     clouds = {CLOUDS[0]: (fuse(depth_stream(iter(own), rt.K, cfg, wanted), rt), sim, cfg.fusion.drop_uncertain_points),
@@ -114,7 +116,6 @@ def measure(dive: Path, overrides: dict | None = None) -> dict:
               CLOUDS[3]: (fuse(true_depth, rt, map_selection=False), onto_truth, 0.0)}
     out = {name: {lab: worst_major_error(pts, truth, drop, cfg.ortho.top_fraction, moved)
                   for lab, pts in by_label.items()} for name, (by_label, moved, drop) in clouds.items()}
-    # depth_stream swept the keyframes' depth in place
     spec = truth["scene"]["spec"]
     out["filmed"] = (-float(spec["path"]["pitch_deg"]), float(spec["optics"]["turbidity"]))
     out["absrel"] = {"network": abs_rel(frames, dive, rt, s), "swept": abs_rel(own, dive, rt, s),

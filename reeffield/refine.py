@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from numba import njit
 
+
 def gray(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) u1 RGB -> (H, W) f4 in [0, 1]: the images photometric alignment compares."""
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
