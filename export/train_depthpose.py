@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Subset
 
 from reeffield.camera import Camera, profile
 
@@ -52,12 +52,40 @@ def depth_scores(depth: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
     return float(((d - g).abs() / g).mean()), float((ratio < 1.25).float().mean())
 
 
+def scaled_absrel(depth: torch.Tensor, gt: torch.Tensor) -> float:
+    """AbsRel after scaling each frame's depth by the median of gt / depth over its scored pixels:
+    the shape of the depth, which is what a map scaled by markers or a tape sees. depth, gt --
+    [..., H, W] in metres (gt 0 = none); frames with no scored pixel are left out."""
+    d = depth.reshape(-1, *depth.shape[-2:])
+    g = gt.reshape(-1, *gt.shape[-2:])
+    errs = []
+    for di, gi in zip(d, g):
+        m = (gi > EVAL_DEPTH_M[0]) & (gi < EVAL_DEPTH_M[1])
+        if not bool(m.any()):
+            continue
+        s = (gi[m] / di[m].clamp(min=1e-3)).median()
+        errs.append(((s * di[m] - gi[m]).abs() / gi[m]).mean())
+    return float(torch.stack(errs).mean()) if errs else float("nan")
+
+
+VAL_BATCHES = 50  # validation batches per checkpoint
+
+
+def spread_windows(dataset, n: int):
+    """At most n windows evenly spaced over the dataset, so that every validation dive is scored
+    (its first n windows would be the first dive or two: a 12 s dive has 116)."""
+    if len(dataset) <= n:
+        return dataset
+    return Subset(dataset, np.linspace(0, len(dataset) - 1, n).round().astype(int).tolist())
+
+
 @torch.no_grad()
-def evaluate(net, loader, max_batches: int = 50) -> dict:
+def evaluate(net, loader, max_batches: int = VAL_BATCHES) -> dict:
     """Depth AbsRel / delta<1.25 against GT (no rescaling: the net is trained in metres; see
-    depth_scores) and the mean relative pose translation error."""
+    depth_scores), the AbsRel of each frame's depth scaled to GT (scaled_absrel) and the mean
+    relative pose translation error."""
     net.eval()
-    absrel, delta, trans = [], [], []
+    absrel, delta, scaled, trans = [], [], [], []
     for b, batch in enumerate(loader):
         if b >= max_batches:
             break
@@ -65,10 +93,12 @@ def evaluate(net, loader, max_batches: int = 50) -> dict:
         a, d1 = depth_scores(depth, batch["depth"])
         absrel.append(a)
         delta.append(d1)
+        scaled.append(scaled_absrel(depth, batch["depth"]))
         t_gt = batch["pose"][:, :, :3, 3]
         trans.append(((pose[:, :, :3, 3] - t_gt).norm(dim=-1) / t_gt.norm(dim=-1).clamp(min=1e-4)).mean().item())
     net.train()
-    return {"absrel": float(np.mean(absrel)), "delta1": float(np.mean(delta)), "pose_trans_rel": float(np.mean(trans))}
+    return {"absrel": float(np.mean(absrel)), "delta1": float(np.mean(delta)), "absrel_scaled": float(np.nanmean(scaled)),
+            "pose_trans_rel": float(np.mean(trans))}
 
 
 def main(argv=None) -> None:
@@ -82,6 +112,9 @@ def main(argv=None) -> None:
     ap.add_argument("--seq-backbone", default=None)
     ap.add_argument("--sup-depth", type=float, default=0.0, help="weight of the GT depth term (0 = self-supervised)")
     ap.add_argument("--sup-pose", type=float, default=0.0, help="weight of the GT pose term")
+    ap.add_argument("--rank-by", choices=("absrel", "absrel_scaled"), default="absrel",
+                    help="validation score best.pt keeps: metric AbsRel, or that of each frame scaled to GT "
+                         "(the depth's shape: a map takes its scale from markers or the tape)")
     add_common_args(ap, size="320x192", batch=4, lr=1e-4, steps=20000, save_every=200)
     args = ap.parse_args(argv)
 
@@ -98,7 +131,8 @@ def main(argv=None) -> None:
     val_loader = None
     if args.val:
         val = WindowDataset([load_synth_dive(Path(d), size, args.cache) for d in args.val], args.window, augment=False)
-        val_loader = DataLoader(val, batch_size=args.batch, shuffle=False, num_workers=0)
+        val_loader = DataLoader(spread_windows(val, VAL_BATCHES * args.batch), batch_size=args.batch, shuffle=False,
+                                num_workers=0)
 
     net = DepthPoseNet(args.window, args.backbone, args.seq_backbone)
     if args.imagenet:
@@ -114,7 +148,7 @@ def main(argv=None) -> None:
         load_init(net, args.init, meta)
     run = Run(args, net, opt, meta, lr_floor=0.1, higher_is_better=False)
     if val_loader is not None:
-        run.validate, run.metric = (lambda: evaluate(net, val_loader)), "absrel"
+        run.validate, run.metric = (lambda: evaluate(net, val_loader)), args.rank_by
     net.train()
     done = run.step >= args.steps
     while not done:

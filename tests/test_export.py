@@ -414,3 +414,24 @@ def test_validation_depth_scores_leave_out_what_brushes_the_housing():
     gt[0, 0, 5, 7] = 0.2
     absrel, delta1 = depth_scores(est, gt)
     assert absrel > 0.1005 and delta1 < 1.0
+
+
+def test_scaled_depth_score_sees_shape_not_scale():
+    from export.train_depthpose import scaled_absrel
+
+    gt = torch.full((2, 3, 48, 64), 2.0)
+    gt[..., 24:, :] = 4.0  # a step: the near half 2 m, the far half 4 m
+    assert scaled_absrel(gt * 1.7, gt) == pytest.approx(0.0, abs=1e-6)  # wrong scale, right shape
+    flat = torch.full_like(gt, 3.0)  # right mean, no shape
+    assert scaled_absrel(flat, gt) > 0.2
+    gt[1] = 0.0  # frames without GT are left out, not scored as zero error
+    assert scaled_absrel(flat, gt) == pytest.approx(scaled_absrel(flat[:1], gt[:1]))
+
+
+def test_validation_windows_reach_every_dive():
+    from export.train_depthpose import spread_windows
+
+    windows = list(range(12 * 116))  # twelve 12-second dives
+    picked = [windows[i] for i in spread_windows(windows, 200).indices]
+    assert len(picked) == 200 and {w // 116 for w in picked} == set(range(12))
+    assert spread_windows(windows[:50], 200) == windows[:50]
