@@ -4,7 +4,7 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried     # the depth-pose fine-tune tried on 2026-12-17, not shipped
+    python -m export.defaults tried [cam|cam3]  # depth-pose fine-tunes tried on 2026-12-17, not shipped
 
 Each training command is recorded verbatim in models/manifest.json.
 """
@@ -39,6 +39,16 @@ DEPTHPOSE_CAM_TRIED = ("python -m export.train_depthpose --init models/torch/dep
                        "--val data/synth/val_camera/* --out runs/depthpose_cam --window 5 --size 320x192 "
                        "--backbone light --batch 4 --lr 2e-4 --steps 2000 --minutes 50 --sup-depth 1 --sup-pose 10 "
                        "--threads 2 --save-every 100")
+# the same fine-tune 480 steps to its learning-rate floor, best.pt ranked by the depth's shape on all twelve
+# camera-like validation dives (docs/decisions.md, "Sixth session"): the depth better (scaled AbsRel 0.093 ->
+# 0.072), the cover not (2101 5.0 -> 8.7 points)
+DEPTHPOSE_CAM3_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
+                        "--val data/synth/val_camera/* --out runs/depthpose_cam3 --window 5 --size 320x192 "
+                        "--backbone light --batch 4 --lr 2e-4 --steps 480 --minutes 75 --sup-depth 1 --sup-pose 10 "
+                        "--threads 2 --save-every 80 --rank-by absrel_scaled")
+EXPORT_CAM3_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_cam3/best.pt "
+                     "--out runs/depthpose_cam3/cand.onnx --calib data/synth/val/dive2000")
+TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
@@ -80,8 +90,9 @@ def main() -> None:
         subprocess.run([sys.executable, "-c", _SAVE_TORCH], check=True)
         subprocess.run([sys.executable, "-m", "export.accuracy", "--dives", *sorted(glob.glob("data/synth/test/*"))],
                        check=True)
-    elif what == "tried":
-        subprocess.run(argv(DEPTHPOSE_CAM_TRIED), check=True)
+    elif what == "tried" and (sys.argv[2:] or ["cam3"])[0] in TRIED:
+        for cmd in TRIED[(sys.argv[2:] or ["cam3"])[0]]:
+            subprocess.run(argv(cmd), check=True)
     else:
         sys.exit(__doc__)
 
