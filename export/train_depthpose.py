@@ -101,7 +101,7 @@ def evaluate(net, loader, max_batches: int = VAL_BATCHES) -> dict:
             "pose_trans_rel": float(np.mean(trans))}
 
 
-def main(argv=None) -> None:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dives", nargs="*", default=[], help="reeffield synth folders (with GT)")
     ap.add_argument("--videos", nargs="*", default=[], help="any dive videos (self-supervised only)")
@@ -116,6 +116,11 @@ def main(argv=None) -> None:
                     help="validation score best.pt keeps: metric AbsRel, or that of each frame scaled to GT "
                          "(the depth's shape: a map takes its scale from markers or the tape)")
     add_common_args(ap, size="320x192", batch=4, lr=1e-4, steps=20000, save_every=200)
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = parser()
     args = ap.parse_args(argv)
 
     torch.manual_seed(args.seed)

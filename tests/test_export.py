@@ -4,6 +4,7 @@ runtime's geometry, ONNX export passes the contract and matches torch."""
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import cv2
@@ -435,3 +436,17 @@ def test_validation_windows_reach_every_dive():
     picked = [windows[i] for i in spread_windows(windows, 200).indices]
     assert len(picked) == 200 and {w // 116 for w in picked} == set(range(12))
     assert spread_windows(windows[:50], 200) == windows[:50]
+
+
+def test_the_recorded_depthpose_commands_still_parse():
+    """export.defaults keeps the exact commands of the shipped and the tried depth-pose runs; an
+    option renamed since would make them unrepeatable."""
+    from export import defaults
+    from export.train_depthpose import parser
+
+    commands = [defaults.DEPTHPOSE, *(c for cmds in defaults.TRIED.values() for c in cmds)]
+    trainings = [c for c in commands if "export.train_depthpose" in c]
+    assert len(trainings) == 3
+    for cmd in trainings:
+        args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
+        assert args.sup_depth == 1 and args.window == 5
