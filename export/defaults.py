@@ -34,7 +34,7 @@ SEGMENT_FT = ("python -m export.train_segment --dives {train_ft} --val {val_ft} 
               "--size 384x224 --backbone light --batch 8 --lr 5e-4 --steps 3000 --balance 0.5 --threads 2 "
               "--save-every 250 --init runs/segment/best.pt --minutes 80")
 # a depth-pose fine-tune on the camera-like dives, tried and not shipped (docs/decisions.md, "Tried again on
-# 2026-12-17"): its cover on the validation dives was worse (python -m export.defaults tried)
+# 2026-12-17"): its cover on the validation dives was worse (python -m export.defaults tried cam)
 DEPTHPOSE_CAM_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
                        "--val data/synth/val_camera/* --out runs/depthpose_cam --window 5 --size 320x192 "
                        "--backbone light --batch 4 --lr 2e-4 --steps 2000 --minutes 50 --sup-depth 1 --sup-pose 10 "
@@ -71,6 +71,7 @@ def argv(cmd: str) -> list[str]:
 
 def main() -> None:
     what = sys.argv[1] if len(sys.argv) > 1 else ""
+    tried = sys.argv[2] if len(sys.argv) > 2 else "cam3"
     if what == "data":
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--n-train", "12"], check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-val"], check=True)
@@ -90,8 +91,8 @@ def main() -> None:
         subprocess.run([sys.executable, "-c", _SAVE_TORCH], check=True)
         subprocess.run([sys.executable, "-m", "export.accuracy", "--dives", *sorted(glob.glob("data/synth/test/*"))],
                        check=True)
-    elif what == "tried" and (sys.argv[2:] or ["cam3"])[0] in TRIED:
-        for cmd in TRIED[(sys.argv[2:] or ["cam3"])[0]]:
+    elif what == "tried" and tried in TRIED:
+        for cmd in TRIED[tried]:
             subprocess.run(argv(cmd), check=True)
     else:
         sys.exit(__doc__)

@@ -17,17 +17,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from .data import WindowDataset, load_synth_dive
-from .nets import DepthPoseNet
+from .onnx_export import load_checkpoint
 from .train_depthpose import VAL_BATCHES, evaluate, spread_windows
 from .training import parse_size
-
-
-def load_net(path: Path) -> DepthPoseNet:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    meta = state.get("meta", {})
-    net = DepthPoseNet(meta.get("window", 5), meta.get("backbone", "light"), meta.get("seq_backbone"))
-    net.load_state_dict(state.get("model", state))
-    return net
 
 
 def main(argv=None) -> None:
@@ -46,7 +38,7 @@ def main(argv=None) -> None:
                             augment=False)
     loader = DataLoader(spread_windows(windows, VAL_BATCHES * args.batch), batch_size=args.batch, shuffle=False)
     for path in args.checkpoints:
-        print(json.dumps({"checkpoint": str(path), **evaluate(load_net(path), loader)}), flush=True)
+        print(json.dumps({"checkpoint": str(path), **evaluate(load_checkpoint("depthpose", path)[0], loader)}), flush=True)
 
 
 if __name__ == "__main__":

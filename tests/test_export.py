@@ -257,7 +257,7 @@ def test_segformer_converter(tmp_path):
     assert info.metadata["reeffield.patch"] == [1024, 1024]
 
 
-def test_training_scripts_run_checkpoint_and_resume(tmp_path):
+def test_training_scripts_run_checkpoint_and_resume(tmp_path, capsys):
     import shutil
 
     from export import train_depthpose, train_segment
@@ -268,11 +268,21 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path):
                         codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
     common = ["--cache", str(tmp_path / "cache"), "--batch", "2", "--save-every", "2", "--threads", "2"]
     train_depthpose.main(["--dives", str(dive), "--val", str(dive), "--out", str(tmp_path / "dp"), "--window", "3",
-                          "--size", "128x64", "--steps", "2", "--sup-depth", "1", *common])
+                          "--size", "128x64", "--steps", "2", "--sup-depth", "1", "--rank-by", "absrel_scaled",
+                          *common])
     train_segment.main(["--dives", str(dive), "--val", str(dive), "--out", str(tmp_path / "seg"), "--size", "96x64",
                         "--steps", "2", *common])
     for run in ("dp", "seg"):
         assert (tmp_path / run / "best.pt").exists() and (tmp_path / run / "last.pt").exists()
+    # export.score_depthpose scores a checkpoint as its training's validation did
+    from export import score_depthpose
+
+    score_depthpose.main([str(tmp_path / "dp" / "best.pt"), "--dives", str(dive), "--window", "3", "--size", "128x64",
+                          "--batch", "2", "--cache", str(tmp_path / "cache")])
+    scored = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    val = torch.load(tmp_path / "dp" / "best.pt", weights_only=False)["val"]
+    assert scored["absrel_scaled"] == pytest.approx(val["absrel_scaled"], rel=1e-4)
+    assert scored["absrel"] == pytest.approx(val["absrel"], rel=1e-4)
     # the same command with more steps resumes from last.pt
     train_segment.main(["--dives", str(dive), "--out", str(tmp_path / "seg"), "--size", "96x64", "--steps", "3",
                         *common])
