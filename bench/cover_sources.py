@@ -172,11 +172,11 @@ def gt_geometry(dive: Path, truth, rt: Runtime) -> dict[str, Points]:
     return {k: Points.concat(v) for k, v in parts.items()}
 
 
-def keyframe_inputs(dive: Path, truth, rt: Runtime, offsets: list[int] | None = None):
+def keyframe_inputs(dive: Path, truth, rt: Runtime, offsets: list[int] | None = None, segment: bool = True):
     """The depth-pose estimator's input at the balanced preset's rate: (index, t, model-size RGB,
     payload), the payload of each keyframe (GT frame k nearest it, k's GT labels, the shipped segment
-    network's output) and None for the other frames; how many video frames each k lies from its
-    keyframe is appended to ``offsets``."""
+    network's output, None without ``segment``) and None for the other frames; how many video frames
+    each k lies from its keyframe is appended to ``offsets``."""
     video = Dive.open([dive / "dive.mp4"])
     step = max(1, int(round(video.fps / rt.cfg.depth.rate_fps)))
     gt_every = truth["scene"]["spec"]["gt_every"]
@@ -187,7 +187,7 @@ def keyframe_inputs(dive: Path, truth, rt: Runtime, offsets: list[int] | None = 
             k = min(int(round(f.index / gt_every)) * gt_every, last)
             if offsets is not None:
                 offsets.append(abs(f.index - k))
-            payload = (k, rt.gt(dive, k, "labels"), rt.segment(f.rgb))
+            payload = (k, rt.gt(dive, k, "labels"), rt.segment(f.rgb) if segment else None)
         yield f.index, f.t, rt.depth_adapter(f.rgb), payload
 
 

@@ -141,9 +141,9 @@ def main() -> None:
     for role, dive in dives:
         r = measure(dive, overrides)
         a = r["absrel"]
-        lines.append(f"| {dive.name} ({role}) | {r['filmed'][0]:.1f}, {r['filmed'][1]:.2f} | " + " | ".join(f"{r[c][lab][1]:.2f} pp ({r[c][lab][0]})" for c in CLOUDS
-                                                             for lab in LABELS)
-                     + f" | {a['network']:.3f} / {a['swept']:.3f} / {a['swept on true poses']:.3f} |")
+        cells = " | ".join(f"{r[c][lab][1]:.2f} pp ({r[c][lab][0]})" for c in CLOUDS for lab in LABELS)
+        lines.append(f"| {dive.name} ({role}) | {r['filmed'][0]:.1f}, {r['filmed'][1]:.2f} | {cells}"
+                     f" | {a['network']:.3f} / {a['swept']:.3f} / {a['swept on true poses']:.3f} |")
         print(lines[-1], flush=True)
     if args.no_write:
         return

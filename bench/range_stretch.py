@@ -77,7 +77,7 @@ def measure(dive: Path) -> dict:
     gt_every = truth["scene"]["spec"]["gt_every"]
     estimator = DepthPoseEstimator(rt.dp, rt.dp_sess, cfg.depth.stride, K=rt.K, refine=cfg.depth.refine)
     frames, fits = [], []
-    for df in estimator.run(keyframe_inputs(dive, truth, rt)):
+    for df in estimator.run(keyframe_inputs(dive, truth, rt, segment=False)):  # no labels needed here
         frames.append((df.depth, gray(df.rgb), df.T_world_cam))
         if df.index % gt_every == 0:
             g = rt.gt(dive, df.index, "depth").astype(np.float64)
