@@ -4,7 +4,7 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [cam|cam3]  # depth-pose fine-tunes tried on 2026-12-17, not shipped
+    python -m export.defaults tried [cam|cam3|grad]  # depth-pose fine-tunes tried on 2026-12-17, not shipped
 
 Each training command is recorded verbatim in models/manifest.json.
 """
@@ -48,7 +48,17 @@ DEPTHPOSE_CAM3_TRIED = ("python -m export.train_depthpose --init models/torch/de
                         "--threads 2 --save-every 80 --rank-by absrel_scaled")
 EXPORT_CAM3_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_cam3/best.pt "
                      "--out runs/depthpose_cam3/cand.onnx --calib data/synth/val/dive2000")
-TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED]}
+# the same from the shipped net with the gradient matching of the log-depth residual added (sharper depth
+# steps at colony edges, which the fusion otherwise smears along the ray), 1100 steps (docs/decisions.md,
+# "Seventh session")
+DEPTHPOSE_GRAD_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
+                        "--val data/synth/val_camera/* --out runs/depthpose_grad --window 5 --size 320x192 "
+                        "--backbone light --batch 4 --lr 2e-4 --steps 1100 --minutes 82 --sup-depth 1 --sup-grad 2 "
+                        "--sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
+EXPORT_GRAD_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_grad/best.pt "
+                     "--out runs/depthpose_grad/cand.onnx --calib data/synth/val/dive2000")
+TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
+         "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

@@ -3,7 +3,10 @@
 Self-supervised (what a user runs on their own videos): photometric 0.15·L1 + 0.85·SSIM with the
 self-discovered mask (1 - geometric inconsistency) and the identity auto-mask, edge-aware
 smoothness 0.1, geometric consistency 0.5 — both directions of every consecutive pair.
-Supervised (synthetic dives): L1 of log depth against GT, and pose error against GT poses.
+Supervised (synthetic dives): L1 of log depth against GT, and pose error against GT poses;
+optionally the multi-scale gradient matching of the log-depth residual (MiDaS's term): it scores
+only how the error changes between neighbouring pixels, so it asks for the depth steps at colony
+edges that an L1 spreads over a few pixels (and the fusion then smears along the ray).
 Uncertainty: a Laplace negative log-likelihood of the (detached) depth error — the GT error where
 there is GT, the geometric-consistency residual elsewhere.
 """
@@ -24,6 +27,7 @@ class LossWeights:
     geometry: float = 0.5
     sup_depth: float = 0.0  # > 0 uses GT depth where given
     sup_pose: float = 0.0  # > 0 uses GT poses where given
+    sup_grad: float = 0.0  # > 0 adds gradient matching of the log-depth residual where GT is given
     uncertainty: float = 0.05
     auto_mask: bool = True
     self_mask: bool = True
@@ -31,6 +35,20 @@ class LossWeights:
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def gradient_matching(residual: torch.Tensor, mask: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    """Mean |d residual / dx| + |d residual / dy| over pixel pairs that both have GT, at ``scales``
+    strides 1, 2, 4, ... (each scale weighed alike). residual, mask -- [..., H, W]."""
+    total = residual.new_zeros(())
+    for s in range(scales):
+        step = 2 ** s
+        r, m = residual[..., ::step, ::step], mask[..., ::step, ::step]
+        mx, my = m[..., :, 1:] * m[..., :, :-1], m[..., 1:, :] * m[..., :-1, :]
+        gx = (r[..., :, 1:] - r[..., :, :-1]).abs() * mx
+        gy = (r[..., 1:, :] - r[..., :-1, :]).abs() * my
+        total = total + (gx.sum() + gy.sum()) / (mx.sum() + my.sum()).clamp(min=1.0)
+    return total / scales
 
 
 def pair_terms(img_t, img_s, depth_t, depth_s, T_t_s, K, w: LossWeights):
@@ -76,9 +94,13 @@ def window_loss(imgs, depth, uncertainty, pose, K, w: LossWeights, gt_depth=None
         has = (gt_depth > 0).to(depth.dtype)
         if gt_valid is not None:
             has = has * gt_valid.to(depth.dtype)[:, None, None, None]
-        log_err = (torch.log(depth.clamp(min=1e-4)) - torch.log(gt_depth.clamp(min=1e-4))).abs()
+        signed = torch.log(depth.clamp(min=1e-4)) - torch.log(gt_depth.clamp(min=1e-4))
+        log_err = signed.abs()
         terms["sup_depth"] = _masked_mean(log_err, has)
         total = total + w.sup_depth * terms["sup_depth"]
+        if w.sup_grad > 0:
+            terms["sup_grad"] = gradient_matching(signed, has)
+            total = total + w.sup_grad * terms["sup_grad"]
         err = torch.where(has > 0, log_err.detach(), err)
     if gt_pose is not None and w.sup_pose > 0:
         sel = torch.ones(B, dtype=pose.dtype) if gt_valid is None else gt_valid.to(pose.dtype)

@@ -52,20 +52,40 @@ def depth_scores(depth: torch.Tensor, gt: torch.Tensor) -> tuple[float, float]:
     return float(((d - g).abs() / g).mean()), float((ratio < 1.25).float().mean())
 
 
-def scaled_absrel(depth: torch.Tensor, gt: torch.Tensor) -> float:
+def scaled_absrel(depth: torch.Tensor, gt: torch.Tensor, region: torch.Tensor | None = None) -> float:
     """AbsRel after scaling each frame's depth by the median of gt / depth over its scored pixels:
     the shape of the depth, which is what a map scaled by markers or a tape sees. depth, gt --
-    [..., H, W] in metres (gt 0 = none); frames with no scored pixel are left out."""
+    [..., H, W] in metres (gt 0 = none); region (bool, like gt): score only these pixels (the scale
+    still comes from all); frames with no scored pixel are left out."""
     d = depth.reshape(-1, *depth.shape[-2:])
     g = gt.reshape(-1, *gt.shape[-2:])
+    r = None if region is None else region.reshape(-1, *gt.shape[-2:])
     errs = []
-    for di, gi in zip(d, g):
+    for i, (di, gi) in enumerate(zip(d, g)):
         m = (gi > EVAL_DEPTH_M[0]) & (gi < EVAL_DEPTH_M[1])
-        if not bool(m.any()):
+        scored = m if r is None else m & r[i]
+        if not bool(scored.any()):
             continue
         s = (gi[m] / di[m].clamp(min=1e-3)).median()
-        errs.append(((s * di[m] - gi[m]).abs() / gi[m]).mean())
+        errs.append(((s * di[scored] - gi[scored]).abs() / gi[scored]).mean())
     return float(torch.stack(errs).mean()) if errs else float("nan")
+
+
+def depth_steps(gt: torch.Tensor, jump: float = 0.15, radius: int = 2) -> torch.Tensor:
+    """Pixels within ``radius`` of a step in the GT depth (neighbours whose log depths differ by more
+    than ``jump``: a colony's edge against the seabed behind it), bool like gt [..., H, W] (0 = none)."""
+    g = gt.reshape(-1, 1, *gt.shape[-2:])
+    lg = torch.log(g.clamp(min=1e-4))
+    ok = g > 0
+    step = torch.zeros_like(ok)
+    sx = ((lg[..., :, 1:] - lg[..., :, :-1]).abs() > jump) & ok[..., :, 1:] & ok[..., :, :-1]
+    sy = ((lg[..., 1:, :] - lg[..., :-1, :]).abs() > jump) & ok[..., 1:, :] & ok[..., :-1, :]
+    step[..., :, 1:] |= sx
+    step[..., :, :-1] |= sx
+    step[..., 1:, :] |= sy
+    step[..., :-1, :] |= sy
+    near = torch.nn.functional.max_pool2d(step.float(), 2 * radius + 1, stride=1, padding=radius) > 0
+    return near.reshape(gt.shape)
 
 
 VAL_BATCHES = 50  # validation batches per checkpoint
@@ -82,10 +102,11 @@ def spread_windows(dataset, n: int):
 @torch.no_grad()
 def evaluate(net, loader, max_batches: int = VAL_BATCHES) -> dict:
     """Depth AbsRel / delta<1.25 against GT (no rescaling: the net is trained in metres; see
-    depth_scores), the AbsRel of each frame's depth scaled to GT (scaled_absrel) and the mean
-    relative pose translation error."""
+    depth_scores), the AbsRel of each frame's depth scaled to GT (scaled_absrel), the same near
+    the GT's depth steps alone (depth_steps: colony edges) and the mean relative pose translation
+    error."""
     net.eval()
-    absrel, delta, scaled, trans = [], [], [], []
+    absrel, delta, scaled, edges, trans = [], [], [], [], []
     for b, batch in enumerate(loader):
         if b >= max_batches:
             break
@@ -94,10 +115,12 @@ def evaluate(net, loader, max_batches: int = VAL_BATCHES) -> dict:
         absrel.append(a)
         delta.append(d1)
         scaled.append(scaled_absrel(depth, batch["depth"]))
+        edges.append(scaled_absrel(depth, batch["depth"], depth_steps(batch["depth"])))
         t_gt = batch["pose"][:, :, :3, 3]
         trans.append(((pose[:, :, :3, 3] - t_gt).norm(dim=-1) / t_gt.norm(dim=-1).clamp(min=1e-4)).mean().item())
     net.train()
     return {"absrel": float(np.mean(absrel)), "delta1": float(np.mean(delta)), "absrel_scaled": float(np.nanmean(scaled)),
+            "absrel_scaled_steps": float(np.nanmean(edges)),
             "pose_trans_rel": float(np.mean(trans))}
 
 
@@ -112,6 +135,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--seq-backbone", default=None)
     ap.add_argument("--sup-depth", type=float, default=0.0, help="weight of the GT depth term (0 = self-supervised)")
     ap.add_argument("--sup-pose", type=float, default=0.0, help="weight of the GT pose term")
+    ap.add_argument("--sup-grad", type=float, default=0.0,
+                    help="weight of the gradient matching of the log-depth residual against GT (sharper depth steps)")
     ap.add_argument("--rank-by", choices=("absrel", "absrel_scaled"), default="absrel",
                     help="validation score best.pt keeps: metric AbsRel, or that of each frame scaled to GT "
                          "(the depth's shape: a map takes its scale from markers or the tape)")
@@ -144,7 +169,7 @@ def main(argv=None) -> None:
         load_imagenet(net.frame_encoder, args.imagenet)
         load_imagenet(net.seq_encoder, args.imagenet)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
-    weights = LossWeights(sup_depth=args.sup_depth, sup_pose=args.sup_pose)
+    weights = LossWeights(sup_depth=args.sup_depth, sup_pose=args.sup_pose, sup_grad=args.sup_grad)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "weights": asdict(weights), "K": clips[0].K.tolist(), "window": args.window, "size": list(size),
             "backbone": args.backbone, "seq_backbone": args.seq_backbone or args.backbone,

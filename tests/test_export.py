@@ -14,7 +14,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.geometry import backproject, project, transform, warp  # noqa: E402
-from export.losses import LossWeights, window_loss  # noqa: E402
+from export.losses import LossWeights, gradient_matching, window_loss  # noqa: E402
 from export.nets import DepthPoseNet, Encoder, SegNet, axis_angle_to_matrix, load_imagenet, normalise  # noqa: E402
 from export.onnx_export import (DepthPoseWrapper, SegmentWrapper, depthpose_metadata, export_graph,  # noqa: E402
                                 parity, segment_metadata, set_metadata)
@@ -94,6 +94,24 @@ def test_a_few_steps_reduce_the_loss():
         opt.step()
         losses.append(float(loss))
     assert losses[-1] < 0.7 * losses[0]
+
+
+def test_gradient_matching_ignores_a_scale_and_scores_a_blurred_depth_step():
+    """A depth off by one factor everywhere has no gradient-matching error; one whose step at a
+    colony's edge is spread over pixels has, and only where GT exists on both sides of a pair."""
+    H, W = 32, 48
+    gt = torch.full((1, H, W), 6.0)
+    gt[:, :, 20:] = 2.0  # a colony's edge: 6 m seabed, 2 m colony
+    mask = torch.ones(1, H, W)
+    scaled = torch.log(gt * 1.3) - torch.log(gt)
+    assert float(gradient_matching(scaled, mask)) < 1e-6
+    blurred = gt.clone()
+    blurred[:, :, 17:23] = torch.linspace(6.0, 2.0, 6)  # the step spread over six pixels
+    res = torch.log(blurred) - torch.log(gt)
+    assert float(gradient_matching(res, mask)) > 0.01
+    # with no GT on the blurred columns, nothing is scored
+    mask[:, :, 16:24] = 0
+    assert float(gradient_matching(res, mask)) < 1e-6
 
 
 def test_seg_crops_zoom_out_and_keep_labels_on_their_pixels():
@@ -439,6 +457,20 @@ def test_scaled_depth_score_sees_shape_not_scale():
     assert scaled_absrel(flat, gt) == pytest.approx(scaled_absrel(flat[:1], gt[:1]))
 
 
+def test_depth_step_score_looks_at_colony_edges_only():
+    from export.train_depthpose import depth_steps, scaled_absrel
+
+    gt = torch.full((1, 2, 48, 64), 6.0)
+    gt[..., 20:30, 20:40] = 2.0  # a colony 2 m away on seabed 6 m away
+    steps = depth_steps(gt, radius=2)
+    assert bool(steps[0, 0, 20, 30]) and bool(steps[0, 0, 17, 30])  # its edge and 2 px beyond it
+    assert not bool(steps[0, 0, 25, 30]) and not bool(steps[0, 0, 5, 5])  # its middle, open seabed
+    blurred = torch.nn.functional.avg_pool2d(gt.reshape(2, 1, 48, 64), 5, stride=1, padding=2,
+                                             count_include_pad=False).reshape(gt.shape)
+    # blurring the step is a small error over the frame and a large one at the edges
+    assert scaled_absrel(blurred, gt, steps) > 3 * scaled_absrel(blurred, gt)
+
+
 def test_validation_windows_reach_every_dive():
     from export.train_depthpose import spread_windows
 
@@ -456,7 +488,7 @@ def test_the_recorded_depthpose_commands_still_parse():
 
     commands = [defaults.DEPTHPOSE, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     trainings = [c for c in commands if "export.train_depthpose" in c]
-    assert len(trainings) == 3
+    assert len(trainings) == 4
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.sup_depth == 1 and args.window == 5
