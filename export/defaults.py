@@ -50,7 +50,7 @@ EXPORT_CAM3_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_cam3
                      "--out runs/depthpose_cam3/cand.onnx --calib data/synth/val/dive2000")
 # the same from the shipped net with the gradient matching of the log-depth residual added (sharper depth
 # steps at colony edges, which the fusion otherwise smears along the ray), 1100 steps (docs/decisions.md,
-# "Seventh session")
+# "Seventh session"): the depth better still (scaled AbsRel 0.093 -> 0.061), the cover not (2101 5.0 -> 11.0)
 DEPTHPOSE_GRAD_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
                         "--val data/synth/val_camera/* --out runs/depthpose_grad --window 5 --size 320x192 "
                         "--backbone light --batch 4 --lr 2e-4 --steps 1100 --minutes 82 --sup-depth 1 --sup-grad 2 "
