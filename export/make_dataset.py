@@ -5,6 +5,7 @@
     python -m export.make_dataset --out data/synth --test     # the 3 held-out test dives
     python -m export.make_dataset --out data/synth --camera-train # 8 training dives as a camera records
     python -m export.make_dataset --out data/synth --test-oblique # 2 held-out dives filmed 10-20 degrees down
+    python -m export.make_dataset --out data/synth --camera-check # 6 more camera-like validation dives
 
 Each dive is one `reeffield synth` call with parameters drawn from its seed (altitude, pitch,
 turbidity, speed, fish), pinhole lens (the runtime feeds the networks rectified frames), ground
@@ -33,6 +34,9 @@ TEST_SEEDS = range(3001, 3004)  # held out: the accuracy reported in the manifes
 # 2106-2111 were added on 2026-12-17 (fifth session) because six dives could not tell settings
 # apart that differ by less than their dive-to-dive noise (docs/decisions.md)
 CAMERA_VAL_SEEDS = range(2100, 2112)
+# six more drawn the same way, rendered on 2026-12-17 (seventh session) and kept out of every choice
+# made before: a fresh check for a candidate chosen by looking at 2100-2111 (docs/decisions.md)
+CAMERA_CHECK_SEEDS = range(2112, 2118)
 # training dives recorded like the camera too (HERO10 lens, 1280x720), so the segmentation net sees
 # objects at the size the deployed lens shows them; rendered at 10 fps with GT on every frame (the
 # same 10 labelled frames a second as the 30 fps dives, a third of the rendering)
@@ -65,6 +69,8 @@ def main() -> None:
                                                         "HERO10 housing lens, as a camera would record them)")
     ap.add_argument("--camera-val", action="store_true", help="render the validation dives recorded like the test "
                                                               "ones (seeds 2100-2111, 12 s, 1280x720, HERO10 lens)")
+    ap.add_argument("--camera-check", action="store_true", help="render six more validation dives recorded like "
+                    "the test ones (2112-2117, data/synth/val_check), for a candidate chosen on the others")
     ap.add_argument("--camera-train", action="store_true", help="render training dives recorded like the test ones "
                                                                 "(seeds 1100-1107, 30 s at 10 fps, 1280x720, HERO10 lens)")
     ap.add_argument("--test-oblique", action="store_true", help="render the held-out dives filmed obliquely "
@@ -79,6 +85,8 @@ def main() -> None:
         pitch = OBLIQUE_PITCH
     elif args.camera_val:
         plan = [("val_camera", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_VAL_SEEDS]
+    elif args.camera_check:
+        plan = [("val_check", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_CHECK_SEEDS]
     elif args.camera_train:
         plan = [("train_camera", s, 30.0, "1280x720", "hero10", 10.0) for s in CAMERA_TRAIN_SEEDS]
     else:
@@ -96,6 +104,7 @@ def main() -> None:
         subprocess.run(cmd, check=True)
     name = ("commands_test.json" if args.test else "commands_test_oblique.json" if args.test_oblique
             else "commands_camera_val.json" if args.camera_val
+            else "commands_camera_check.json" if args.camera_check
             else "commands_camera_train.json" if args.camera_train else "commands.json")
     (args.out / name).write_text(json.dumps(commands, indent=2))
 
