@@ -25,7 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from export.make_dataset import CAMERA_VAL_SEEDS
+from export.make_dataset import CAMERA_CHECK_SEEDS, CAMERA_VAL_SEEDS
 from reeffield.evaluate import evaluate_map
 
 from .colmap_bench import DIVES as BENCH_DIVES, MAJOR_PERCENT, make_dive
@@ -34,7 +34,8 @@ from .common import write_section
 TOPS = (0.3, 0.5, 0.7, 1.0)
 SYNTH = [("validation", Path("data/synth/val_camera") / f"dive{s}") for s in CAMERA_VAL_SEEDS] + \
         [("test", Path("data/synth/test") / f"dive{s}") for s in (3001, 3002, 3003)] + \
-        [("test", Path("data/synth/test_oblique") / f"dive{s}") for s in (3004, 3005)]
+        [("test", Path("data/synth/test_oblique") / f"dive{s}") for s in (3004, 3005)] + \
+        [("check", Path("data/synth/val_check") / f"dive{s}") for s in CAMERA_CHECK_SEEDS]
 
 
 def map_dive(dive: Path, out: Path, src: Path, preset: str, extra: list[str] = ()) -> dict:
@@ -94,7 +95,8 @@ def main() -> None:
     ap.add_argument("--label", default="")
     ap.add_argument("--no-write", action="store_true", help="print only")
     ap.add_argument("--roles", default="validation,test,bench",
-                    help="which dives: validation (to choose with), test, bench (comma-separated)")
+                    help="which dives: validation (to choose with), test, bench, check (2112-2117, kept out of "
+                         "choices made on the validation dives; comma-separated)")
     ap.add_argument("--map-args", default="", help="more `reeffield map` options, e.g. '--seg-zoom 1.9' (a candidate)")
     args = ap.parse_args()
     roles = set(args.roles.split(","))
