@@ -9,7 +9,9 @@ distance to the true seabed.
 Dives: validation 2100-2111 (`python -m export.make_dataset --camera-val`), test 3001-3003
 (`python -m export.make_dataset --test`) and 3004-3005 (filmed 10-20 degrees down; `--test-oblique`),
 and the bench dives 3101-3102 (made here when missing, as bench.colmap_bench makes them). Choices
-are made on the validation dives and checked on the others.
+are made on the validation dives and checked on the others. `--roles check`: 2112-2117 (`python -m
+export.make_dataset --camera-check`), drawn as the validation dives were, for a candidate found by
+looking at them; not among the default roles, so bench/results/cover.md keeps its dives.
 
 ``--src DIR`` maps with the reeffield of another checkout (e.g. a `git worktree` of an older
 commit), evaluated by this one, so a change is measured against its parent on the same dives.
