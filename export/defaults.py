@@ -4,7 +4,8 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [cam|cam3|grad]  # depth-pose fine-tunes tried on 2026-12-17, not shipped
+    python -m export.defaults tried [cam|cam3|grad]  # rerun a depth-pose fine-tune tried on 2026-12-17 and
+                                        # not shipped: trains (resumes from its last.pt), then exports
 
 Each training command is recorded verbatim in models/manifest.json.
 """
