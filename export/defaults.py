@@ -91,6 +91,8 @@ def main() -> None:
                        check=True)
         subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-train"],
                        check=True)
+        subprocess.run([sys.executable, "-m", "export.make_dataset", "--out", "data/synth", "--camera-check"],
+                       check=True)
     elif what == "train":
         procs = [subprocess.Popen(argv(c)) for c in (DEPTHPOSE, SEGMENT)]
         if any(p.wait() for p in procs):
