@@ -57,7 +57,9 @@ class OrthoGrid:
 def ortho_grid(xyz: np.ndarray, rgb: np.ndarray, label: np.ndarray, cell: float,
                top_fraction: float = OrthoConfig.top_fraction,
                bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
-    """Grid the points (N, 3) of a levelled cloud. bounds = (x0, y0, x1, y1) crops the grid."""
+    """Grid the points (N, 3) of a levelled cloud. bounds = (x0, y0, x1, y1) crops the grid to the
+    points inside [x0, x1) x [y0, y1); a last row or column of cells that reaches past x1 or y1 is
+    voted only by the points inside."""
     return ortho_grid_chunked(lambda: [(xyz, rgb, label)], cell, top_fraction, bounds)
 
 
@@ -74,8 +76,12 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
             raise ValueError("no points to grid")
         x0, y0 = np.floor(lo / cell) * cell
         x1, y1 = hi
+        x_end = y_end = np.inf
     else:
         x0, y0, x1, y1 = bounds
+        # a corridor is seldom a whole number of cells long: its last cells must not count the
+        # seabed beyond it (an evaluation against the corridor's truth would count it twice over)
+        x_end, y_end = x1, y1
     W = max(1, int(math.ceil((x1 - x0) / cell)))
     H = max(1, int(math.ceil((y1 - y0) / cell)))
     n = H * W
@@ -83,8 +89,11 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
     def cells_of(xyz):
         """Flat cell index per point (-1 outside the grid), heights f8."""
         xyz = np.asarray(xyz)
-        ij = np.floor((xyz[:, :2].astype(np.float64) - (x0, y0)) / cell).astype(np.int64)
+        xy = xyz[:, :2].astype(np.float64)
+        ij = np.floor((xy - (x0, y0)) / cell).astype(np.int64)
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+        if np.isfinite(x_end):
+            inside &= (xy[:, 0] < x_end) & (xy[:, 1] < y_end)
         return np.where(inside, ij[:, 1] * W + ij[:, 0], -1), xyz[:, 2].astype(np.float64)
 
     count = np.zeros(n, np.int64)

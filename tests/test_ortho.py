@@ -68,9 +68,7 @@ def gt_cloud(dive):
 
 def _corridor_grid(dive: Path, pts: Points, top_fraction: float):
     c = json.loads((dive / "scene.json").read_text())["corridor"]
-    inside = (pts.xyz[:, 0] >= c["x0"]) & (pts.xyz[:, 0] < c["x1"]) & (pts.xyz[:, 1] >= c["y0"]) & (pts.xyz[:, 1] < c["y1"])
-    return ortho_grid(pts.xyz[inside], pts.rgb[inside], pts.label[inside], 0.05, top_fraction,
-                      bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
+    return ortho_grid(pts.xyz, pts.rgb, pts.label, 0.05, top_fraction, bounds=(c["x0"], c["y0"], c["x1"], c["y1"]))
 
 
 def _max_apart(a: dict, b: dict) -> tuple[float, str]:
@@ -315,6 +313,19 @@ def test_chunked_grid_of_a_flat_cell_and_bounds():
     assert g.label[0, 0] == 9 and g.height[0, 0] == 1.0
     with pytest.raises(ValueError):
         ortho_grid_chunked(lambda: [], 0.1)
+
+
+def test_bounds_that_end_inside_a_cell_leave_out_the_points_beyond():
+    # a corridor 0.23 m long on 0.1 m cells: its third column holds 3 cm of corridor and 7 cm beyond
+    xyz = np.array([[0.05, 0.05, 0.0], [0.21, 0.05, 0.0], [0.22, 0.05, 0.0], [0.25, 0.05, 0.0], [0.28, 0.05, 0.0],
+                    [0.05, 0.1999, 0.0], [0.05, 0.21, 0.0]])
+    label = np.array([4, 4, 9, 9, 9, 4, 9], np.uint8)
+    g = ortho_grid(xyz, np.zeros((len(xyz), 3), np.uint8), label, 0.1, top_fraction=1.0, bounds=(0.0, 0.0, 0.23, 0.2))
+    assert g.shape == (2, 3)
+    # the last column is voted by the points before x = 0.23 alone (one each: a tie either way,
+    # so the count says it), the point past y1 not at all
+    assert g.count[0, 2] == 2 and g.count.sum() == 4
+    assert g.label[1, 0] == 4
 
 
 def test_paper_preset_votes_with_the_papers_highest_30_percent():
