@@ -6,7 +6,7 @@
     python -m bench.cover_sources --dives D [D ...] --tops 0.3,0.5,0.7,1 --no-write  # other ortho votes
     python -m bench.cover_sources --dives D [D ...] --set depth.max_depth_factor=1.0 --no-write  # other settings
 
-Dives: bench.cover_bench's validation and test dives, those rendered here (the others are named and
+Dives: bench.cover_bench's validation, test and check dives, those rendered here (the others are named and
 skipped), or --dives.
 
 Per dive, the corridor cover (5 cm ortho grid, the balanced preset's vote fraction, against
