@@ -80,7 +80,7 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
     else:
         x0, y0, x1, y1 = bounds
         # a corridor is seldom a whole number of cells long: its last cells must not count the
-        # seabed beyond it (an evaluation against the corridor's truth would count it twice over)
+        # seabed beyond it, which the corridor's truth (gt/cover.csv) does not count
         x_end, y_end = x1, y1
     W = max(1, int(math.ceil((x1 - x0) / cell)))
     H = max(1, int(math.ceil((y1 - y0) / cell)))

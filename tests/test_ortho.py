@@ -316,15 +316,16 @@ def test_chunked_grid_of_a_flat_cell_and_bounds():
 
 
 def test_bounds_that_end_inside_a_cell_leave_out_the_points_beyond():
-    # a corridor 0.23 m long on 0.1 m cells: its third column holds 3 cm of corridor and 7 cm beyond
+    # a corridor 0.23 x 0.17 m on 0.1 m cells: its last column holds 3 cm of corridor and 7 cm
+    # beyond, its last row 7 cm and 3 cm beyond
     xyz = np.array([[0.05, 0.05, 0.0], [0.21, 0.05, 0.0], [0.22, 0.05, 0.0], [0.25, 0.05, 0.0], [0.28, 0.05, 0.0],
-                    [0.05, 0.1999, 0.0], [0.05, 0.21, 0.0]])
+                    [0.05, 0.15, 0.0], [0.05, 0.18, 0.0]])
     label = np.array([4, 4, 9, 9, 9, 4, 9], np.uint8)
-    g = ortho_grid(xyz, np.zeros((len(xyz), 3), np.uint8), label, 0.1, top_fraction=1.0, bounds=(0.0, 0.0, 0.23, 0.2))
+    g = ortho_grid(xyz, np.zeros((len(xyz), 3), np.uint8), label, 0.1, top_fraction=1.0, bounds=(0.0, 0.0, 0.23, 0.17))
     assert g.shape == (2, 3)
-    # the last column is voted by the points before x = 0.23 alone (one each: a tie either way,
-    # so the count says it), the point past y1 not at all
-    assert g.count[0, 2] == 2 and g.count.sum() == 4
+    # the last column is voted by its two points before x = 0.23 alone (one each: a tie either
+    # way, so the count says it), the last row's first cell by its point before y = 0.17
+    assert g.count[0, 2] == 2 and g.count[1, 0] == 1 and g.count.sum() == 4
     assert g.label[1, 0] == 4
 
 
