@@ -76,12 +76,8 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
             raise ValueError("no points to grid")
         x0, y0 = np.floor(lo / cell) * cell
         x1, y1 = hi
-        x_end = y_end = np.inf
     else:
         x0, y0, x1, y1 = bounds
-        # a corridor is seldom a whole number of cells long: its last cells must not count the
-        # seabed beyond it, which the corridor's truth (gt/cover.csv) does not count
-        x_end, y_end = x1, y1
     W = max(1, int(math.ceil((x1 - x0) / cell)))
     H = max(1, int(math.ceil((y1 - y0) / cell)))
     n = H * W
@@ -92,8 +88,10 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
         xy = xyz[:, :2].astype(np.float64)
         ij = np.floor((xy - (x0, y0)) / cell).astype(np.int64)
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
-        if np.isfinite(x_end):
-            inside &= (xy[:, 0] < x_end) & (xy[:, 1] < y_end)
+        if bounds is not None:
+            # a corridor is seldom a whole number of cells long: its last cells must not count the
+            # seabed beyond it, which the corridor's truth (gt/cover.csv) does not count
+            inside &= (xy[:, 0] < x1) & (xy[:, 1] < y1)
         return np.where(inside, ij[:, 1] * W + ij[:, 0], -1), xyz[:, 2].astype(np.float64)
 
     count = np.zeros(n, np.int64)
