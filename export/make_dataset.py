@@ -6,6 +6,7 @@
     python -m export.make_dataset --out data/synth --camera-train # 8 training dives as a camera records
     python -m export.make_dataset --out data/synth --test-oblique # 2 held-out dives filmed 10-20 degrees down
     python -m export.make_dataset --out data/synth --camera-check # 6 more camera-like validation dives
+    python -m export.make_dataset --out data/synth --camera-train2 # 16 more camera-like training dives
 
 Each dive is one `reeffield synth` call with parameters drawn from its seed (altitude, pitch,
 turbidity, speed, fish), pinhole lens (the runtime feeds the networks rectified frames), ground
@@ -41,6 +42,10 @@ CAMERA_CHECK_SEEDS = range(2112, 2118)
 # objects at the size the deployed lens shows them; rendered at 10 fps with GT on every frame (the
 # same 10 labelled frames a second as the 30 fps dives, a third of the rendering)
 CAMERA_TRAIN_SEEDS = range(1100, 1108)
+# sixteen more drawn the same way, rendered on 2026-12-18 (ninth session) for a segmentation fine-tune
+# on three times the camera-like frames (docs/decisions.md, "Ninth session"); a folder of their own so
+# that the shipped net's recorded command (train_camera/*) keeps meaning the eight it was trained on
+CAMERA_TRAIN2_SEEDS = range(1108, 1124)
 # held-out dives filmed obliquely (10-20 degrees below the horizon, where `reeffield map` warns that
 # cover is biased): the test dives above were all drawn steeper than 28 degrees
 TEST_OBLIQUE_SEEDS = range(3004, 3006)
@@ -73,6 +78,8 @@ def main() -> None:
                     "the test ones (2112-2117, data/synth/val_check), for a candidate chosen on the others")
     ap.add_argument("--camera-train", action="store_true", help="render training dives recorded like the test ones "
                                                                 "(seeds 1100-1107, 30 s at 10 fps, 1280x720, HERO10 lens)")
+    ap.add_argument("--camera-train2", action="store_true", help="render sixteen more training dives recorded "
+                    "like the test ones (seeds 1108-1123, data/synth/train_camera2)")
     ap.add_argument("--test-oblique", action="store_true", help="render the held-out dives filmed obliquely "
                                                                 "(seeds 3004-3005, 10-20 degrees down, 1280x720, HERO10 lens)")
     args = ap.parse_args()
@@ -89,6 +96,8 @@ def main() -> None:
         plan = [("val_check", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_CHECK_SEEDS]
     elif args.camera_train:
         plan = [("train_camera", s, 30.0, "1280x720", "hero10", 10.0) for s in CAMERA_TRAIN_SEEDS]
+    elif args.camera_train2:
+        plan = [("train_camera2", s, 30.0, "1280x720", "hero10", 10.0) for s in CAMERA_TRAIN2_SEEDS]
     else:
         plan = [("train", s, args.train_duration, args.size, "pinhole", 30.0) for s in list(TRAIN_SEEDS)[:args.n_train]]
         plan += [("val", s, args.val_duration, args.size, "pinhole", 30.0) for s in VAL_SEEDS]
@@ -105,7 +114,8 @@ def main() -> None:
     name = ("commands_test.json" if args.test else "commands_test_oblique.json" if args.test_oblique
             else "commands_camera_val.json" if args.camera_val
             else "commands_camera_check.json" if args.camera_check
-            else "commands_camera_train.json" if args.camera_train else "commands.json")
+            else "commands_camera_train.json" if args.camera_train
+            else "commands_camera_train2.json" if args.camera_train2 else "commands.json")
     (args.out / name).write_text(json.dumps(commands, indent=2))
 
 
