@@ -4,8 +4,9 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [cam|cam3|grad]  # rerun a depth-pose fine-tune tried on 2026-12-17 and
-                                        # not shipped: trains (resumes from its last.pt), then exports
+    python -m export.defaults tried [cam|cam3|grad|seg2]  # rerun a fine-tune tried and not shipped (depth-pose
+                                        # 2026-12-17, segmentation 2026-12-18): trains (resumes from its
+                                        # last.pt), then exports
 
 Each training command is recorded verbatim in models/manifest.json.
 """
@@ -58,8 +59,22 @@ DEPTHPOSE_GRAD_TRIED = ("python -m export.train_depthpose --init models/torch/de
                         "--sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
 EXPORT_GRAD_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_grad/best.pt "
                      "--out runs/depthpose_grad/cand.onnx --calib data/synth/val/dive2000")
+# a segmentation fine-tune from the shipped net on sixteen more camera-like dives (make_dataset --camera-train2),
+# 2000 steps (docs/decisions.md, "Ninth session"): better segmentation (test 90.6% / 85.5% -> 91.4% / 87.0%,
+# flip-averaged), cover a little better on average (validation 3.81 -> 3.67), short of the 0.3 its rule asked
+RENDER_CAM2_TRIED = "python -m export.make_dataset --out data/synth --camera-train2"
+SEGMENT_CAM2_TRIED = ("python -m export.train_segment --init models/torch/segment.pt --dives "
+                      "data/synth/train/dive1000 data/synth/train/dive1001 data/synth/train/dive1002 "
+                      "data/synth/train/dive1003 data/synth/train/dive1004 data/synth/train/dive1005 "
+                      "data/synth/train_camera/* data/synth/train_camera2/* --val {val_ft} --out runs/segment_cam2 "
+                      "--size 384x224 --backbone light --batch 8 --lr 2e-4 --steps 2000 --balance 0.5 --threads 2 "
+                      "--save-every 250 --minutes 60")
+EXPORT_SEG_CAM2_TRIED = ("python -m export.onnx_export segment runs/segment_cam2/best.pt "
+                         "--out runs/segment_cam2/cand.onnx --patch 1920x1080 --overlap 0.1 "
+                         "--calib data/synth/val/dive2000 data/synth/val/dive2001")
 TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
-         "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED]}
+         "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED],
+         "seg2": [RENDER_CAM2_TRIED, SEGMENT_CAM2_TRIED, EXPORT_SEG_CAM2_TRIED]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
