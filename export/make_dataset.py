@@ -1,7 +1,7 @@
 """Render the synthetic dives the shipped models are trained and validated on.
 
     python -m export.make_dataset --out data/synth            # 16 training + 4 validation dives
-    python -m export.make_dataset --out data/synth --camera-val   # 2 validation dives as a camera records
+    python -m export.make_dataset --out data/synth --camera-val   # 12 validation dives as a camera records
     python -m export.make_dataset --out data/synth --test     # the 3 held-out test dives
     python -m export.make_dataset --out data/synth --camera-train # 8 training dives as a camera records
     python -m export.make_dataset --out data/synth --test-oblique # 2 held-out dives filmed 10-20 degrees down
@@ -63,6 +63,28 @@ def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps:
             "--fish", f"{rng.uniform(2, 8):.1f}"]
 
 
+# each set a flag renders: (folder, seeds, seconds, size, lens, fps), all recorded like a GoPro
+CAMERA_SETS = {
+    "test": ("test", TEST_SEEDS, 20.0, "1280x720", "hero10", 30.0),
+    "test_oblique": ("test_oblique", TEST_OBLIQUE_SEEDS, 20.0, "1280x720", "hero10", 30.0),
+    "camera_val": ("val_camera", CAMERA_VAL_SEEDS, 12.0, "1280x720", "hero10", 30.0),
+    "camera_check": ("val_check", CAMERA_CHECK_SEEDS, 12.0, "1280x720", "hero10", 30.0),
+    "camera_train": ("train_camera", CAMERA_TRAIN_SEEDS, 30.0, "1280x720", "hero10", 10.0),
+    "camera_train2": ("train_camera2", CAMERA_TRAIN2_SEEDS, 30.0, "1280x720", "hero10", 10.0),
+}
+
+
+def dive_plan(flag: str | None, n_train: int = len(TRAIN_SEEDS), train_duration: float = 40.0,
+              val_duration: float = 20.0, size: str = "512x288") -> list[tuple]:
+    """The dives one make_dataset call renders, as (folder, seed, seconds, size, lens, fps): the set
+    of a flag of CAMERA_SETS, or (None) the pinhole training and validation dives."""
+    if flag is not None:
+        split, seeds, duration, wh, lens, fps = CAMERA_SETS[flag]
+        return [(split, s, duration, wh, lens, fps) for s in seeds]
+    return ([("train", s, train_duration, size, "pinhole", 30.0) for s in list(TRAIN_SEEDS)[:n_train]]
+            + [("val", s, val_duration, size, "pinhole", 30.0) for s in VAL_SEEDS])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("data/synth"))
@@ -84,23 +106,12 @@ def main() -> None:
                                                                 "(seeds 3004-3005, 10-20 degrees down, 1280x720, HERO10 lens)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    pitch = (-40.0, -10.0)
-    if args.test:
-        plan = [("test", s, 20.0, "1280x720", "hero10", 30.0) for s in TEST_SEEDS]
-    elif args.test_oblique:
-        plan = [("test_oblique", s, 20.0, "1280x720", "hero10", 30.0) for s in TEST_OBLIQUE_SEEDS]
-        pitch = OBLIQUE_PITCH
-    elif args.camera_val:
-        plan = [("val_camera", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_VAL_SEEDS]
-    elif args.camera_check:
-        plan = [("val_check", s, 12.0, "1280x720", "hero10", 30.0) for s in CAMERA_CHECK_SEEDS]
-    elif args.camera_train:
-        plan = [("train_camera", s, 30.0, "1280x720", "hero10", 10.0) for s in CAMERA_TRAIN_SEEDS]
-    elif args.camera_train2:
-        plan = [("train_camera2", s, 30.0, "1280x720", "hero10", 10.0) for s in CAMERA_TRAIN2_SEEDS]
-    else:
-        plan = [("train", s, args.train_duration, args.size, "pinhole", 30.0) for s in list(TRAIN_SEEDS)[:args.n_train]]
-        plan += [("val", s, args.val_duration, args.size, "pinhole", 30.0) for s in VAL_SEEDS]
+    chosen = [flag for flag in CAMERA_SETS if getattr(args, flag)]
+    if len(chosen) > 1:
+        ap.error("give one of " + ", ".join("--" + f.replace("_", "-") for f in CAMERA_SETS) + " at a time")
+    flag = chosen[0] if chosen else None
+    pitch = OBLIQUE_PITCH if flag == "test_oblique" else (-40.0, -10.0)
+    plan = dive_plan(flag, args.n_train, args.train_duration, args.val_duration, args.size)
     commands = []
     for split, seed, duration, size, lens, fps in plan:
         out = args.out / split / f"dive{seed}"
@@ -111,12 +122,8 @@ def main() -> None:
             continue
         print(commands[-1], flush=True)
         subprocess.run(cmd, check=True)
-    name = ("commands_test.json" if args.test else "commands_test_oblique.json" if args.test_oblique
-            else "commands_camera_val.json" if args.camera_val
-            else "commands_camera_check.json" if args.camera_check
-            else "commands_camera_train.json" if args.camera_train
-            else "commands_camera_train2.json" if args.camera_train2 else "commands.json")
-    (args.out / name).write_text(json.dumps(commands, indent=2))
+    # the commands of each set, as rendered (commands_camera_train.json for --camera-train, ...)
+    (args.out / (f"commands_{flag}.json" if flag else "commands.json")).write_text(json.dumps(commands, indent=2))
 
 
 if __name__ == "__main__":

@@ -428,6 +428,26 @@ def test_dataset_draws_are_reproducible_and_oblique_dives_stay_oblique():
                [x for i, x in enumerate(steep) if i != steep.index("--pitch") + 1]
 
 
+def test_dataset_sets_never_share_a_seed_and_keep_their_roles():
+    """A seed is one reef: rendered into two sets it would put a validation or test reef into
+    training. Training seeds are 1000+, validation 2000+, held-out 3000+ (the docstring's rule), no
+    two sets overlap, and the shipped fine-tune's dives (export.defaults.TRAIN_FT) do not take in
+    train_camera2, which the shipped net never saw."""
+    from export import defaults
+    from export.make_dataset import CAMERA_SETS, dive_plan
+
+    sets = {None: dive_plan(None), **{flag: dive_plan(flag) for flag in CAMERA_SETS}}
+    seeds = [seed for plan in sets.values() for _, seed, *_ in plan]
+    assert len(seeds) == len(set(seeds))
+    for plan in sets.values():
+        for folder, seed, *_ in plan:
+            role = folder.split("_")[0]
+            assert {"train": 1, "val": 2, "test": 3}[role] == seed // 1000, (folder, seed)
+    assert [(f, s) for f, s, *_ in dive_plan("camera_train2")][::15] == [("train_camera2", 1108),
+                                                                        ("train_camera2", 1123)]
+    assert "train_camera2" not in defaults.TRAIN_FT and "train_camera2" in defaults.SEGMENT_CAM2_TRIED
+
+
 def test_validation_depth_scores_leave_out_what_brushes_the_housing():
     from export.train_depthpose import depth_scores
 
