@@ -50,10 +50,13 @@ CAMERA_TRAIN2_SEEDS = range(1108, 1124)
 # cover is biased): the test dives above were all drawn steeper than 28 degrees
 TEST_OBLIQUE_SEEDS = range(3004, 3006)
 OBLIQUE_PITCH = (-20.0, -10.0)
+PITCH = (-40.0, -10.0)  # every other set's draw
+# the pinhole training and validation dives' defaults (their flags can change them)
+TRAIN_DURATION, VAL_DURATION, PINHOLE_SIZE = 40.0, 20.0, "512x288"
 
 
 def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps: float = 30.0,
-              pitch: tuple[float, float] = (-40.0, -10.0)) -> list[str]:
+              pitch: tuple[float, float] = PITCH) -> list[str]:
     rng = np.random.default_rng([seed, 42])
     # GT at 10 frames a second whatever the frame rate (30 fps is synth's default, left implicit)
     fps_arg = [] if fps == 30.0 else ["--fps", f"{fps:g}"]
@@ -63,34 +66,34 @@ def dive_args(seed: int, duration: float, size: str, lens: str = "pinhole", fps:
             "--fish", f"{rng.uniform(2, 8):.1f}"]
 
 
-# each set a flag renders: (folder, seeds, seconds, size, lens, fps), all recorded like a GoPro
+# each set a flag renders: (folder, seeds, seconds, size, lens, fps, pitch range), all recorded like a GoPro
 CAMERA_SETS = {
-    "test": ("test", TEST_SEEDS, 20.0, "1280x720", "hero10", 30.0),
-    "test_oblique": ("test_oblique", TEST_OBLIQUE_SEEDS, 20.0, "1280x720", "hero10", 30.0),
-    "camera_val": ("val_camera", CAMERA_VAL_SEEDS, 12.0, "1280x720", "hero10", 30.0),
-    "camera_check": ("val_check", CAMERA_CHECK_SEEDS, 12.0, "1280x720", "hero10", 30.0),
-    "camera_train": ("train_camera", CAMERA_TRAIN_SEEDS, 30.0, "1280x720", "hero10", 10.0),
-    "camera_train2": ("train_camera2", CAMERA_TRAIN2_SEEDS, 30.0, "1280x720", "hero10", 10.0),
+    "test": ("test", TEST_SEEDS, 20.0, "1280x720", "hero10", 30.0, PITCH),
+    "test_oblique": ("test_oblique", TEST_OBLIQUE_SEEDS, 20.0, "1280x720", "hero10", 30.0, OBLIQUE_PITCH),
+    "camera_val": ("val_camera", CAMERA_VAL_SEEDS, 12.0, "1280x720", "hero10", 30.0, PITCH),
+    "camera_check": ("val_check", CAMERA_CHECK_SEEDS, 12.0, "1280x720", "hero10", 30.0, PITCH),
+    "camera_train": ("train_camera", CAMERA_TRAIN_SEEDS, 30.0, "1280x720", "hero10", 10.0, PITCH),
+    "camera_train2": ("train_camera2", CAMERA_TRAIN2_SEEDS, 30.0, "1280x720", "hero10", 10.0, PITCH),
 }
 
 
-def dive_plan(flag: str | None, n_train: int = len(TRAIN_SEEDS), train_duration: float = 40.0,
-              val_duration: float = 20.0, size: str = "512x288") -> list[tuple]:
-    """The dives one make_dataset call renders, as (folder, seed, seconds, size, lens, fps): the set
-    of a flag of CAMERA_SETS, or (None) the pinhole training and validation dives."""
+def dive_plan(flag: str | None, n_train: int = len(TRAIN_SEEDS), train_duration: float = TRAIN_DURATION,
+              val_duration: float = VAL_DURATION, size: str = PINHOLE_SIZE) -> list[tuple]:
+    """The dives one make_dataset call renders, as (folder, seed, seconds, size, lens, fps, pitch
+    range): the set of a flag of CAMERA_SETS, or (None) the pinhole training and validation dives."""
     if flag is not None:
-        split, seeds, duration, wh, lens, fps = CAMERA_SETS[flag]
-        return [(split, s, duration, wh, lens, fps) for s in seeds]
-    return ([("train", s, train_duration, size, "pinhole", 30.0) for s in list(TRAIN_SEEDS)[:n_train]]
-            + [("val", s, val_duration, size, "pinhole", 30.0) for s in VAL_SEEDS])
+        split, seeds, *recording = CAMERA_SETS[flag]
+        return [(split, s, *recording) for s in seeds]
+    return ([("train", s, train_duration, size, "pinhole", 30.0, PITCH) for s in list(TRAIN_SEEDS)[:n_train]]
+            + [("val", s, val_duration, size, "pinhole", 30.0, PITCH) for s in VAL_SEEDS])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("data/synth"))
-    ap.add_argument("--size", default="512x288")
-    ap.add_argument("--train-duration", type=float, default=40.0)
-    ap.add_argument("--val-duration", type=float, default=20.0)
+    ap.add_argument("--size", default=PINHOLE_SIZE)
+    ap.add_argument("--train-duration", type=float, default=TRAIN_DURATION)
+    ap.add_argument("--val-duration", type=float, default=VAL_DURATION)
     ap.add_argument("--n-train", type=int, default=len(TRAIN_SEEDS))
     ap.add_argument("--test", action="store_true", help="render the held-out test dives instead (1280x720, "
                                                         "HERO10 housing lens, as a camera would record them)")
@@ -110,10 +113,9 @@ def main() -> None:
     if len(chosen) > 1:
         ap.error("give one of " + ", ".join("--" + f.replace("_", "-") for f in CAMERA_SETS) + " at a time")
     flag = chosen[0] if chosen else None
-    pitch = OBLIQUE_PITCH if flag == "test_oblique" else (-40.0, -10.0)
     plan = dive_plan(flag, args.n_train, args.train_duration, args.val_duration, args.size)
     commands = []
-    for split, seed, duration, size, lens, fps in plan:
+    for split, seed, duration, size, lens, fps, pitch in plan:
         out = args.out / split / f"dive{seed}"
         cmd = [sys.executable, "-m", "reeffield.cli", "synth", "--out", str(out),
                *dive_args(seed, duration, size, lens, fps, pitch)]

@@ -434,7 +434,7 @@ def test_dataset_sets_never_share_a_seed_and_keep_their_roles():
     two sets overlap, and the shipped fine-tune's dives (export.defaults.TRAIN_FT) do not take in
     train_camera2, which the shipped net never saw."""
     from export import defaults
-    from export.make_dataset import CAMERA_SETS, dive_plan
+    from export.make_dataset import CAMERA_SETS, OBLIQUE_PITCH, dive_plan
 
     sets = {None: dive_plan(None), **{flag: dive_plan(flag) for flag in CAMERA_SETS}}
     seeds = [seed for plan in sets.values() for _, seed, *_ in plan]
@@ -446,6 +446,8 @@ def test_dataset_sets_never_share_a_seed_and_keep_their_roles():
     assert [(f, s) for f, s, *_ in dive_plan("camera_train2")][::15] == [("train_camera2", 1108),
                                                                         ("train_camera2", 1123)]
     assert "train_camera2" not in defaults.TRAIN_FT and "train_camera2" in defaults.SEGMENT_CAM2_TRIED
+    # only the oblique held-out dives are drawn 10-20 degrees down
+    assert {flag for flag, plan in sets.items() if plan[0][-1] == OBLIQUE_PITCH} == {"test_oblique"}
 
 
 def test_validation_depth_scores_leave_out_what_brushes_the_housing():
