@@ -63,7 +63,7 @@ def class_weights(arrays, class_ids: list[int], power: float) -> np.ndarray:
     return w / max((w * freq).sum(), 1e-12)
 
 
-def main(argv=None) -> None:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dives", nargs="*", default=[])
     ap.add_argument("--val", nargs="*", default=[])
@@ -83,6 +83,11 @@ def main(argv=None) -> None:
                          "(below 1: the whole frame, unless --zoom-out). A zoom z shows what the runtime's "
                          "tiles of 1/z of the frame show, if the source size has the pixels for it")
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = parser()
     args = ap.parse_args(argv)
 
     torch.manual_seed(args.seed)

@@ -514,3 +514,16 @@ def test_the_recorded_depthpose_commands_still_parse():
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.sup_depth == 1 and args.window == 5
+
+
+def test_the_recorded_segmentation_commands_still_parse():
+    """The same for the segmentation runs: the shipped net's two and the fine-tune tried on it."""
+    from export import defaults
+    from export.train_segment import parser
+
+    commands = [defaults.SEGMENT, defaults.SEGMENT_FT, *(c for cmds in defaults.TRIED.values() for c in cmds)]
+    trainings = [c for c in commands if "export.train_segment" in c]
+    assert len(trainings) == 3
+    for cmd in trainings:
+        args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
+        assert args.size == "384x224" and args.backbone == "light" and args.balance == 0.5
