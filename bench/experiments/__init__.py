@@ -1,0 +1,18 @@
+"""One-off measurements behind numbers in docs/decisions.md that no benchmark table carries.
+
+Each is a module with a ``main(argv)``, run from the repository root on rendered synthetic dives:
+
+    python -m bench.experiments.gtpath data/synth/val_check/*          # the ground-truth path, worst class
+    python -m bench.experiments.gtpath data/synth/val_check/* --set fusion.voxel_per_depth=0.0025
+    python -m bench.experiments.stages data/synth/val_check/dive211[345]   # where its error enters
+    python -m bench.experiments.coverage data/synth/val_camera/dive2101   # what the video filmed
+    python -m bench.experiments.fullvote data/synth/val_camera/* data/synth/val_check/*
+    python -m bench.experiments.signed data/synth/val_camera/dive2111     # signed error per major class
+    python -m bench.experiments.icp_reg data/synth/val_camera/dive2111   # a registration offset?
+    python -m bench.experiments.seg_depth data/synth/val_check/dive2115
+    python -m bench.experiments.hires                                      # needs torch (export extras)
+
+They print rather than write a results file: docs/decisions.md quotes their output with the date,
+next to the rule each was read against. Unlike bench/'s tables they are not rerun by bench.run;
+tests/test_experiments.py checks that each still imports and parses its arguments.
+"""
