@@ -4,9 +4,9 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [cam|cam3|grad|seg2]  # rerun a fine-tune tried and not shipped (depth-pose
-                                        # 2026-12-17, segmentation 2026-12-18): trains (resumes from its
-                                        # last.pt), then exports
+    python -m export.defaults tried [cam|cam3|grad|seg2|more]  # rerun a fine-tune tried and not shipped
+                                        # (depth-pose 2026-12-17 and -18, segmentation 2026-12-18): renders
+                                        # what it needs, trains (resumes from its last.pt), then exports
 
 Each training command is recorded verbatim in models/manifest.json.
 """
@@ -72,9 +72,19 @@ SEGMENT_CAM2_TRIED = ("python -m export.train_segment --init models/torch/segmen
 EXPORT_SEG_CAM2_TRIED = ("python -m export.onnx_export segment runs/segment_cam2/best.pt "
                          "--out runs/segment_cam2/cand.onnx --patch 1920x1080 --overlap 0.1 "
                          "--calib data/synth/val/dive2000 data/synth/val/dive2001")
+# the gradient-matching fine-tune again on all thirty training dives (the sixteen of seg2 added), 600 steps
+# (docs/decisions.md, "Tenth session", item 3): the best depth yet (scaled AbsRel 0.093 -> 0.059) and 2108
+# 7.0 -> 3.5, 2111 7.4 -> 5.4 points, but 2104, 2106, 2107 worse by 1.0-1.8 (python -m export.defaults tried more)
+DEPTHPOSE_MORE_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
+                        "data/synth/train_camera2/* --val data/synth/val_camera/* --out runs/depthpose_more --window 5 "
+                        "--size 320x192 --backbone light --batch 4 --lr 2e-4 --steps 600 --minutes 55 --sup-depth 1 "
+                        "--sup-grad 2 --sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
+EXPORT_MORE_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_more/best.pt "
+                     "--out runs/depthpose_more/cand.onnx --calib data/synth/val/dive2000")
 TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
          "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED],
-         "seg2": [RENDER_CAM2_TRIED, SEGMENT_CAM2_TRIED, EXPORT_SEG_CAM2_TRIED]}
+         "seg2": [RENDER_CAM2_TRIED, SEGMENT_CAM2_TRIED, EXPORT_SEG_CAM2_TRIED],
+         "more": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

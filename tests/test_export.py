@@ -510,7 +510,7 @@ def test_the_recorded_depthpose_commands_still_parse():
 
     commands = [defaults.DEPTHPOSE, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     trainings = [c for c in commands if "export.train_depthpose" in c]
-    assert len(trainings) == 4
+    assert len(trainings) == 5
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.sup_depth == 1 and args.window == 5
