@@ -12,38 +12,11 @@ from __future__ import annotations
 import numpy as np
 
 from reeffield import classes as C
-from reeffield.depthpose import DepthPoseEstimator
-from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth
-from reeffield.pipeline import Fuser, depth_stream, fusion_pixels
-from reeffield.tsdf import Points
+from reeffield.evaluate import apply_sim3, corridor_cover, load_truth
 from reeffield.video import Dive
 
-from ..cover_sources import CELL, Runtime, keyframe_inputs
+from ..cover_sources import CELL, Runtime, network_geometry
 from .common import class_name, overrides, parser, true_cover
-
-
-def clouds(dive, truth, rt: Runtime) -> tuple[dict[str, Points], tuple]:
-    """The balanced preset's keyframes fused twice, with GT labels ("gt") and the network's ("net"),
-    and the Sim(3) that moves them into the truth."""
-    cfg = rt.cfg
-    estimator = DepthPoseEstimator(rt.dp, rt.dp_sess, cfg.depth.stride, K=rt.K, refine=cfg.depth.refine)
-    parts = {"gt": [], "net": []}
-    fusers = {k: Fuser(cfg.fusion, parts[k].append) for k in parts}
-    times, poses = [], []
-    for df in depth_stream(estimator.run(keyframe_inputs(dive, truth, rt)), rt.K, cfg, lambda df: df.payload is not None):
-        times.append(df.t)
-        poses.append(df.T_world_cam)
-        if df.payload is None:
-            continue
-        _, gt_labels, seg = df.payload
-        for k, labels, prob in (("gt", gt_labels, np.ones_like(df.depth)), ("net", seg.labels, seg.prob)):
-            valid, weight = fusion_pixels(df, labels, rt.in_cloud, cfg, rt.K)
-            if valid.any():
-                fusers[k].add(df.depth, df.rgb, labels, prob, df.uncertainty, rt.K, df.T_world_cam, valid, weight)
-    for fu in fusers.values():
-        fu.close()
-    _, sim, _, _ = align(np.array(times), np.stack(poses), truth)
-    return {k: Points.concat(v) for k, v in parts.items()}, sim
 
 
 def main(argv=None) -> None:
@@ -56,7 +29,7 @@ def main(argv=None) -> None:
         drop = rt.cfg.fusion.drop_uncertain_points
         true = true_cover(truth)
         line = [dive.name]
-        found, sim = clouds(dive, truth, rt)
+        found, sim, _, _ = network_geometry(dive, truth, rt)
         for k, pts in found.items():
             pts = pts.select(pts.uncertainty <= np.quantile(pts.uncertainty, 1.0 - drop))
             xyz = apply_sim3(pts.xyz.astype(np.float64), sim)
