@@ -5,8 +5,9 @@
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [cam|cam3|grad|seg2|more]  # rerun a fine-tune tried and not shipped
-                                        # (depth-pose 2026-12-17 and -18, segmentation 2026-12-18): renders
-                                        # what it needs, trains (resumes from its last.pt), then exports
+                                        # (depth-pose 2026-12-17 and -18, segmentation 2026-12-18): trains
+                                        # (resumes from its last.pt), then exports; seg2 and more first
+                                        # render the sixteen dives they add
 
 Each training command is recorded verbatim in models/manifest.json.
 """
