@@ -34,8 +34,24 @@ def test_experiment_parses_help_without_torch(name, capsys):
         assert "torch" not in sys.modules
 
 
-@pytest.mark.parametrize("name", ["gtpath", "fullvote", "stages"])
+@pytest.mark.parametrize("name", ["gtpath", "fullvote", "stages", "depth_blend"])
 def test_experiment_rejects_a_missing_dive(name, tmp_path):
     module = importlib.import_module(f"bench.experiments.{name}")
     with pytest.raises(InputError, match="scene.json not found"):
         module.main([str(tmp_path / "no_such_dive")])
+
+
+def test_depth_blend_keeps_the_networks_error_to_the_power_alpha():
+    """depth_blend's oracle: alpha 1 is the network's depth, 0 the truth, 0.5 halves the log error;
+    pixels without a network depth keep the truth."""
+    import numpy as np
+
+    from bench.experiments.depth_blend import blended
+
+    true = np.array([[2.0, 4.0], [3.0, 0.0]], np.float32)
+    net = np.array([[2.42, 3.0], [0.0, 5.0]], np.float32)
+    np.testing.assert_allclose(blended(true, net, 1.0), [[2.42, 3.0], [3.0, 0.0]], rtol=1e-6)
+    np.testing.assert_allclose(blended(true, net, 0.0), true, rtol=1e-6)
+    half = blended(true, net, 0.5)
+    np.testing.assert_allclose(np.log(half[0] / true[0]), 0.5 * np.log(net[0] / true[0]), rtol=1e-5)
+    assert half[1, 0] == 3.0 and half[1, 1] == 0.0

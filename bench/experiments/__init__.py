@@ -10,6 +10,7 @@ Each is a module with a ``main(argv)``, run from the repository root on rendered
     python -m bench.experiments.signed data/synth/val_camera/dive2111     # signed error per major class
     python -m bench.experiments.icp_reg data/synth/val_camera/dive2111   # a registration offset?
     python -m bench.experiments.seg_depth data/synth/val_check/dive2115
+    python -m bench.experiments.depth_blend data/synth/val_camera/*     # the network's depth error shrunk
     python -m bench.experiments.hires                                      # needs torch (export extras)
 
 They print rather than write a results file: docs/decisions.md quotes their output with the date,
