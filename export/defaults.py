@@ -4,10 +4,10 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [cam|cam3|grad|seg2|more]  # rerun a fine-tune tried and not shipped
-                                        # (depth-pose 2026-12-17 and -18, segmentation 2026-12-18): trains
-                                        # (resumes from its last.pt), then exports; seg2 and more first
-                                        # render the sixteen dives they add
+    python -m export.defaults tried [cam|cam3|grad|seg2|more|more2]  # rerun a fine-tune tried and not
+                                        # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
+                                        # trains (resumes from its last.pt), then exports; seg2, more and
+                                        # more2 first render the sixteen dives they add
 
 Each training command is recorded verbatim in models/manifest.json.
 """
@@ -82,10 +82,23 @@ DEPTHPOSE_MORE_TRIED = ("python -m export.train_depthpose --init models/torch/de
                         "--sup-grad 2 --sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
 EXPORT_MORE_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_more/best.pt "
                      "--out runs/depthpose_more/cand.onnx --calib data/synth/val/dive2000")
+# the same continued from that run's best.pt at half its learning rate, 600 steps (docs/decisions.md, "Eleventh
+# session", item 5): validation scaled AbsRel 0.059 -> 0.056, flat after step 200; bench.experiments.depth_blend's
+# oracle (true poses) 18 of 23 dives within 5 points, mean 3.37, against the 21 and 2.72 its rule asked
+# (python -m export.defaults tried more2)
+DEPTHPOSE_MORE2_TRIED = ("python -m export.train_depthpose --init runs/depthpose_more/best.pt --dives {train_ft} "
+                         "data/synth/train_camera2/* --val data/synth/val_camera/* --out runs/depthpose_more2 "
+                         "--window 5 --size 320x192 --backbone light --batch 4 --lr 1e-4 --steps 600 --minutes 40 "
+                         "--sup-depth 1 --sup-grad 2 --sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
+EXPORT_MORE2_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_more2/best.pt "
+                      "--out runs/depthpose_more2/cand.onnx --calib data/synth/val/dive2000")
 TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
          "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED],
          "seg2": [RENDER_CAM2_TRIED, SEGMENT_CAM2_TRIED, EXPORT_SEG_CAM2_TRIED],
-         "more": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED]}
+         "more": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED],
+         # its start is "more"'s best.pt: that run first (each training resumes from its last.pt)
+         "more2": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED, DEPTHPOSE_MORE2_TRIED,
+                   EXPORT_MORE2_TRIED]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

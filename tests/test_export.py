@@ -509,8 +509,9 @@ def test_the_recorded_depthpose_commands_still_parse():
     from export.train_depthpose import parser
 
     commands = [defaults.DEPTHPOSE, *(c for cmds in defaults.TRIED.values() for c in cmds)]
-    trainings = [c for c in commands if "export.train_depthpose" in c]
-    assert len(trainings) == 5
+    # a chained run lists the run it starts from again: each training once
+    trainings = sorted({c for c in commands if "export.train_depthpose" in c})
+    assert len(trainings) == 6
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.sup_depth == 1 and args.window == 5
@@ -522,7 +523,7 @@ def test_the_recorded_segmentation_commands_still_parse():
     from export.train_segment import parser
 
     commands = [defaults.SEGMENT, defaults.SEGMENT_FT, *(c for cmds in defaults.TRIED.values() for c in cmds)]
-    trainings = [c for c in commands if "export.train_segment" in c]
+    trainings = sorted({c for c in commands if "export.train_segment" in c})
     assert len(trainings) == 3
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
