@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -84,20 +85,30 @@ def abs_rel(frames: list[DepthFrame], dive: Path, rt: Runtime, scale: float) -> 
     return float(np.mean(errors)) if errors else float("nan")
 
 
-def measure(dive: Path, overrides: dict | None = None) -> dict:
-    truth = load_truth(dive)
-    rt = Runtime(Dive.open([dive / "dive.mp4"]), overrides=overrides)
+def network_frames(dive: Path, truth, rt: Runtime) -> tuple[list[DepthFrame], tuple, Callable[[int], np.ndarray]]:
+    """The depth-pose network's frames at the balanced preset's rate (keyframe_inputs' payloads, not
+    yet swept), the Sim(3) of its trajectory into the truth, and the true pose of a GT frame in the
+    network's units (its centre divided by the Sim(3)'s scale)."""
     cfg = rt.cfg
     estimator = DepthPoseEstimator(rt.dp, rt.dp_sess, cfg.depth.stride, K=rt.K, refine=cfg.depth.refine)
     frames = list(estimator.run(keyframe_inputs(dive, truth, rt)))
     _, sim, _, _ = align(np.array([f.t for f in frames]), np.stack([f.T_world_cam for f in frames]), truth)
-    s = sim[0]
-    onto_truth = (s, np.eye(3), np.zeros(3))  # clouds on the true poses: only the unit differs
 
     def true_pose(index: int) -> np.ndarray:
         T = np.array(truth["poses"][index], np.float64)
-        T[:3, 3] /= s
+        T[:3, 3] /= sim[0]
         return T
+
+    return frames, sim, true_pose
+
+
+def measure(dive: Path, overrides: dict | None = None) -> dict:
+    truth = load_truth(dive)
+    rt = Runtime(Dive.open([dive / "dive.mp4"]), overrides=overrides)
+    cfg = rt.cfg
+    frames, sim, true_pose = network_frames(dive, truth, rt)
+    s = sim[0]
+    onto_truth = (s, np.eye(3), np.zeros(3))  # clouds on the true poses: only the unit differs
 
     def wanted(df):
         return df.payload is not None

@@ -30,13 +30,12 @@ from dataclasses import replace
 import numpy as np
 
 from reeffield.config import with_overrides
-from reeffield.depthpose import DepthPoseEstimator
-from reeffield.evaluate import align, load_truth
+from reeffield.evaluate import load_truth
 from reeffield.pipeline import depth_stream
 from reeffield.video import Dive
 
-from ..cover_sources import Runtime, keyframe_inputs, worst_major_error
-from ..depth_oracles import LABELS, fuse
+from ..cover_sources import Runtime, worst_major_error
+from ..depth_oracles import LABELS, fuse, network_frames
 from .common import overrides, parser
 
 SELECTIONS = ("map", "no cut", "far rules")
@@ -56,17 +55,9 @@ def measure(dive, alphas: list[float], sets: dict, depth_model: str | None = Non
     no_cut = copy.copy(rt)  # the same networks, the incidence cut off
     no_cut.cfg = with_overrides(rt.cfg, **{"depth.min_incidence": 0.0})
     cfg = rt.cfg
-    estimator = DepthPoseEstimator(rt.dp, rt.dp_sess, cfg.depth.stride, K=rt.K, refine=cfg.depth.refine)
-    frames = list(estimator.run(keyframe_inputs(dive, truth, rt)))
-    _, sim, _, _ = align(np.array([f.t for f in frames]), np.stack([f.T_world_cam for f in frames]), truth)
+    frames, sim, true_pose = network_frames(dive, truth, rt)
     s = sim[0]
     onto_truth = (s, np.eye(3), np.zeros(3))  # clouds on the true poses in network units
-
-    def true_pose(index: int) -> np.ndarray:
-        T = np.array(truth["poses"][index], np.float64)
-        T[:3, 3] /= s
-        return T
-
     swept = [df for df in depth_stream(iter(frames), rt.K, cfg, lambda df: df.payload is not None)
              if df.payload is not None]
     gt_depth = {df.index: rt.gt(dive, df.payload[0], "depth").astype(np.float32) / s for df in swept}
