@@ -7,6 +7,7 @@ Every user-facing failure is a :class:`~reeffield.errors.ReeffieldError`; it bec
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import threading
 from contextlib import contextmanager
@@ -40,6 +41,10 @@ def main(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log what each stage does.")] = False,
 ) -> None:
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(name)s: %(message)s")
+    if not verbose:
+        # OpenCV's FFmpeg prints its own complaints ("moov atom not found") to the terminal beside
+        # the one error line a bad file gets; -8 is FFmpeg's quiet level, read at the first capture
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 
 class Terminated(BaseException):

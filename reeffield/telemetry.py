@@ -123,6 +123,17 @@ def _iter_boxes(f, start: int, end: int):
         off += size
 
 
+def top_level_boxes(path: str | Path) -> list[bytes]:
+    """Types of a file's top-level MP4 boxes, in order ([] for a file that is not one; a box that
+    claims more bytes than the file holds still counts). Reads the 16-byte headers only."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            return [typ for typ, _, _ in _iter_boxes(f, 0, f.tell())]
+    except (OSError, GpmfError):
+        return []
+
+
 def _children(f, off: int, size: int) -> dict:
     out: dict = {}
     for typ, o, s in _iter_boxes(f, off, off + size):

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .telemetry import top_level_boxes
 
 try:
     import av
@@ -68,7 +69,7 @@ def probe(path: str | Path) -> VideoInfo:
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
-            raise InputError(f"{path} is not a readable video", "give an MP4/MOV file as written by the camera")
+            raise unreadable(path)
         width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
@@ -83,6 +84,18 @@ def probe(path: str | Path) -> VideoInfo:
     if fps <= 0 or not math.isfinite(fps):
         raise InputError(f"{path} does not say its frame rate", "re-export it with a constant frame rate")
     return VideoInfo(path, width, height, fps, frames, codec)
+
+
+def unreadable(path: Path) -> InputError:
+    """The error for a file no decoder opens. A recording cut off by a flat battery or a pulled card
+    holds its frames (``mdat``) but not the index written when recording stops (``moov``): that one
+    can be repaired, which is worth saying."""
+    boxes = top_level_boxes(path)
+    if b"mdat" in boxes and b"moov" not in boxes:
+        return InputError(f"{path} was cut off while recording (the MP4 index, 'moov', is missing)",
+                          "let the GoPro repair it (card back in the camera, switch it on) or use an MP4 "
+                          "repair tool such as untrunc; or leave that file out")
+    return InputError(f"{path} is not a readable video", "give an MP4/MOV file as written by the camera")
 
 
 def parse_time(text: str | float | None) -> float | None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -63,6 +65,29 @@ def test_not_a_video(kit, tmp_path):
     v.write_text("dive log: saw a turtle\n" * 50)
     _one_error(_map(kit, v, tmp_path / "reef.ply"), "not a readable video")
     _nothing_written(tmp_path, ["notes.mp4"])
+
+
+def test_recording_cut_off_before_its_index(kit, tmp_path):
+    # a flat battery mid-dive: the frames (mdat) are on the card, the index (moov) never got written
+    data = kit["video"].read_bytes()
+    v = tmp_path / "GX030042.MP4"
+    v.write_bytes(data[: data.index(b"moov") - 4])
+    _one_error(_map(kit, v, tmp_path / "reef.ply"), "cut off while recording", "repair")
+    _nothing_written(tmp_path, ["GX030042.MP4"])
+
+
+@pytest.mark.parametrize("content", ["text", "cut off"])
+def test_a_bad_video_prints_one_line_on_the_terminal(kit, tmp_path, content):
+    """FFmpeg's own complaints ("moov atom not found") go to the process's stderr, below what the
+    CliRunner sees: a real process shows the user the one error line and nothing else."""
+    v = tmp_path / "bad.mp4"
+    data = kit["video"].read_bytes()
+    v.write_bytes(b"dive log: saw a turtle\n" * 50 if content == "text" else data[: data.index(b"moov") - 4])
+    r = subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str(v), "--out", str(tmp_path / "reef.ply"),
+                        "--camera", str(kit["camera"]), "--depth-model", str(kit["dp"]),
+                        "--segment-model", str(kit["seg"])], capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 1 and len(lines) == 1 and lines[0].startswith("error:"), lines
 
 
 def test_folder_instead_of_video(kit, tmp_path):
