@@ -17,13 +17,14 @@ SECTIONS = {
     "tsdf": ["-m", "bench.tsdf_bench"],
     "models": ["-m", "bench.models_bench"],
     "map": ["-m", "bench.map_bench"],
+    "resolution": ["-m", "bench.resolution_bench"],
     "scale": ["-m", "bench.map_bench", "--scale"],
     "colmap": ["-m", "bench.colmap_bench"],
     "cover": ["-m", "bench.cover_bench"],
     "cover_sources": ["-m", "bench.cover_sources"],
     "depth_oracles": ["-m", "bench.depth_oracles"],
 }
-ORDER = ["synth", "tsdf", "models", "map", "scale", "colmap", "cover", "cover_sources", "depth_oracles", "accuracy"]
+ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover", "cover_sources", "depth_oracles", "accuracy"]
 
 
 def assemble() -> Path:

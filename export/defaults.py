@@ -102,8 +102,11 @@ TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
+# the patch: the whole 16:9 frame at any resolution up to GoPro's 5.3K, as the net was trained (whole
+# 1280x720 frames); shipped first with 1920x1080 and changed by export.set_patch on 2026-12-18 (the
+# manifest's metadata_command), which leaves the network as it was
 EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/segment_cam/best.pt --out models/segment.onnx "
-                  "--patch 1920x1080 --overlap 0.1 --calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 "
+                  "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 "
                   "--manifest models/manifest.json --name segment")
 
 

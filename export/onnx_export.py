@@ -218,7 +218,9 @@ def main(argv=None) -> None:
                     help="segment: network input W x H of the graph (default: the training crops' size). The "
                          "U-Net is fully convolutional, so it can run on more pixels than it was trained on; "
                          "sides divisible by 32")
-    ap.add_argument("--patch", default="1920x1080")
+    ap.add_argument("--patch", default="5312x2988",
+                    help="segment: source patch W x H in pixels of the full frame (default: the largest 16:9 "
+                         "frame a GoPro records, so a net trained on whole frames sees whole frames)")
     ap.add_argument("--overlap", type=float, default=0.1)
     ap.add_argument("--manifest", type=Path, default=None)
     ap.add_argument("--name", default=None, help="manifest key (default: the file stem)")

@@ -1,7 +1,8 @@
 """Tiled benthic segmentation with probability averaging (DESIGN.md contract).
 
 The frame (already undistorted) is cut into overlapping patches of the model's source patch size
-(``reeffield.patch``, in pixels of the full frame), each patch is resized to the network input,
+(``reeffield.patch``, in pixels of the full frame; shrunk to fit, keeping its aspect, in a frame
+smaller than it), each patch is resized to the network input,
 and the softmax probabilities are resized back and averaged where patches overlap. Work happens on
 a canvas scaled so that a patch is about the network's input size, so a full-HD frame is never
 processed at full resolution.
@@ -29,6 +30,16 @@ def zoom_patch(frame_size: tuple[int, int], zoom: float | None,
         raise InputError(f"segmentation zoom {zoom} is below 1", "give --seg-zoom 1 (the whole frame in one tile) or more")
     W, H = frame_size
     return max(1, int(round(W / zoom))), max(1, int(round(H / zoom)))
+
+
+def fit_patch(patch, frame_size: tuple[int, int]) -> tuple[int, int]:
+    """The source patch (W, H) shrunk, keeping its aspect, until it fits the frame: a network sees
+    its tiles with the proportions it was trained on, also in a frame smaller than its patch or of
+    another shape (a 4:3 frame is cut into 16:9 tiles, not squeezed into one)."""
+    pw, ph = int(patch[0]), int(patch[1])
+    W, H = frame_size
+    s = min(1.0, W / pw, H / ph)
+    return min(W, max(1, int(round(pw * s)))), min(H, max(1, int(round(ph * s))))
 
 
 def tile_starts(length: int, patch: int, overlap: float) -> list[int]:
@@ -67,8 +78,7 @@ class Segmenter:
         self.session = session
         self.input_size = info.input_size
         W, H = frame_size
-        pw, ph = patch or info.metadata["reeffield.patch"]
-        pw, ph = min(int(pw), W), min(int(ph), H)
+        pw, ph = fit_patch(patch or info.metadata["reeffield.patch"], frame_size)
         self.overlap = float(info.metadata["reeffield.overlap"] if overlap is None else overlap)
         iw, ih = self.input_size
         scale = min(1.0, iw / pw, ih / ph)

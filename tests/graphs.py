@@ -64,8 +64,9 @@ def depthpose_graph(path: Path, N: int = 3, W: int = 32, H: int = 24, depth: flo
 
 
 def segment_graph(path: Path, W: int = 32, H: int = 24, class_ids=(5, 9), label_map: np.ndarray | None = None,
-                  patch=(10000, 10000), overlap: float = 0.0, metadata: dict | None = None, channels: int | None = None) -> Path:
-    """probs = a fixed one-hot map (label_map: (H, W) channel indices; default all channel 0)."""
+                  patch=(9600, 6400), overlap: float = 0.0, metadata: dict | None = None, channels: int | None = None) -> Path:
+    """probs = a fixed one-hot map (label_map: (H, W) channel indices; default all channel 0). The
+    default patch is larger than the test clips (96x64) and of their 3:2 aspect: one tile a frame."""
     from reeffield.classes import CORALSCAPES
 
     C = channels or len(class_ids)

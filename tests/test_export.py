@@ -528,3 +528,24 @@ def test_the_recorded_segmentation_commands_still_parse():
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.size == "384x224" and args.backbone == "light" and args.balance == 0.5
+
+
+def test_set_patch_changes_the_metadata_only(tmp_path):
+    from export.set_patch import main as set_patch_main
+    from reeffield.models import sha256
+
+    from .graphs import segment_graph
+
+    g = segment_graph(tmp_path / "seg.onnx", patch=(1920, 1080))
+    before = g.read_bytes()
+    manifest = tmp_path / "manifest.json"
+    manifest.write_text(json.dumps({"schema": 1, "models": {"seg": {"file": "seg.onnx", "sha256": "x", "bytes": 0,
+                                                                     "contract": {}}}}))
+    set_patch_main([str(g), "--patch", "5312x2988", "--manifest", str(manifest), "--name", "seg"])
+    assert resolve(str(g), "segment").metadata["reeffield.patch"] == [5312, 2988]
+    # the same graph: only the metadata's digits differ
+    after = g.read_bytes()
+    assert len(after) == len(before) and sum(a != b for a, b in zip(after, before)) <= 8
+    entry = json.loads(manifest.read_text())["models"]["seg"]
+    assert entry["sha256"] == sha256(g) and entry["contract"]["reeffield.patch"] == [5312, 2988]
+    assert entry["metadata_command"].endswith("--patch 5312x2988 --manifest " + str(manifest) + " --name seg")

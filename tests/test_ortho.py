@@ -197,6 +197,35 @@ def test_transect_and_marker_scale_within_2_percent(dive):
     assert abs(sm * UNKNOWN_SCALE - 1) < 0.02
 
 
+@pytest.mark.parametrize("side_px", [60, 200])
+def test_markers_in_a_4k_frame_are_found_at_1080p_and_refined_at_4k(side_px):
+    """The search runs on a frame scaled to DETECT_SIDE; the corners come back in full-frame pixels
+    with the full frame's precision (a marker's corners are known to the pixel here)."""
+    import cv2
+
+    from reeffield import scale
+
+    frame = np.full((2160, 3840), 200, np.uint8)
+    truth = {}
+    for k, (x0, y0) in enumerate([(700, 500), (2600, 1400)]):
+        img = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), k, side_px)
+        pad = side_px // 4
+        frame[y0 - pad:y0 + side_px + pad, x0 - pad:x0 + side_px + pad] = 255  # a white border
+        frame[y0:y0 + side_px, x0:x0 + side_px] = img
+        # the marker's outer corners sit on pixel edges: top-left, top-right, bottom-right, bottom-left
+        e = side_px - 0.5
+        truth[k] = np.array([[x0 - 0.5, y0 - 0.5], [x0 + e, y0 - 0.5], [x0 + e, y0 + e], [x0 - 0.5, y0 + e]])
+    frame = cv2.GaussianBlur(frame, (0, 0), 1.2)  # a lens's blur, so corners are not pixel-sharp steps
+    det = MarkerDetector(Camera(3840, 2160, 3000, 3000, 1919.5, 1079.5), Camera(320, 192, 250, 250, 159.5, 95.5))
+    assert max(frame.shape) > scale.DETECT_SIDE
+    assert det.detect(np.full_like(frame, 200)) == ([], None)  # most frames hold no marker
+    corners, ids = det.detect(frame)
+    assert ids is not None and sorted(ids.ravel()) == [0, 1]
+    for c, i in zip(corners, ids.ravel()):
+        # 0.18 px here; the 1080p corners alone, scaled up, are up to 0.5 px off
+        assert np.abs(c.reshape(4, 2) - truth[int(i)]).max() < 0.3, (i, c)
+
+
 def test_heading_lays_the_path_along_x():
     c = np.stack([np.linspace(0, 5, 20), np.linspace(0, 5, 20), np.zeros(20)], 1)
     R = heading(np.eye(3), c)

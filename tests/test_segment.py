@@ -98,3 +98,24 @@ def test_zoom_cuts_tiles_of_a_fraction_of_the_frame_at_any_resolution():
     assert len(Segmenter(_info(), RedIsCoral(), (1280, 720), zoom_patch((1280, 720), 1.0)).tiles()) == 1
     with pytest.raises(InputError, match="below 1"):
         zoom_patch((1280, 720), 0.5)
+
+
+def test_a_patch_larger_than_the_frame_shrinks_keeping_its_aspect():
+    from reeffield.segment import fit_patch
+
+    assert fit_patch((5312, 2988), (1920, 1080)) == (1920, 1080)  # 16:9 in 16:9: the whole frame
+    assert fit_patch((5312, 2988), (2704, 2028)) == (2704, 1521)  # 2.7K 4:3: full-width 16:9 bands
+    assert fit_patch((800, 500), (1280, 720)) == (800, 500)  # a patch that fits stays as it is
+    assert fit_patch((1024, 1024), (1280, 720)) == (720, 720)  # square tiles stay square, not 1024x720
+    seg = Segmenter(_info((5312, 2988)), RedIsCoral(), (2704, 2028))
+    assert len(seg.tiles()) == 2 and seg.patch[0] == seg.canvas_size[0]
+
+
+@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080), (2704, 1520), (3840, 2160), (5312, 2988)])
+def test_a_whole_frame_patch_segments_every_16_9_resolution_alike(size):
+    """The shipped net's patch (export.set_patch): a 4K frame is one tile on the same canvas as a
+    1080p one (it was 3 x 3 tiles of a quarter of the view with a 1920x1080 patch)."""
+    seg = Segmenter(_info((5312, 2988)), RedIsCoral(), size)
+    assert len(seg.tiles()) == 1
+    assert seg.canvas_size == pytest.approx(Segmenter(_info((5312, 2988)), RedIsCoral(), (1920, 1080)).canvas_size,
+                                            abs=1)
