@@ -252,6 +252,8 @@ def cover_cmd(
     cell: Annotated[Optional[float], typer.Option(help="Grid cell in the cloud's units x --scale (default 0.05 m when metric).")] = None,
     ignore: Annotated[Optional[str], typer.Option(help="Comma-separated class ids to leave out of cover.")] = None,
     scale: Annotated[float, typer.Option(help="Multiply the cloud by this first (model units to metres).")] = 1.0,
+    units: Annotated[Optional[str], typer.Option(help="metres or model: the cloud's units where its header does not say "
+                                                      "(a cloud saved again by CloudCompare loses reeffield's header).")] = None,
     top_fraction: Annotated[float, typer.Option(help="Share of each cell's highest points that vote (the paper: 0.3).")] = OrthoConfig.top_fraction,
     force: Annotated[bool, typer.Option(help="Overwrite an existing table.")] = False,
 ) -> None:
@@ -269,8 +271,18 @@ def cover_cmd(
         _, n, info = read_header(cloud)
         if not n:
             raise InputError(f"{cloud} has no points", "map the dive again")
+        if units is not None:
+            if units not in ("metres", "model"):
+                raise InputError(f"--units {units}: unknown", "give --units metres or --units model")
+            if info["units_stated"] and (info["units"] == "metres") != (units == "metres"):
+                raise InputError(f"--units {units}, but {cloud.name} says it is in {info['units']}",
+                                 "leave --units out for a cloud whose header states its units")
+            info["units"] = "metres" if units == "metres" else "model units"
         metric = info["units"] == "metres" or scale != 1.0
         if cell is None:
+            if not metric and not info["units_stated"]:
+                raise InputError(f"{cloud.name} does not say its units (saved again by another program?)",
+                                 "give --units metres if reeffield map wrote it in metres, or --cell")
             if not metric:
                 raise InputError("the cloud is in model units", "give --cell (model units) or --scale to metres")
             cell = 0.05

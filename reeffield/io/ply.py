@@ -138,8 +138,21 @@ class PlyStreamWriter:
         self._tmp.unlink(missing_ok=True)
 
 
+# PLY's scalar types and their aliases
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_FORMATS = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "ascii"}
+
+
 def read_header(path: str | Path) -> tuple[int, int, dict]:
-    """(offset of the vertex data, vertex count, header info: units, classes) of a reeffield PLY."""
+    """(offset of the vertex data, vertex count, header info) of a PLY point cloud.
+
+    info: ``units`` ("model units" unless a ``comment units`` line says), ``units_stated`` (whether
+    one did), ``classes`` (the ``comment class`` table, [] if none), ``format`` ("<", ">" or "ascii")
+    and ``dtype``, the vertex records as stored. reeffield's own layout (VERTEX) is read as it is; a
+    cloud saved again by another program (CloudCompare writes ``scalar_class`` as float and drops
+    the comments) is read by its header, as long as it has x, y, z and a class field."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -149,43 +162,115 @@ def read_header(path: str | Path) -> tuple[int, int, dict]:
         raise InputError(f"point cloud not found: {path}", "check the path") from None
     except IsADirectoryError:
         raise InputError(f"{path} is a folder, not a point cloud", "give a .ply written by reeffield map") from None
-    end = head_bytes.find(b"end_header\n")
-    if not head_bytes.startswith(b"ply") or end < 0:
+    marker = head_bytes.find(b"end_header")
+    if not head_bytes.startswith(b"ply") or marker < 0:
         raise InputError(f"{path} is not a PLY file", "give a cloud written by reeffield map")
-    head = head_bytes[:end].decode("ascii", "replace").splitlines()
-    info = {"units": "model units", "classes": []}
-    n = 0
+    eol = head_bytes.find(b"\n", marker)
+    offset = eol + 1 if eol >= 0 else len(head_bytes)
+    head = head_bytes[:marker].decode("ascii", "replace").replace("\r", "").splitlines()
+    info: dict = {"units": "model units", "units_stated": False, "classes": [], "format": None}
+    n, fields, element = 0, [], None
     for line in head:
         parts = line.split()
         if line.startswith("comment units "):
-            info["units"] = line[len("comment units "):]
-        elif line.startswith("comment class "):
+            info["units"], info["units_stated"] = line[len("comment units "):], True
+        elif line.startswith("comment class ") and len(parts) >= 5:
             cid, name, hexcol = parts[2], parts[3], parts[4]
             info["classes"].append({"id": int(cid), "name": name.replace("_", " "),
                                     "color": [int(hexcol[i:i + 2], 16) for i in (1, 3, 5)]})
-        elif line.startswith("element vertex"):
-            n = int(parts[2])
-    if "format binary_little_endian" not in "\n".join(head):
-        raise InputError(f"{path} is not a binary little-endian PLY", "give a cloud written by reeffield map")
-    offset = end + len(b"end_header\n")
-    if size - offset < n * VERTEX.itemsize:
+        elif parts[:1] == ["format"] and len(parts) > 1:
+            info["format"] = _FORMATS.get(parts[1])
+        elif parts[:1] == ["element"] and len(parts) > 2:
+            if element is None and parts[1] != "vertex":
+                raise InputError(f"{path} stores {parts[1]} records before its points",
+                                 "save the cloud alone (points only) as PLY")
+            element = parts[1]
+            if element == "vertex":
+                n = int(parts[2])
+        elif parts[:1] == ["property"] and element == "vertex":
+            if parts[1] == "list" or parts[1] not in _PLY_TYPES or len(parts) != 3:
+                raise InputError(f"{path}: cannot read the point property '{' '.join(parts[1:])}'",
+                                 "save the cloud as a plain PLY point cloud")
+            fields.append((parts[2], _PLY_TYPES[parts[1]]))
+    if info["format"] is None:
+        raise InputError(f"{path} is a PLY of an unknown format", "save it as binary or ASCII PLY")
+    names = {name for name, _ in fields}
+    if not {"x", "y", "z"} <= names:
+        raise InputError(f"{path} has no x, y, z point coordinates", "give a cloud written by reeffield map")
+    if _class_field(names) is None:
+        raise InputError(f"{path} has no class field (scalar_class)",
+                         "give a cloud written by reeffield map, or keep its scalar fields when saving it elsewhere")
+    order = "<" if info["format"] == "ascii" else info["format"]
+    info["dtype"] = np.dtype([(name, order + t) for name, t in fields])
+    if info["format"] != "ascii" and size - offset < n * info["dtype"].itemsize:
         raise InputError(f"{path} is truncated ({size - offset} bytes for {n} points)", "write the cloud again")
     return offset, n, info
 
 
+def _class_field(names) -> str | None:
+    """The name of the class property: reeffield's ``scalar_class``, or ``class`` as some programs
+    save a scalar field back."""
+    for name in ("scalar_class", "class", "scalar_Class", "Class"):
+        if name in names:
+            return name
+    return None
+
+
+def _as_vertex(raw: np.ndarray, path: Path) -> np.ndarray:
+    """Records of any readable layout -> VERTEX records (colour 128 grey and confidence 1 where the
+    file has none; a class stored as float must be a whole number 0-255)."""
+    if raw.dtype == VERTEX:
+        return raw
+    names = raw.dtype.names
+    v = np.empty(len(raw), VERTEX)
+    for k in ("x", "y", "z"):
+        v[k] = raw[k]
+    for k in ("red", "green", "blue"):
+        v[k] = raw[k] if k in names else 128
+    cls = np.asarray(raw[_class_field(names)], np.float64)
+    if len(cls) and (np.any(cls != np.round(cls)) or cls.min() < 0 or cls.max() > 255):
+        raise InputError(f"{path}: its class field holds values that are not class ids (0-255)",
+                         "give a cloud written by reeffield map, with its scalar_class field unchanged")
+    v["scalar_class"] = cls
+    v["scalar_confidence"] = raw["scalar_confidence"] if "scalar_confidence" in names else 1.0
+    return v
+
+
+def _read_records(f, info: dict, count: int) -> np.ndarray:
+    if info["format"] != "ascii":
+        raw = np.fromfile(f, info["dtype"], count=count)
+    else:
+        lines = [f.readline() for _ in range(count)]
+        if not lines or not lines[-1].strip():
+            raise InputError(f"{f.name} is truncated (fewer points than its header says)", "write the cloud again")
+        values = np.loadtxt(lines, dtype=np.float64, ndmin=2)
+        if values.shape[1] != len(info["dtype"].names):
+            raise InputError(f"{f.name}: a point has {values.shape[1]} values, the header names "
+                             f"{len(info['dtype'].names)}", "write the cloud again")
+        raw = np.empty(len(values), info["dtype"])
+        for i, name in enumerate(info["dtype"].names):
+            raw[name] = values[:, i]
+    if len(raw) < count:
+        raise InputError(f"{f.name} is truncated ({len(raw)} of {count} points)", "write the cloud again")
+    return raw
+
+
 def read_ply(path: str | Path) -> tuple[np.ndarray, dict]:
-    """Read a reeffield PLY -> (vertex records with VERTEX fields, header info: units, classes)."""
+    """Read a PLY point cloud -> (vertex records with VERTEX fields, header info: units, classes)."""
     offset, n, info = read_header(path)
-    return np.fromfile(path, VERTEX, count=n, offset=offset), info
+    with open(path, "rb") as f:
+        f.seek(offset)
+        return _as_vertex(_read_records(f, info, n), Path(path)), info
 
 
 def ply_chunks(path: str | Path, chunk: int = 1 << 20):
-    """The vertex records of a reeffield PLY, ``chunk`` at a time (memory bounded by the chunk)."""
-    offset, n, _ = read_header(path)
+    """The vertex records (VERTEX fields) of a PLY point cloud, ``chunk`` at a time (memory
+    bounded by the chunk)."""
+    offset, n, info = read_header(path)
     with open(path, "rb") as f:
         f.seek(offset)
         for start in range(0, n, chunk):
-            yield np.fromfile(f, VERTEX, count=min(chunk, n - start))
+            yield _as_vertex(_read_records(f, info, min(chunk, n - start)), Path(path))
 
 
 def ply_points(path: str | Path, transform=None, chunk: int = 1 << 20):
