@@ -1,6 +1,7 @@
 """`reeffield map` at the resolutions a GoPro records: the same dive at 720p, 2.7K and 4K.
 
     python -m bench.resolution_bench          # writes bench/results/resolution.md
+    python -m bench.resolution_bench --native-4k   # also the same dive rendered at 4K (~13 min once)
 
 A 20 s camera-like synthetic dive (HERO10 lens, 1280x720, seed 3401) is scaled up by ffmpeg (bicubic,
 libx264 at GoPro's 100 Mbit/s) to 2704x1520 and 3840x2160: the same view and the same reef at more
@@ -10,7 +11,9 @@ Each is mapped with the balanced preset and `--markers 0.15`, and scored against
 segmentation net's patch as it was before 2026-12-18 (1920x1080, `export.set_patch` on a copy):
 nine tiles a frame instead of one. And the marker search at 4K, in the full frame against the
 frame scaled to 1920 pixels with its corners refined in the full frame (reeffield.scale.DETECT_SIDE):
-time a frame and the corners' distance to the truth's projected corners.
+time a frame and the corners' distance to the truth's projected corners. With ``--native-4k`` the
+same dive (seed and parameters) is also rendered at 3840x2160, with the detail an upscale lacks, and
+mapped both ways: whether tiles would see more there.
 
 Decoding is the floor at high resolution: FFmpeg's H.264 decoder on these two cores needs about
 1.6 CPU seconds a video second at 4K and 100 Mbit/s, half of what two cores have.
@@ -115,31 +118,38 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", type=Path, default=Path("bench/.cache"))
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--native-4k", action="store_true", help="also render the dive at 4K and map it both ways")
     args = ap.parse_args()
     if shutil.which("ffmpeg") is None:
         sys.exit("error: this benchmark needs ffmpeg (Debian: apt install ffmpeg)")
-    dive = make_dive(args.cache, "res3401", ["--seed", "3401", "--size", "1280x720", "--duration", "20", "--lens",
-                                             "hero10", "--gt-every", "3", "--altitude", "2.4", "--pitch", "-30"])
+    scene = ["--seed", "3401", "--duration", "20", "--lens", "hero10", "--altitude", "2.4", "--pitch", "-30"]
+    dive = make_dive(args.cache, "res3401", [*scene, "--size", "1280x720", "--gt-every", "3"])
+    # (video, its truth, its label in the table)
+    inputs = [(dive / "dive.mp4" if size == SIZES[0] else upscaled(dive, args.cache, size), dive, f"{size[0]}x{size[1]}")
+              for size in SIZES]
+    if args.native_4k:
+        # GT frames at 4K would take GBs; the cover, cloud and trajectory need none
+        native = make_dive(args.cache, "res3401_native4k", [*scene, "--size", "3840x2160", "--gt-every", "300"])
+        inputs.append((native / "dive.mp4", native, "3840x2160 rendered"))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         old = old_patch_model(Path(tmp))
-        for W, H in SIZES:
-            video = dive / "dive.mp4" if (W, H) == SIZES[0] else upscaled(dive, args.cache, (W, H))
+        for video, truth, name in inputs:
             variants = [("shipped", [])]
-            if (W, H) == SIZES[-1]:
+            if name.startswith("3840x2160"):
                 variants.append(("segment patch 1920x1080 (before 2026-12-18)", ["--segment-model", str(old)]))
             for label, extra in variants:
-                runs = [map_and_score(video, dive, extra) for _ in range(args.repeat)]
-                rows.append(((W, H), label, runs))
-                print(W, H, label, [f"{r['window'] / r['wall']:.2f}x" for r in runs], flush=True)
+                runs = [map_and_score(video, truth, extra) for _ in range(args.repeat)]
+                rows.append((name, label, runs))
+                print(name, label, [f"{r['window'] / r['wall']:.2f}x" for r in runs], flush=True)
         search = marker_search(upscaled(dive, args.cache, SIZES[-1]), dive, SIZES[-1][0] / SIZES[0][0])
     lines = ["| video | segmentation | real-time factor | " + " | ".join(STAGES) + " | worst major class | marker scale |",
              "|---|---|---|" + "---|" * len(STAGES) + "---|---|"]
-    for (W, H), label, runs in rows:
+    for name, label, runs in rows:
         window = runs[0]["window"]
         stage = {s: median([r["stages"].get(s, 0.0) for r in runs]) for s in STAGES}
         cls, err = runs[0]["worst"]
-        lines.append(f"| {W}x{H} | {label} | **{window / median([r['wall'] for r in runs]):.2f}x** | "
+        lines.append(f"| {name} | {label} | **{window / median([r['wall'] for r in runs]):.2f}x** | "
                      + " | ".join(f"{v:.1f} s" for v in stage.values())
                      + f" | {err:.2f} pp ({cls}) | {runs[0]['scale']:.4f} |")
     lines += ["", "Marker search in the 4K frames (every 12th frame, true corners projected with the true poses; "
@@ -151,8 +161,10 @@ def main() -> None:
             f"--threads 2 --markers {SIDE_M}` (balanced preset, shipped models); real-time factor = video seconds / "
             f"wall seconds of the whole command, median of {args.repeat}; stage columns: seconds of the main thread "
             "in each stage (decoding and segmentation run in threads of their own, so theirs is the time the main "
-            "thread waited for them). The larger videos are ffmpeg upscales at 100 Mbit/s.\n\n" + "\n".join(lines))
-    write_section("resolution", "`reeffield map` at 720p, 2.7K and 4K", "python -m bench.resolution_bench", body)
+            "thread waited for them). The larger videos are ffmpeg upscales at 100 Mbit/s"
+            + ("; \"rendered\": the same dive rendered at 4K (`--native-4k`)" if args.native_4k else "") + ".\n\n" + "\n".join(lines))
+    write_section("resolution", "`reeffield map` at 720p, 2.7K and 4K",
+                  "python -m bench.resolution_bench" + (" --native-4k" if args.native_4k else ""), body)
 
 
 if __name__ == "__main__":
