@@ -92,24 +92,19 @@ def marker_search(video: Path, dive: Path, up: float) -> dict:
     markers = {m["id"]: np.array(m["corners"]) for m in json.loads((dive / "gt/markers.json").read_text())["markers"]}
     det = scale.MarkerDetector(cam, cam)
     res = {name: {"errors": [], "seen": 0, "ms": []} for name in ("full frame", "scaled")}
-    keep = scale.DETECT_SIDE
-    try:
-        for f in Dive.open([video]).frames(step=12):  # on the GT frames (every 3rd)
-            Tinv = np.linalg.inv(truth["poses"][f.index])
-            gray = cv2.cvtColor(f.rgb, cv2.COLOR_RGB2GRAY)
-            for name, side in (("full frame", 10 ** 9), ("scaled", keep)):
-                scale.DETECT_SIDE = side
-                t = time.perf_counter()
-                corners, ids = det.detect(gray)
-                res[name]["ms"].append(1000 * (time.perf_counter() - t))
-                for c, i in zip(corners, [] if ids is None else ids.ravel()):
-                    X = markers[int(i)]
-                    uv = (cam.project(X @ Tinv[:3, :3].T + Tinv[:3, 3]) + 0.5) * up - 0.5
-                    d = np.linalg.norm(c.reshape(4, 2)[:, None] - uv[None], axis=2).min(1)
-                    res[name]["errors"] += list(d / up)
-                    res[name]["seen"] += 1
-    finally:
-        scale.DETECT_SIDE = keep
+    for f in Dive.open([video]).frames(step=12):  # on the GT frames (every 3rd)
+        Tinv = np.linalg.inv(truth["poses"][f.index])
+        gray = cv2.cvtColor(f.rgb, cv2.COLOR_RGB2GRAY)
+        for name, side in (("full frame", max(gray.shape)), ("scaled", scale.DETECT_SIDE)):
+            t = time.perf_counter()
+            corners, ids = det.detect(gray, side)
+            res[name]["ms"].append(1000 * (time.perf_counter() - t))
+            for c, i in zip(corners, [] if ids is None else ids.ravel()):
+                X = markers[int(i)]
+                uv = (cam.project(X @ Tinv[:3, :3].T + Tinv[:3, 3]) + 0.5) * up - 0.5
+                d = np.linalg.norm(c.reshape(4, 2)[:, None] - uv[None], axis=2).min(1)
+                res[name]["errors"] += list(d / up)
+                res[name]["seen"] += 1
     return {k: {"seen": v["seen"], "median": float(np.median(v["errors"])), "p90": float(np.percentile(v["errors"], 90)),
                 "ms": median(v["ms"])} for k, v in res.items()}
 

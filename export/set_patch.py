@@ -21,10 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from .onnx_export import set_metadata
 
 
 def _probs(path: Path, x: np.ndarray) -> np.ndarray:
@@ -46,12 +49,9 @@ def set_patch(path: Path, patch: tuple[int, int]) -> dict:
     W, H = meta["reeffield.input_size"]
     x = np.random.default_rng(0).integers(0, 255, (1, H, W, 3), dtype=np.uint8)
     before = _probs(path, x)
-    del model.metadata_props[:]
-    for k, v in meta.items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = k, json.dumps(v)
     tmp = path.with_suffix(".tmp.onnx")
-    onnx.save(model, str(tmp))
+    shutil.copyfile(path, tmp)
+    set_metadata(tmp, meta)
     if not np.array_equal(_probs(tmp, x), before):
         tmp.unlink()
         sys.exit("error: the rewritten graph does not give the same probabilities; nothing was changed")

@@ -71,14 +71,14 @@ class MarkerDetector:
         self.camera = camera
         self.model_camera = model_camera
 
-    def detect(self, gray: np.ndarray) -> tuple[list[np.ndarray], np.ndarray | None]:
+    def detect(self, gray: np.ndarray, side: int = DETECT_SIDE) -> tuple[list[np.ndarray], np.ndarray | None]:
         """Corners ((1, 4, 2) f4 each, full-frame pixels) and ids of the markers in a gray frame.
-        A frame larger than DETECT_SIDE is searched at that size, and the corners found there are
+        A frame whose longer side exceeds ``side`` is searched at that size, and the corners found there are
         refined again in the full frame: the search is what costs, the corners keep the full
         frame's precision (python -m bench.resolution_bench, a 4K upscale of a 720p dive: 50 ms a
         frame -> 18 ms, corner error against the truth's median 0.54 -> 0.51 px of the 720p
         original, 164 sightings instead of 171)."""
-        s = min(1.0, DETECT_SIDE / max(gray.shape))
+        s = min(1.0, side / max(gray.shape))
         if s >= 1.0:
             corners, ids, _ = self.detector.detectMarkers(gray)
             return corners, ids

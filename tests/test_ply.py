@@ -95,10 +95,11 @@ def test_a_cloud_without_what_cover_needs_gets_one_clear_error(tmp_path, fields,
         read_ply(path)
 
 
-def test_a_truncated_cloud_saved_again_is_refused(tmp_path):
+@pytest.mark.parametrize("cut_bytes", [500, 5])  # whole points missing; the last point cut mid-line
+def test_a_truncated_cloud_saved_again_is_refused(tmp_path, cut_bytes):
     for src in SAVED_AGAIN:
         data = src.read_bytes()
         cut = tmp_path / src.name
-        cut.write_bytes(data[: len(data) - 500])
+        cut.write_bytes(data[: len(data) - cut_bytes])
         with pytest.raises(InputError, match="truncated"):
             read_header(cut) if "ascii" not in src.name else read_ply(cut)

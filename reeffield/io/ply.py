@@ -243,7 +243,11 @@ def _read_records(f, info: dict, count: int) -> np.ndarray:
         lines = [f.readline() for _ in range(count)]
         if not lines or not lines[-1].strip():
             raise InputError(f"{f.name} is truncated (fewer points than its header says)", "write the cloud again")
-        values = np.loadtxt(lines, dtype=np.float64, ndmin=2)
+        try:
+            values = np.loadtxt(lines, dtype=np.float64, ndmin=2)
+        except ValueError:  # a line cut short, or a word where a number belongs
+            raise InputError(f"{f.name}: a point's values cannot be read (truncated or damaged)",
+                             "write the cloud again") from None
         if values.shape[1] != len(info["dtype"].names):
             raise InputError(f"{f.name}: a point has {values.shape[1]} values, the header names "
                              f"{len(info['dtype'].names)}", "write the cloud again")
