@@ -236,6 +236,12 @@ class SegNet(nn.Module):
 
     def __init__(self, n_classes: int, backbone: str = "light", dec_widths=(16, 32, 48, 64, 128), act: str = "relu"):
         super().__init__()
+        if backbone == "mobilenetv2":  # ImageNet-initialisable from a TFLite file (export.mobilenet)
+            from .mobilenet import MobileDecoder, MobileNetV2Encoder
+
+            self.encoder = MobileNetV2Encoder()
+            self.decoder = MobileDecoder(self.encoder.channels, n_classes)
+            return
         self.encoder = Encoder(backbone, 3)
         self.decoder = UNetDecoder(self.encoder.channels, n_classes, dec_widths, act)
 

@@ -169,7 +169,7 @@ def synth(
     marker_size: Annotated[float, typer.Option(help="Marker side (black square), metres.")] = 0.15,
     lens: Annotated[str, typer.Option(help="hero10 (HERO10 Linear in housing, radial distortion) or pinhole.")] = "hero10",
     gt_every: Annotated[int, typer.Option(help="Write depth and labels for every k-th frame.")] = 5,
-    codec: Annotated[str, typer.Option(help="h264 (needs ffmpeg) or mp4v.")] = "h264",
+    codec: Annotated[str, typer.Option(help="h264 (PyAV's libx264) or mp4v.")] = "h264",
     clean: Annotated[bool, typer.Option(help="No sensor noise, motion blur or caustics (for exact tests).")] = False,
     force: Annotated[bool, typer.Option(help="Replace DIR if it exists.")] = False,
 ) -> None:
@@ -306,61 +306,135 @@ def cover_cmd(
 
 @app.command("eval")
 def eval_cmd(
-    gt: Annotated[Path, typer.Option("--gt", help="A synthetic dive folder (reeffield synth) with gt/.")],
+    video: Annotated[Optional[Path], typer.Argument(help="With --points: the video the points were labelled on.")] = None,
+    gt: Annotated[Optional[Path], typer.Option("--gt", help="A synthetic dive folder (reeffield synth) with gt/.")] = None,
     cloud: Annotated[Optional[Path], typer.Option("--map", help="A map of that dive (reef.ply) to judge.")] = None,
     depth_model: Annotated[Optional[str], typer.Option(help="Also judge a depth/pose model on the GT frames.")] = None,
-    segment_model: Annotated[Optional[str], typer.Option(help="Also judge a segmentation model on the GT frames.")] = None,
+    segment_model: Annotated[Optional[str], typer.Option(help="Judge this segmentation model (with --points: "
+                                                                 "default the shipped one).")] = None,
+    points: Annotated[Optional[Path], typer.Option("--points", help="Point labels on real footage: "
+                      "frame,x,y,label[,confidence] on VIDEO's frames, or CoralNet's Name,Row,Column,Label with "
+                      "--images.")] = None,
+    images: Annotated[Optional[Path], typer.Option(help="With CoralNet points: the folder of the images.")] = None,
+    mapping: Annotated[Optional[Path], typer.Option(help="With --points: a label,target CSV renaming your labels to "
+                       "Coralscapes classes or groups (sand, live_coral, hard_other, water, tape, other, unsure).")] = None,
+    frames: Annotated[Optional[str], typer.Option(help="With --points: score only these frames (comma-separated), "
+                                                     "e.g. those not used to choose a model.")] = None,
+    preset_name: Annotated[str, typer.Option("--preset", help="With --points: segment as this preset maps.")] = "balanced",
+    camera: Annotated[str, typer.Option(help="With --points: camera profile or JSON of the footage.")] = "hero10-linear-housing",
+    overlay: Annotated[Optional[Path], typer.Option(help="With --points: write a PNG per frame here (points right/wrong "
+                                                        "beside the predicted labels).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing --overlay folder or --json file.")] = False,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write all numbers as JSON.")] = None,
     confusion: Annotated[Optional[Path], typer.Option(help="Write the confusion matrix as a PNG.")] = None,
 ) -> None:
     """Measure a map and/or models against ground truth: trajectory ATE/RPE, cloud-to-seabed
-    distance, corridor cover, marker distances (paper Table 1), segmentation (paper Table 2), depth."""
+    distance, corridor cover, marker distances (paper Table 1), segmentation (paper Table 2), depth;
+    or a segmentation model against point labels on real footage (--points)."""
     with user_errors():
         import json
 
         from .errors import InputError
-        from .evaluate import confusion_png, evaluate_depthpose, evaluate_map, evaluate_segmentation
 
-        if not (cloud or depth_model or segment_model):
-            raise InputError("nothing to evaluate", "give --map, --depth-model and/or --segment-model")
-        results = {}
-        if cloud:
-            r = results["map"] = evaluate_map(cloud, gt)
-            t = r["trajectory"]
-            typer.echo(f"trajectory: ATE {t['ate_rmse']:.3f} m = {t['ate_percent']:.2f}% of {t['path_length']:.1f} m, "
-                       f"RPE {t['rpe_trans']:.4f} m / {t['rpe_rot_deg']:.3f} deg per frame, Sim(3) scale {t['scale']:.4f}")
-            a = r["alignment"]
-            typer.echo(f"cloud: moved into the truth by the Sim(3) of the poses, centres and views (at "
-                       f"{a['viewing_distance_m']:.2f} m, the median true depth); the centres alone would turn it "
-                       f"{a['centres_alone_differ_deg']:.1f} deg")
-            c = r["cloud"]
-            typer.echo(f"cloud: {c['points']:,} points, distance to the true seabed median {100 * c['median_m']:.1f} cm, "
-                       f"90th percentile {100 * c['p90_m']:.1f} cm")
-            typer.echo(f"cover (corridor): max error {r['cover']['max_pp']:.2f} pp")
-            for name, e in sorted(r["cover"]["per_class_pp"].items(), key=lambda kv: -kv[1]):
-                typer.echo(f"  {name:32s} est {r['cover']['estimate'].get(name, 0):6.2f}%  "
-                           f"true {r['cover']['truth'].get(name, 0):6.2f}%  |err| {e:5.2f} pp")
-            if "markers" in r:
-                m = r["markers"]
-                typer.echo(f"markers: {m['pairs']} of {m.get('of_pairs', m['pairs'])} distances, "
-                           f"MARE {m['mare_percent']:.2f}% (paper: 7.84%)")
-        if segment_model:
-            s = results["segmentation"] = evaluate_segmentation(segment_model, [gt])
-            typer.echo(f"segmentation: pixel accuracy {100 * s['pixel_accuracy']:.1f}%, "
-                       f"mean class accuracy {100 * s['mean_class_accuracy']:.1f}%")
-            for name, acc in s["per_class"].items():
-                if acc is not None:
-                    typer.echo(f"  {name:32s} {100 * acc:5.1f}%  ({s['pixels'][name]:,} px)")
-            if confusion:
-                confusion_png(s["confusion"], s["classes"], confusion)
-        if depth_model:
-            d = results["depthpose"] = evaluate_depthpose(depth_model, [gt])
-            r = results["depthpose_refined"] = evaluate_depthpose(depth_model, [gt], refine=True)
-            typer.echo(f"depth: AbsRel {d['absrel']:.3f}, RMSE {d['rmse_m']:.3f} m, delta<1.25 {100 * d['delta1']:.1f}% "
-                       f"(median-scaled); trajectory ATE {d['ate_percent_mean']:.2f}% of path (network poses), "
-                       f"{r['ate_percent_mean']:.2f}% (refined)")
+        if json_out is not None and json_out.exists() and not force:
+            raise InputError(f"{json_out} already exists", "pass --force to overwrite it")
+        if points is not None:
+            results = _eval_points(points, video, images, mapping, frames, segment_model or "segment", preset_name,
+                                   camera, overlay, force)
+        elif gt is None:
+            raise InputError("nothing to evaluate", "give --gt DIVE (with --map, --depth-model and/or --segment-model), "
+                             "or --points POINTS.csv VIDEO")
+        else:
+            results = _eval_gt(gt, cloud, depth_model, segment_model, confusion)
         if json_out:
-            json_out.write_text(json.dumps(results, indent=2, default=float))
+            from .io.atomic import write_text_atomic
+
+            write_text_atomic(json_out, json.dumps(results, indent=2, default=float))
+
+
+def _eval_points(points, video, images, mapping, frames, model, preset_name, camera, overlay, force) -> dict:
+    from .config import preset
+    from .errors import InputError
+    from .io.atomic import atomic_dir
+    from .points import overlay_png, predict_points, read_mapping, read_points, report_lines, score
+
+    labelled = read_points(points, images)
+    if frames:
+        try:
+            keep = {int(v) for v in frames.split(",") if v.strip()}
+        except ValueError:
+            raise InputError(f"--frames {frames!r} is not a list of frame numbers", "give e.g. --frames 10,72,134") from None
+        labelled = [p for p in labelled if p.source in keep]
+        if not labelled:
+            raise InputError(f"no labelled point is on frames {sorted(keep)}", "check --frames against the CSV")
+    if video is None and images is None and isinstance(labelled[0].source, int):
+        raise InputError("--points on video frames needs the video", "give it: reeffield eval --points POINTS.csv VIDEO")
+    if overlay is not None and overlay.exists() and any(overlay.iterdir()) and not force:
+        raise InputError(f"{overlay} already exists and is not empty", "pass --force to replace it")
+    cfg = preset(preset_name)
+    with progress_bars() as progress:
+        scored, skipped, names, kept = predict_points(labelled, model, cfg.segment, camera, video, read_mapping(mapping),
+                                                      keep_frames=overlay is not None, progress=progress)
+    summary = score(scored, names, skipped).summary()
+    summary.update(model=model, preset=preset_name, points_file=str(points), video=str(video) if video else None,
+                   frames=sorted({s.point.source for s in scored}, key=str))
+    for line in report_lines(summary):
+        typer.echo(line)
+    if overlay is not None:
+        from .models import resolve
+
+        table = resolve(model, "segment").classes
+        with atomic_dir(overlay, force=force) as tmp:
+            for f in kept:
+                name = f"frame{f.source:06d}.png" if isinstance(f.source, int) else Path(f.source).stem + ".png"
+                overlay_png(f, table, tmp / name)
+        console.print(f"wrote {len(kept)} overlays in {overlay}", highlight=False)
+    return {"points": summary}
+
+
+def _eval_gt(gt, cloud, depth_model, segment_model, confusion) -> dict:
+    from .errors import InputError
+    from .evaluate import confusion_png, evaluate_depthpose, evaluate_map, evaluate_segmentation
+
+    if not (cloud or depth_model or segment_model):
+        raise InputError("nothing to evaluate", "give --map, --depth-model and/or --segment-model")
+    results = {}
+    if cloud:
+        r = results["map"] = evaluate_map(cloud, gt)
+        t = r["trajectory"]
+        typer.echo(f"trajectory: ATE {t['ate_rmse']:.3f} m = {t['ate_percent']:.2f}% of {t['path_length']:.1f} m, "
+                   f"RPE {t['rpe_trans']:.4f} m / {t['rpe_rot_deg']:.3f} deg per frame, Sim(3) scale {t['scale']:.4f}")
+        a = r["alignment"]
+        typer.echo(f"cloud: moved into the truth by the Sim(3) of the poses, centres and views (at "
+                   f"{a['viewing_distance_m']:.2f} m, the median true depth); the centres alone would turn it "
+                   f"{a['centres_alone_differ_deg']:.1f} deg")
+        c = r["cloud"]
+        typer.echo(f"cloud: {c['points']:,} points, distance to the true seabed median {100 * c['median_m']:.1f} cm, "
+                   f"90th percentile {100 * c['p90_m']:.1f} cm")
+        typer.echo(f"cover (corridor): max error {r['cover']['max_pp']:.2f} pp")
+        for name, e in sorted(r["cover"]["per_class_pp"].items(), key=lambda kv: -kv[1]):
+            typer.echo(f"  {name:32s} est {r['cover']['estimate'].get(name, 0):6.2f}%  "
+                       f"true {r['cover']['truth'].get(name, 0):6.2f}%  |err| {e:5.2f} pp")
+        if "markers" in r:
+            m = r["markers"]
+            typer.echo(f"markers: {m['pairs']} of {m.get('of_pairs', m['pairs'])} distances, "
+                       f"MARE {m['mare_percent']:.2f}% (paper: 7.84%)")
+    if segment_model:
+        s = results["segmentation"] = evaluate_segmentation(segment_model, [gt])
+        typer.echo(f"segmentation: pixel accuracy {100 * s['pixel_accuracy']:.1f}%, "
+                   f"mean class accuracy {100 * s['mean_class_accuracy']:.1f}%")
+        for name, acc in s["per_class"].items():
+            if acc is not None:
+                typer.echo(f"  {name:32s} {100 * acc:5.1f}%  ({s['pixels'][name]:,} px)")
+        if confusion:
+            confusion_png(s["confusion"], s["classes"], confusion)
+    if depth_model:
+        d = results["depthpose"] = evaluate_depthpose(depth_model, [gt])
+        r = results["depthpose_refined"] = evaluate_depthpose(depth_model, [gt], refine=True)
+        typer.echo(f"depth: AbsRel {d['absrel']:.3f}, RMSE {d['rmse_m']:.3f} m, delta<1.25 {100 * d['delta1']:.1f}% "
+                   f"(median-scaled); trajectory ATE {d['ate_percent_mean']:.2f}% of path (network poses), "
+                   f"{r['ate_percent_mean']:.2f}% (refined)")
+    return results
 
 
 @app.command()

@@ -3,7 +3,7 @@
 Output folder (written to a temporary sibling and renamed at the end, so a failed run leaves
 nothing half-written):
 
-    dive.mp4                 the video (H.264 through ffmpeg when present, else MPEG-4 Part 2)
+    dive.mp4                 the video (H.264 through PyAV's libx264, or MPEG-4 Part 2)
     scene.json               every parameter, the seed and the reeffield version
     gt/intrinsics.json       the camera at the video size (K, RADIAL distortion k1 k2)
     gt/trajectory.txt        TUM, T_world_cam, metres, seconds
@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-import subprocess
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -427,53 +425,69 @@ def _aruco_bits(ids: np.ndarray) -> np.ndarray:
 
 
 class VideoSink:
-    """Frames in, an MP4 out: ffmpeg/libx264 through a pipe (bit-exact flags, so the same frames give
-    the same file), or OpenCV's MPEG-4 writer."""
+    """Frames in, an MP4 out: H.264 through PyAV's own FFmpeg and libx264 (no system ffmpeg; bit-exact
+    flags and fixed threads, so the same frames give the same file), or OpenCV's MPEG-4 writer."""
 
     def __init__(self, path: Path, width: int, height: int, fps: float, codec: str, crf: int):
         self.path = path
-        self.proc = None
+        self.container = None
         self.writer = None
         if codec == "h264":
-            ffmpeg = shutil.which("ffmpeg")
-            if ffmpeg is None:
-                raise InputError("ffmpeg is not installed, so H.264 cannot be written",
-                                 "install ffmpeg (Debian: apt install ffmpeg) or pass --codec mp4v")
-            cmd = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
-                   "-s", f"{width}x{height}", "-r", f"{fps}", "-i", "-", "-c:v", "libx264", "-preset", "veryfast",
-                   "-crf", str(crf), "-pix_fmt", "yuv420p", "-threads", "2", "-fflags", "+bitexact",
-                   "-flags:v", "+bitexact", "-map_metadata", "-1", str(path)]
-            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+            import av
+            from fractions import Fraction
+
+            if "libx264" not in av.codecs_available:
+                raise InputError("this PyAV build has no libx264 encoder, so H.264 cannot be written",
+                                 "reinstall PyAV from its wheel (pip install --force-reinstall av) or pass --codec mp4v")
+            try:
+                self.container = av.open(str(path), "w", format="mp4", options={"fflags": "+bitexact"})
+            except OSError as e:
+                raise OutputError(f"cannot write {path}: {e.strerror or e}", "check the folder is writable") from None
+            rate = Fraction(fps).limit_denominator(1001)
+            stream = self.container.add_stream("libx264", rate=rate)
+            stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+            stream.options = {"crf": str(crf), "preset": "veryfast", "flags": "+bitexact"}
+            stream.codec_context.thread_count = 2
+            stream.codec_context.thread_type = "FRAME"
+            self.stream = stream
         else:
             self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
             if not self.writer.isOpened():
                 raise OutputError(f"OpenCV cannot open a video writer for {path}", "check the folder is writable")
 
     def write(self, rgb: np.ndarray) -> None:
-        if self.proc is not None:
-            try:
-                self.proc.stdin.write(rgb.tobytes())
-            except BrokenPipeError:
-                raise OutputError(f"ffmpeg stopped while writing {self.path}: {self._stderr()}",
-                                  "check free disk space") from None
+        if self.container is not None:
+            import av
+
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+            self._mux(self.stream.encode(frame))
         else:
             self.writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
-    def _stderr(self) -> str:
-        return self.proc.stderr.read().decode(errors="replace").strip().splitlines()[-1:] or ""
+    def _mux(self, packets) -> None:
+        try:
+            self.container.mux(packets)
+        except OSError as e:
+            raise OutputError(f"writing {self.path} failed: {e.strerror or e}", "check free disk space") from None
 
     def close(self) -> None:
-        if self.proc is not None:
-            self.proc.stdin.close()
-            if self.proc.wait() != 0:
-                raise OutputError(f"ffmpeg failed writing {self.path}: {self._stderr()}", "check free disk space")
+        if self.container is not None:
+            self._mux(self.stream.encode(None))
+            try:
+                self.container.close()
+            except OSError as e:
+                raise OutputError(f"writing {self.path} failed: {e.strerror or e}", "check free disk space") from None
+            self.container = None
         elif self.writer is not None:
             self.writer.release()
 
     def abort(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
+        if self.container is not None:
+            try:
+                self.container.close()
+            except Exception:  # the file is removed with its temporary folder
+                pass
+            self.container = None
         elif self.writer is not None:
             self.writer.release()
 
