@@ -172,8 +172,25 @@ class ScSfmWrapper(nn.Module):
         return depth, torch.stack(poses, 1)
 
 
+def load_checkpoint_safely(path: Path) -> dict:
+    """A third-party checkpoint's tensors, never its pickled objects: safetensors, or torch.load with
+    ``weights_only=True`` (a hostile .pth cannot run code). One SystemExit line when it holds more
+    than tensors and plain containers."""
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle.UnpicklingError and friends: what weights_only refuses
+        raise SystemExit(f"{path}: not a plain weights checkpoint ({str(e).splitlines()[0][:120]}); "
+                         "reeffield never unpickles arbitrary objects: save its state_dict, or convert to "
+                         "safetensors") from None
+
+
 def _load_state(path: Path) -> dict:
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_checkpoint_safely(path)
     state = state.get("state_dict", state)
     # the release wraps whole torchvision ResNets: their classifier is never used
     return {k: v for k, v in state.items() if ".fc." not in k}
@@ -224,6 +241,25 @@ class SegformerWrapper(nn.Module):
         from .onnx_export import channel_softmax
 
         return channel_softmax(logits)
+
+
+# The published Coralscapes SegFormer (EPFL-ECEO/segformer-b2-finetuned-coralscapes-1024-1024, its model
+# card): a MiT-B2 encoder, the all-MLP decoder of width 768, 40 outputs (Coralscapes ids 0-39, 0 =
+# unlabeled), trained and run on 1024x1024 crops with ImageNet normalisation.
+CORALSCAPES_SEGFORMER = {"checkpoint": "EPFL-ECEO/segformer-b2-finetuned-coralscapes-1024-1024", "encoder": "MiT-B2",
+                         "num_labels": 40, "input_size": (1024, 1024)}
+
+
+def coralscapes_segformer_config():
+    """transformers' SegformerConfig of exactly that architecture (MiT-B2 + 768-wide decoder)."""
+    from transformers import SegformerConfig
+
+    table = coralscapes_table()
+    return SegformerConfig(num_channels=3, num_encoder_blocks=4, depths=[3, 4, 6, 3], sr_ratios=[8, 4, 2, 1],
+                           hidden_sizes=[64, 128, 320, 512], patch_sizes=[7, 3, 3, 3], strides=[4, 2, 2, 2],
+                           num_attention_heads=[1, 2, 5, 8], mlp_ratios=[4, 4, 4, 4], decoder_hidden_size=768,
+                           num_labels=CORALSCAPES_SEGFORMER["num_labels"],
+                           id2label={e["id"]: e["name"] for e in table}, label2id={e["name"]: e["id"] for e in table})
 
 
 def coralscapes_table() -> list[dict]:

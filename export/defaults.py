@@ -158,7 +158,7 @@ _SAVE_TORCH = """
 import pathlib, torch
 pathlib.Path("models/torch").mkdir(exist_ok=True)
 for name, run in (("depthpose", "depthpose"), ("segment", "segment_cam")):
-    s = torch.load(f"runs/{run}/best.pt", map_location="cpu", weights_only=False)
+    s = torch.load(f"runs/{run}/best.pt", map_location="cpu", weights_only=True)
     torch.save({"model": s["model"], "meta": s["meta"], "step": s["step"], "val": s.get("val", {})},
                f"models/torch/{name}.pt")
 """

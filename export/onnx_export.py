@@ -90,12 +90,26 @@ def depthpose_metadata(meta: dict, K: np.ndarray, trained_on: str) -> dict:
             "reeffield.depth_units": "relative"}
 
 
+def describe_training(sources: list[str]) -> str:
+    """The ``reeffield.trained_on`` text: the synthetic dives by seed, then any other sources (a
+    real video used unlabelled, point labels) as the training script named them."""
+    dives = [s for s in sources if s.startswith("dive")]
+    other = [s for s in sources if not s.startswith("dive")]
+    text = "synthetic reef dives (reeffield synth, seeds " + ", ".join(dives) + ")" if dives else ""
+    return "; ".join([t for t in (text, *other) if t])
+
+
 def segment_metadata(meta: dict, trained_on: str, patch, overlap: float) -> dict:
     W, H = meta["size"]
     table = C.CORALSCAPES.subset(meta["class_ids"])
-    return {"reeffield.kind": "segment", "reeffield.schema": SCHEMA, "reeffield.input_size": [W, H],
-            "reeffield.license": LICENSE, "reeffield.trained_on": trained_on, "reeffield.classes": table.to_metadata(),
-            "reeffield.patch": list(patch), "reeffield.overlap": overlap}
+    out = {"reeffield.kind": "segment", "reeffield.schema": SCHEMA, "reeffield.input_size": [W, H],
+           "reeffield.license": LICENSE, "reeffield.trained_on": trained_on, "reeffield.classes": table.to_metadata(),
+           "reeffield.patch": list(patch), "reeffield.overlap": overlap,
+           # what footage it learnt from: the map warns when a synthetic-only net meets real video
+           "reeffield.domain": meta.get("domain", "synthetic")}
+    if meta.get("imagenet_init"):
+        out["reeffield.init"] = meta["imagenet_init"]  # where the encoder's starting weights came from
+    return out
 
 
 def ort_session(path: Path, threads: int = 2):
@@ -192,7 +206,7 @@ def update_manifest(manifest: Path, name: str, entry: dict) -> None:
 
 
 def load_checkpoint(kind: str, path: Path):
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = torch.load(path, map_location="cpu", weights_only=True)
     meta = state["meta"]
     if kind == "depthpose":
         net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"))
@@ -237,7 +251,7 @@ def main(argv=None) -> None:
         meta = {**meta, "size": [W, H], "training_size": meta["size"]}
     W, H = meta["size"]
     clips = [load_synth_dive(Path(d), (W, H), args.cache) for d in args.calib]
-    trained_on = "synthetic reef dives (reeffield synth, seeds " + ", ".join(meta.get("trained_on", [])) + ")"
+    trained_on = describe_training(meta.get("trained_on", []))
     if args.kind == "depthpose":
         N = meta["window"]
         wrapper = DepthPoseWrapper(net)

@@ -28,7 +28,7 @@ from .training import parse_size
 
 def size_scores(checkpoint: Path, dives: list[Path], sizes: list[tuple[int, int]], every: int = 2) -> dict:
     """{(W, H): SegmentationScores} for one checkpoint over the GT frames of ``dives``."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
     meta = state["meta"]
     ids = meta["class_ids"]
     net = SegNet(len(ids), meta["backbone"], act=meta.get("act", "relu"))

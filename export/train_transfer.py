@@ -262,6 +262,7 @@ def main(argv=None) -> None:
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "class_ids": SYNTH_CLASSES, "size": list(size), "backbone": "mobilenetv2", "act": "relu",
             "imagenet_init": init, "frozen_blocks": FROZEN_BLOCKS,
+            "domain": "synthetic+real" if args.real else "synthetic",
             "trained_on": [Path(d).name for d in args.dives] + [f"{Path(v).name} (unlabelled: style"
                                                                  f"{', self-training' if rounds else ''})"
                                                                  for v in args.real]}

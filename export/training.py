@@ -39,7 +39,7 @@ def load_init(net: torch.nn.Module, path: Path, meta: dict) -> None:
     """Load a checkpoint's weights into ``net`` for fine-tuning, and note in ``meta`` (the new run's)
     where they came from: ``init`` (path, step, its training data) and the union of both runs'
     ``trained_on``. Refuses (SystemExit, one line) a checkpoint of another architecture or class count."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = torch.load(path, map_location="cpu", weights_only=True)
     weights = state.get("model", state)
     try:
         net.load_state_dict(weights)
@@ -66,7 +66,7 @@ class Run:
         self.best = -math.inf if higher_is_better else math.inf
         ckpt = self.out / "last.pt"
         if ckpt.exists():
-            state = torch.load(ckpt, map_location="cpu", weights_only=False)
+            state = torch.load(ckpt, map_location="cpu", weights_only=True)
             net.load_state_dict(state["model"])
             opt.load_state_dict(state["optim"])
             self.step, self.best = state["step"], state["best"]

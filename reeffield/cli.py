@@ -241,6 +241,13 @@ def map_(
         r = result.record
         console.print(f"wrote {result.paths['ply']} ({r['points']:,} points, {r['units']}), "
                       f"{r['frames']['with_pose']} poses, {r['realtime_factor']:.2f}x real time", highlight=False)
+        for kind, m in r["models"].items():
+            console.print(f"{kind} model: {Path(m['path']).stem} ({m['domain']} footage) — {_clip(m['trained_on'], 110)}",
+                          highlight=False)
+        top = sorted(r["cover"], key=lambda c: -c["percent"])[:6]
+        if top:
+            console.print("cover: " + ", ".join(f"{c['name']} {c['percent']:.1f}%" for c in top if c["percent"] > 0),
+                          highlight=False)
         for w in r["warnings"]:
             console.print(f"[yellow]warning:[/] {w}", highlight=False)
 
@@ -377,7 +384,7 @@ def _eval_points(points, video, images, mapping, frames, model, preset_name, cam
                                                       keep_frames=overlay is not None, progress=progress)
     summary = score(scored, names, skipped).summary()
     summary.update(model=model, preset=preset_name, points_file=str(points), video=str(video) if video else None,
-                   frames=sorted({s.point.source for s in scored}, key=str))
+                   frames=sorted({s.point.source for s in scored}, key=lambda v: (isinstance(v, str), v)))
     for line in report_lines(summary):
         typer.echo(line)
     if overlay is not None:
@@ -437,29 +444,63 @@ def _eval_gt(gt, cloud, depth_model, segment_model, confusion) -> dict:
     return results
 
 
-@app.command()
-def models() -> None:
-    """List installed models: kind, classes, size, sha256 check, and the available providers."""
+models_app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, invoke_without_command=True,
+                         help="Installed models (shipped and added); `models add FILE.onnx` installs one.")
+app.add_typer(models_app, name="models")
+
+
+@models_app.callback()
+def models(ctx: typer.Context) -> None:
+    """List installed models: name, kind, input, classes, what they were trained on, sha256 check,
+    and the available providers."""
+    if ctx.invoked_subcommand is not None:
+        return
     with user_errors():
         from rich.table import Table
 
-        from .models import available_providers, models_dir, read_manifest, resolve
+        from .models import available_providers, models_dir, read_manifest, resolve, user_models_dir
 
         manifest = read_manifest()
-        table = Table(title=f"models in {models_dir()}")
-        for col in ("name", "kind", "input", "classes / window", "MB", "sha256"):
-            table.add_column(col)
+        table = Table(title=f"models in {models_dir()} and {user_models_dir()}")
+        for col in ("name", "kind", "input", "classes / window", "trained on", "licence", "MB", "sha256"):
+            table.add_column(col, no_wrap=col in ("name", "kind", "sha256"))
         for name, entry in sorted(manifest["models"].items()):
             try:
                 info = resolve(name)
                 detail = (f"{len(info.classes)} classes" if info.kind == "segment" else f"window {info.window}, "
                           f"{info.depth_units}")
                 table.add_row(name, info.kind, "x".join(map(str, info.input_size)), detail,
-                              f"{info.path.stat().st_size / 1e6:.1f}", "[green]ok[/]")
+                              f"{info.domain}: {_clip(info.trained_on, 60)}",
+                              str(info.metadata.get("reeffield.license", "")), f"{info.path.stat().st_size / 1e6:.1f}",
+                              "[green]ok[/]")
             except ReeffieldError as e:
-                table.add_row(name, entry.get("kind", "?"), "", "", "", f"[red]{e.message}[/]")
+                table.add_row(name, entry.get("kind", "?"), "", "", "", "", "", f"[red]{e.message}[/]")
         Console().print(table)
         typer.echo("providers: " + ", ".join(available_providers()))
+
+
+@models_app.command("add")
+def models_add(
+    file: Annotated[Path, typer.Argument(help="An ONNX model that honours reeffield's contract "
+                                              "(python -m export.convert writes one).")],
+    name: Annotated[Optional[str], typer.Option(help="Name to use it by (default: the file's stem).")] = None,
+    force: Annotated[bool, typer.Option(help="Replace an added model of that name.")] = False,
+) -> None:
+    """Install a converted model into your model folder (with its sha256, licence and class table),
+    so `--segment-model NAME` / `--depth-model NAME` find it."""
+    with user_errors():
+        from .models import add_model
+
+        e = add_model(file, name, force)
+        label = Path(e["file"]).stem
+        extra = f", {len(e['classes'])} classes" if "classes" in e else ""
+        console.print(f"added {label} ({e['kind']}{extra}, licence {e['license']}, sha256 {e['sha256'][:12]}…) "
+                      f"to {e['folder']}; use it with --{'segment' if e['kind'] == 'segment' else 'depth'}-model {label}",
+                      highlight=False)
+
+
+def _clip(text: str, n: int) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
 
 
 @app.command()

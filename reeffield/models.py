@@ -42,6 +42,17 @@ def models_dir() -> Path:
         return Path(__file__).resolve().parents[1] / "models"
 
 
+def user_models_dir() -> Path:
+    """Where ``reeffield models add`` installs models: $REEFFIELD_USER_MODELS, else
+    $XDG_DATA_HOME/reeffield/models (~/.local/share/reeffield/models). Its manifest is read after
+    the shipped one; a name in both is the shipped model."""
+    env = os.environ.get("REEFFIELD_USER_MODELS")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "reeffield" / "models"
+
+
 def sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -51,7 +62,18 @@ def sha256(path: Path) -> str:
 
 
 def read_manifest(folder: Path | None = None) -> dict:
-    folder = folder or models_dir()
+    """One folder's manifest; without ``folder``, the shipped (or $REEFFIELD_MODELS) models and the
+    user's added ones together, each entry with ``folder`` set to where its file lives."""
+    if folder is None:
+        merged = {"schema": 1, "models": {}}
+        for f in (user_models_dir(), models_dir()):  # the shipped names win
+            for name, e in _read_manifest(f)["models"].items():
+                merged["models"][name] = {**e, "folder": str(f)}
+        return merged
+    return _read_manifest(folder)
+
+
+def _read_manifest(folder: Path) -> dict:
     path = folder / "manifest.json"
     if not path.exists():
         return {"schema": 1, "models": {}}
@@ -91,6 +113,26 @@ class ModelInfo:
     @property
     def depth_units(self) -> str:
         return self.metadata.get("reeffield.depth_units", "relative")
+
+    @property
+    def trained_on(self) -> str:
+        return str(self.metadata.get("reeffield.trained_on", "not stated"))
+
+    @property
+    def domain(self) -> str:
+        """What footage the model learnt from: ``synthetic``, ``real`` or ``synthetic+real`` (the
+        optional ``reeffield.domain`` key; for a model without it, read from ``trained_on``)."""
+        given = self.metadata.get("reeffield.domain")
+        if given in ("synthetic", "real", "synthetic+real"):
+            return given
+        text = self.trained_on.lower()
+        synthetic = "synthetic" in text or "reeffield synth" in text
+        real = any(w in text for w in ("real", "coralscapes", "kitti", "video", "point labels"))
+        return "synthetic+real" if synthetic and real else ("synthetic" if synthetic else "real")
+
+    @property
+    def name(self) -> str:
+        return self.path.stem
 
 
 def _graph_io(path: Path):
@@ -190,16 +232,16 @@ def resolve(name_or_path: str, kind: str | None = None) -> ModelInfo:
             raise ModelError(f"model file not found: {path}", "check the path")
         # a file that sits in the models folder is checked against its manifest entry too
         for e in manifest["models"].values():
-            if e.get("file") == path.name and path.parent.resolve() == models_dir().resolve():
+            if e.get("file") == path.name and path.parent.resolve() == Path(e["folder"]).resolve():
                 entry = e
     else:
         entry = manifest["models"].get(name_or_path)
         if entry is None:
             known = ", ".join(sorted(manifest["models"])) or "none installed"
             raise ModelError(f"no model named '{name_or_path}'", f"installed models: {known}; or give a .onnx path")
-        path = models_dir() / entry["file"]
+        path = Path(entry["folder"]) / entry["file"]
         if not path.exists():
-            raise ModelError(f"model file {path} is missing", "reinstall reeffield")
+            raise ModelError(f"model file {path} is missing", "reinstall reeffield (or add the model again)")
     digest = sha256(path)
     if entry and entry.get("sha256") != digest:
         raise ModelError(f"{path.name} fails its sha256 check (the file differs from the one shipped)",
@@ -240,3 +282,53 @@ def create_session(info: ModelInfo, device: str = "auto", threads: int | None = 
                       f"(onnxruntime providers: {', '.join(have)}); install onnxruntime-gpu instead of onnxruntime",
                       RuntimeWarning, stacklevel=2)
     return sess
+
+
+def add_model(source: Path, name: str | None = None, force: bool = False, folder: Path | None = None) -> dict:
+    """Install an ONNX model that honours the contract into the user's model folder: the file
+    copied beside its manifest entry (sha256, bytes, kind, the contract's metadata with its licence
+    and class table, where it came from). Returns the entry. Refuses a name already taken (by a
+    shipped model always, by an added one without ``force``)."""
+    import shutil
+    import tempfile
+
+    source = Path(source)
+    if not source.is_file():
+        raise ModelError(f"model file not found: {source}", "give the .onnx file written by python -m export.convert")
+    meta, inputs, outputs = _graph_io(source)
+    kind = check_contract(source, meta, inputs, outputs, None)
+    name = name or source.stem
+    if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
+        raise ModelError(f"model name '{name}' has characters other than letters, digits, '-', '_' and '.'",
+                         "give --name with a plain name")
+    folder = Path(folder or user_models_dir())
+    if name in _read_manifest(models_dir())["models"]:
+        raise ModelError(f"'{name}' is the name of a shipped model", "give the added model another --name")
+    manifest = _read_manifest(folder)
+    if name in manifest["models"] and not force:
+        raise ModelError(f"a model named '{name}' is already added ({folder})", "pass --force to replace it, or --name")
+    tmp = None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".partial", dir=folder)
+        os.close(fd)
+        shutil.copyfile(source, tmp)
+        digest = sha256(Path(tmp))
+        entry = {"file": f"{name}.onnx", "sha256": digest, "bytes": Path(tmp).stat().st_size, "kind": kind,
+                 "contract": {k: meta[k] for k in (*REQUIRED_KEYS, *KIND_KEYS[kind]) if k in meta},
+                 "license": meta["reeffield.license"], "trained_on": meta["reeffield.trained_on"],
+                 "added_from": str(source.resolve())}
+        if kind == "segment":
+            entry["classes"] = meta["reeffield.classes"]
+        manifest["models"][name] = entry
+        os.replace(tmp, folder / entry["file"])
+        mtmp = folder / ".manifest.json.partial"
+        mtmp.write_text(json.dumps(manifest, indent=2) + "\n")
+        os.replace(mtmp, folder / "manifest.json")
+    except OSError as e:
+        raise ModelError(f"cannot install into {folder} ({e.strerror or e})",
+                         "set REEFFIELD_USER_MODELS to a writable folder") from None
+    finally:
+        if tmp is not None and Path(tmp).exists():
+            Path(tmp).unlink()
+    return {**entry, "folder": str(folder)}

@@ -175,6 +175,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
              f"{depth_adapter.camera.width}x{depth_adapter.camera.height} pinhole")
     telemetry = read_telemetry([c.path for c in dive.chapters], [c.duration_s for c in dive.chapters])
     warnings_ += telemetry.warnings
+    warnings_ += domain_warnings(seg_info, telemetry)
     log.info("telemetry: %s", telemetry.summary())
     markers = MarkerDetector(camera, depth_adapter.camera) if cfg.scale.marker_size_m else None
     observations = MarkerObservations()
@@ -313,8 +314,9 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
                   "start_s": dive.start_s, "end_s": dive.end_s, "decoder": dive.stats.get("decoder"),
                   "frames_decoded": dive.stats.get("decoded"), "frames_passed": dive.stats.get("passed")},
         "config": cfg.to_dict(), "camera": camera.to_dict(), "model_camera": depth_adapter.camera.to_dict(),
-        "models": {"depthpose": {"path": str(dp_info.path), "sha256": dp_info.sha256},
-                   "segment": {"path": str(seg_info.path), "sha256": seg_info.sha256}},
+        "models": {kind: {"path": str(info.path), "sha256": info.sha256, "trained_on": info.trained_on,
+                          "domain": info.domain, "license": info.metadata.get("reeffield.license")}
+                   for kind, info in (("depthpose", dp_info), ("segment", seg_info))},
         "units": units, "voxel": volume.voxel * scale, "frame_step": step,
         "levelling": {"source": level.source, "spread_deg": level.spread_deg, "R": R.tolist(),
                       "view_elevation_deg": elevation},
@@ -338,11 +340,28 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
              "scale": f"{scale:.4g} ({scale_source or 'none'})", "ortho cell": f"{cell:.3g} {units}",
              "holes (cells)": int(holes.sum()),
              "wall time": f"{wall:.1f} s ({record['realtime_factor']:.2f}x real time)",
+             "segmentation model": f"{seg_info.name} ({seg_info.domain} footage): {seg_info.trained_on}",
+             "depth-pose model": f"{dp_info.name} ({dp_info.domain} footage): {dp_info.trained_on}",
              "reeffield": __version__}
     area_units = "m²" if metric else "model units²"
     ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))
     write_text_atomic(paths["report"], report_html(png.tobytes(), rows, classes, facts, warnings_, area_units))
     return RunResult(paths, record)
+
+
+def is_synthetic_video(telemetry) -> bool:
+    """A dive rendered by ``reeffield synth`` (its GPMF names the renderer)."""
+    return "reeffield synth" in (telemetry.camera or "")
+
+
+def domain_warnings(seg_info, telemetry) -> list[str]:
+    """A segmentation model that has only seen the synthetic world, run on a real video, is
+    unreliable there: say so where the user looks (terminal, report, run.json)."""
+    if seg_info.domain != "synthetic" or is_synthetic_video(telemetry):
+        return []
+    return [f"the segmentation model '{seg_info.name}' was trained on synthetic dives only: on real reef video its "
+            "classes, and so the cover, are unreliable; use a model trained on real footage (reeffield models add) or "
+            "adapt it to your site from point labels (python -m export.adapt)"]
 
 
 def network_threads(threads: int | None) -> int:

@@ -230,7 +230,7 @@ def score(scored: list[ScoredPoint], class_names: list[str], skipped: int = 0) -
         coarse[COARSE.index(s.target.coarse), COARSE.index(s.predicted_coarse)] += 1
         if s.target.fine in index:
             fine[index[s.target.fine], index[s.predicted]] += 1
-    return PointScores(coarse, fine, list(class_names), skipped, sorted({s.point.source for s in scored}, key=str))
+    return PointScores(coarse, fine, list(class_names), skipped, sorted({s.point.source for s in scored}, key=lambda v: (isinstance(v, str), v)))
 
 
 def rectified_pixels(camera, target, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
