@@ -1,0 +1,120 @@
+"""Site adaptation from sparse point labels: accuracy on held-out frames against the number of
+training points, and the minutes it takes on this CPU (issue 34, item 3).
+
+    python -m bench.adapt_curve            # -> bench/results/adapt_curve.md (and .json)
+
+The real clip's ten labelled frames are split into five folds of two frames (consecutive in time);
+for each fold the net is adapted (``export.adapt``, decoder only) on N points drawn at random from
+the other eight frames' usable points, exported to ONNX, and scored by ``reeffield eval``'s path
+on the fold's two frames. Each held-out point is scored once per N, so the pooled numbers cover all
+ten frames; N = 0 is the starting model. Needs ../shared/data/reef and torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export import adapt as A
+from reeffield import points as P
+from reeffield.config import preset
+from reeffield.models import resolve
+
+from .common import machine
+
+REEF = Path(__file__).resolve().parents[2] / "shared/data/reef"
+FRAMES = (10, 41, 72, 103, 134, 165, 196, 227, 258, 289)
+SIZES = (0, 25, 50, 100, 200)
+
+
+def fold_points(usable, test: set[int], n: int, seed: int):
+    train = [p for p in usable if p.source not in test]
+    return A.select_points(train, None, n, seed) if n else []
+
+
+def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    base = resolve(base_name, "segment")
+    names = [c.name for c in base.classes]
+    usable = [p for p in P.read_points(REEF / "demo_points.csv")
+              if (t := P.resolve_label(p.label, {})) is not None and t.coarse != P.UNSURE]
+    folds = [set(FRAMES[i:i + 2]) for i in range(0, len(FRAMES), 2)]
+    seg_cfg = preset("balanced").segment
+    rows = []
+    for n in SIZES:
+        scored, minutes, used = [], [], []
+        for k, test in enumerate(folds):
+            test_points = [p for p in usable if p.source in test]
+            model = base_name
+            with tempfile.TemporaryDirectory() as tmp:
+                if n:
+                    pts = fold_points(usable, test, n, seed + k)
+                    targets = {p.label: P.resolve_label(p.label, {}) for p in pts}
+                    net, _ = A.load_net(init)
+                    t0 = time.perf_counter()
+                    images, labelled, _ = A.prepare_frames(pts, base, "hero10-linear-housing", REEF / "demo_input.mp4")
+                    coords, masks = A.target_masks(labelled, targets, names)
+                    A.adapt(net, images, coords, masks, steps=steps, seed=seed, log=lambda e: None)
+                    minutes.append((time.perf_counter() - t0) / 60)
+                    used.append(sum(len(c) for c in coords))
+                    model = str(Path(tmp) / "site.onnx")
+                    A.export(net, base, Path(model), {"points": used[-1], "points_file": "demo_points.csv",
+                                                      "frames": sorted({p.source for p in pts})})
+                s, _, _, _ = P.predict_points(test_points, model, seg_cfg, "hero10-linear-housing",
+                                              REEF / "demo_input.mp4")
+                scored += s
+        summary = P.score(scored, names).summary()
+        sh = summary["sand_vs_hard"]
+        rows.append({"points": n, "points_used_per_fold": used, "scored": summary["points"],
+                     "sand_vs_hard": sh["accuracy"], "sand_recall": sh["sand_recall"], "hard_recall": sh["hard_recall"],
+                     "coarse": summary["coarse_accuracy"], "live_vs_other_hard": summary["live_vs_other_hard"]["accuracy"],
+                     "minutes_median": float(np.median(minutes)) if minutes else 0.0})
+        print(rows[-1], flush=True)
+    result = {"date": datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": f"{machine()}, {threads} threads",
+              "base": base_name, "base_sha256": base.sha256, "init": str(init), "steps": steps, "seed": seed,
+              "folds": [sorted(f) for f in folds], "rows": rows, "command": "python -m bench.adapt_curve "
+              f"--base {base_name} --init {init} --steps {steps}"}
+    write(result, out)
+    return result
+
+
+def write(result: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    lines = [f"# Site adaptation from point labels ({result['date']}, {result['machine']})", "",
+             f"`{result['command']}` — model `{result['base']}` ({result['base_sha256'][:12]}), decoder adapted "
+             f"{result['steps']} steps; five folds of two held-out frames of the real clip, each point scored once.", "",
+             "| training points | sand vs hard | sand recall | hard recall | coarse groups | live vs other hard (rough) "
+             "| minutes (median) |", "|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['points'] or 'none (the model as shipped)'} | {100 * r['sand_vs_hard']:.1f}% | "
+                     f"{100 * r['sand_recall']:.1f}% | {100 * r['hard_recall']:.1f}% | {100 * r['coarse']:.1f}% | "
+                     f"{100 * r['live_vs_other_hard']:.1f}% | {r['minutes_median']:.2f} |")
+    lines += ["", f"Held-out points scored per row: {result['rows'][0]['scored']}. Training points actually used per "
+              "fold (those inside the rectified view) are in the JSON beside this file."]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--base", default="segment")
+    ap.add_argument("--init", type=Path, default=Path("models/torch/segment.pt"))
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=Path("bench/results/adapt_curve.md"))
+    args = ap.parse_args(argv)
+    if not (REEF / "demo_points.csv").exists():
+        raise SystemExit(f"{REEF} is not here: the curve needs the real clip and its points")
+    run(args.base, args.init, args.steps, args.seed, args.out, args.threads)
+
+
+if __name__ == "__main__":
+    main()
