@@ -21,6 +21,7 @@ from pathlib import Path
 
 from .common import median, write_section
 
+PRESETS = "fast,balanced,paper"
 STAGES = ("decode", "depth_pose", "depth_sweep", "segmentation", "fusion", "levelling", "writing", "ortho")
 
 
@@ -32,12 +33,13 @@ def make_dive(cache: Path, name: str, args: list[str]) -> Path:
     return out
 
 
-def map_once(video: Path, preset: str, threads: int = 2) -> dict:
+def map_once(video: Path, preset: str, threads: int = 2, segment_model: str = "segment") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "reef.ply"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str(video), "--out", str(out), "--preset",
-                        preset, "--threads", str(threads)], check=True, capture_output=True)
+                        preset, "--threads", str(threads), "--segment-model", segment_model], check=True,
+                       capture_output=True)
         wall = time.perf_counter() - t0
         run = json.loads(out.with_suffix(".run.json").read_text())
     run["command_wall_s"] = wall
@@ -49,12 +51,19 @@ def realtime(args) -> None:
                                             "--gt-every", "300"])
     video = dive / "dive.mp4"
     rows = []
-    for preset in ("fast", "balanced", "paper"):
-        runs = [map_once(video, preset) for _ in range(args.repeat)]
-        window = runs[0]["video"]["window_s"]
-        walls = [r["command_wall_s"] for r in runs]
-        stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs]) for s in STAGES}
-        rows.append((preset, window, median(walls), stage, runs[0]))
+    models = args.segment_models.split(",")
+    for preset in args.presets.split(","):
+        # the models of one preset alternate run by run, so a noisy machine slows each alike
+        runs = {m: [] for m in models}
+        for _ in range(args.repeat):
+            for m in models:
+                runs[m].append(map_once(video, preset, segment_model=m))
+        for m in models:
+            window = runs[m][0]["video"]["window_s"]
+            walls = [r["command_wall_s"] for r in runs[m]]
+            stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs[m]]) for s in STAGES}
+            rows.append((preset if len(models) == 1 else f"{preset}, {Path(m).stem}", window, median(walls), stage,
+                         runs[m][0]))
     lines = ["| preset | depth fps | wall s (command) | real-time factor | " + " | ".join(STAGES) + " |",
              "|---|---|---|---|" + "---|" * len(STAGES)]
     for preset, window, wall, stage, run in rows:
@@ -67,7 +76,11 @@ def realtime(args) -> None:
             f"{args.repeat}. Per stage: video seconds per second spent in that stage (higher is faster); decoding and "
             "segmentation run in threads of their own, so theirs is the time the main thread waited for them.\n\n"
             + "\n".join(lines))
-    write_section("map", "`reeffield map` real-time factor per preset and stage", "python -m bench.map_bench", body)
+    if len(models) == 1 and models[0] == "segment" and args.presets == PRESETS:
+        write_section("map", "`reeffield map` real-time factor per preset and stage", "python -m bench.map_bench", body)
+    else:
+        write_section("map_models", "`reeffield map` with other segmentation models, side by side",
+                      f"python -m bench.map_bench --presets {args.presets} --segment-models {args.segment_models}", body)
 
 
 def scale(args) -> None:
@@ -90,6 +103,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=Path("bench/.cache"))
     ap.add_argument("--scale", action="store_true")
+    ap.add_argument("--presets", default=PRESETS, help="comma-separated presets to time")
+    ap.add_argument("--segment-models", default="segment",
+                    help="comma-separated segmentation models (names or .onnx), each timed on each preset, interleaved")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     scale(args) if args.scale else realtime(args)

@@ -461,6 +461,7 @@ def models(ctx: typer.Context) -> None:
         from .models import available_providers, models_dir, read_manifest, resolve, user_models_dir
 
         manifest = read_manifest()
+        refused: list[str] = []
         table = Table(title=f"models in {models_dir()} and {user_models_dir()}")
         for col in ("name", "kind", "input", "classes / window", "trained on", "licence", "MB", "sha256"):
             table.add_column(col, no_wrap=col in ("name", "kind", "sha256"))
@@ -474,8 +475,11 @@ def models(ctx: typer.Context) -> None:
                               str(info.metadata.get("reeffield.license", "")), f"{info.path.stat().st_size / 1e6:.1f}",
                               "[green]ok[/]")
             except ReeffieldError as e:
-                table.add_row(name, entry.get("kind", "?"), "", "", "", "", "", f"[red]{e.message}[/]")
+                table.add_row(name, entry.get("kind", "?"), "", "", "", "", "", "[red]refused[/]")
+                refused.append(f"{name}: {e.message}")
         Console().print(table)
+        for line in refused:
+            console.print(f"[red]{line}[/]", highlight=False, soft_wrap=True)
         typer.echo("providers: " + ", ".join(available_providers()))
 
 

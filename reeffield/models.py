@@ -1,9 +1,10 @@
 """Models: the manifest, sha256 checks, one ONNX session factory, and the contract check.
 
 A model is found by name in a manifest (``models/manifest.json`` shipped inside the package, or
-the folder in ``$REEFFIELD_MODELS``) or given as a path to an ``.onnx`` file. Before a session is
-made, the file's sha256 must match its manifest entry and the graph must honour the contract in
-DESIGN.md (names, ranks, dtypes, metadata); otherwise it is refused with one clear message.
+the folder in ``$REEFFIELD_MODELS``), in the user's folder (``reeffield models add``), or given as a
+path to an ``.onnx`` file. Before a session is made, the file's sha256 must match its manifest entry
+and the graph must honour the contract in docs/model-contract.md (names, ranks, dtypes, metadata);
+otherwise it is refused with one clear message.
 """
 
 from __future__ import annotations
@@ -158,7 +159,7 @@ def _graph_io(path: Path):
 
 def _refuse(path: Path, what: str) -> ModelError:
     return ModelError(f"{path.name} breaks the reeffield model contract: {what}",
-                      "export it with export/onnx_export.py (see DESIGN.md, 'ONNX model contract')")
+                      "export it with export/onnx_export.py (see docs/model-contract.md)")
 
 
 def _fits(shape: list, expected: list) -> bool:

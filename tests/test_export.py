@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shlex
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -19,7 +18,7 @@ from export.nets import DepthPoseNet, Encoder, SegNet, axis_angle_to_matrix, loa
 from export.onnx_export import (DepthPoseWrapper, SegmentWrapper, depthpose_metadata, export_graph,  # noqa: E402
                                 parity, segment_metadata, set_metadata)
 from reeffield.camera import Camera  # noqa: E402
-from reeffield.models import check_contract, resolve  # noqa: E402
+from reeffield.models import resolve  # noqa: E402
 
 torch.set_num_threads(2)
 
@@ -276,14 +275,13 @@ def test_segformer_converter(tmp_path):
 
 
 def test_training_scripts_run_checkpoint_and_resume(tmp_path, capsys):
-    import shutil
 
     from export import train_depthpose, train_segment
     from reeffield.synth import DiveSpec, write_dive
 
     dive = tmp_path / "dive"
     write_dive(DiveSpec(seed=2, width=192, height=128, duration_s=1.5, gt_every=3, lens="pinhole",
-                        codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
+                        codec="h264"), dive)
     common = ["--cache", str(tmp_path / "cache"), "--batch", "2", "--save-every", "2", "--threads", "2"]
     train_depthpose.main(["--dives", str(dive), "--val", str(dive), "--out", str(tmp_path / "dp"), "--window", "3",
                           "--size", "128x64", "--steps", "2", "--sup-depth", "1", "--rank-by", "absrel_scaled",
@@ -364,7 +362,6 @@ def test_distorted_dives_train_rectified_like_the_runtime_sees_them(tmp_path):
     """A HERO10-lens dive loads rectified: frames, labels and K as reeffield.evaluate.gt_frames
     gives them (the runtime's rectification), so the labels stay on their pixels; the cache returns
     the same arrays."""
-    import shutil
 
     from export.data import load_synth_dive
     from reeffield.evaluate import gt_frames
@@ -372,7 +369,7 @@ def test_distorted_dives_train_rectified_like_the_runtime_sees_them(tmp_path):
 
     dive = tmp_path / "dive"
     write_dive(DiveSpec(seed=4, width=256, height=144, duration_s=0.5, gt_every=3, lens="hero10",
-                        codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
+                        codec="h264"), dive)
     size = (128, 72)
     clip = load_synth_dive(dive, size, tmp_path / "cache")
     ref = list(gt_frames(dive, size))
@@ -392,14 +389,13 @@ def test_distorted_dives_train_rectified_like_the_runtime_sees_them(tmp_path):
 def test_seg_choice_scores_each_model_in_one_pass_and_flipped(tmp_path, capsys):
     """The model choice table: a row per model, zoom and pass, accuracies from the runtime's path;
     zoom 2 (tiles of half the frame's width and height) is another Segmenter, so another score."""
-    import shutil
 
     from export import seg_choice
     from reeffield.synth import DiveSpec, write_dive
 
     dive = tmp_path / "dive"
     write_dive(DiveSpec(seed=5, width=320, height=180, duration_s=0.2, gt_every=3, lens="hero10",
-                        codec="h264" if shutil.which("ffmpeg") else "mp4v"), dive)
+                        codec="h264"), dive)
     seg_choice.main(["segment", "--dives", str(dive), "--zooms", "1,2"])
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| segment")]
     cells = [[c.strip() for c in r.split("|")[2:6]] for r in rows]

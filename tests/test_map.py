@@ -177,14 +177,13 @@ def test_no_partial_outputs_after_a_failure(setup, tmp_path):
 def test_oblique_dives_are_warned_about_and_tiles_follow_the_zoom(setup, tmp_path, pitch, oblique):
     """A dive filmed less than 20 degrees down (levelled by its GRAV) gets the oblique-view warning;
     run.json records the camera's median elevation; --seg-zoom 3 cuts each keyframe into 3 x 3 tiles."""
-    import shutil
 
     from reeffield.synth import DiveSpec, write_dive
     from reeffield.synth.path import PathParams
 
     dive = tmp_path / "dive"
     write_dive(DiveSpec(seed=8, width=96, height=54, duration_s=1.0, gt_every=30, lens="pinhole",
-                        codec="h264" if shutil.which("ffmpeg") else "mp4v",
+                        codec="h264",
                         path=PathParams(pitch_deg=pitch, altitude_m=2.0, pitch_wobble_deg=0.0)), dive)
     common = ["map", str(dive / "dive.mp4"), "--camera", str(dive / "gt/intrinsics.json"), "--depth-model",
               str(setup["dp"]), "--segment-model", str(setup["seg"]), "--rate", "10", "--no-refine", "--no-flip"]

@@ -5,7 +5,6 @@ GT depth, GT poses and GT labels go through the same fusion, levelling, scaling 
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,7 @@ from reeffield.synth.path import PathParams
 from reeffield.telemetry import read_telemetry
 from reeffield.tsdf import Points
 
-CODEC = "h264" if shutil.which("ffmpeg") else "mp4v"
+CODEC = "h264"  # PyAV's own libx264: no system ffmpeg needed
 UNKNOWN_SCALE = 0.37  # what a network's "model units" might be worth in metres
 
 

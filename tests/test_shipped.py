@@ -13,7 +13,7 @@ from reeffield.cli import app
 from reeffield.models import read_manifest
 
 runner = CliRunner()
-CODEC = "h264" if shutil.which("ffmpeg") else "mp4v"
+CODEC = "h264"  # PyAV's own libx264: no system ffmpeg needed
 pytestmark = pytest.mark.skipif(not {"depthpose", "segment"} <= set(read_manifest()["models"]),
                                 reason="the default models are not installed")
 

@@ -6,7 +6,6 @@ import csv
 import hashlib
 import json
 import math
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from reeffield.synth import render as render_module
 from reeffield.synth.render import Optics, height_at
 
 CLEAN = Optics(turbidity=0.0, noise=0.0, caustics=0.0, motion_blur=False)
-CODEC = "h264" if shutil.which("ffmpeg") else "mp4v"
+CODEC = "h264"  # PyAV's own libx264: no system ffmpeg needed
 
 
 def tiny_spec(**kw) -> DiveSpec:

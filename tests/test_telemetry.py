@@ -15,7 +15,7 @@ from reeffield.telemetry import parse_klv, read_telemetry
 
 GOPRO = Path(__file__).resolve().parents[2] / "shared" / "data" / "gopro"
 needs_gopro = pytest.mark.skipif(not GOPRO.is_dir(), reason="../shared/data/gopro is not here")
-CODEC = "h264" if shutil.which("ffmpeg") else "mp4v"
+CODEC = "h264"  # PyAV's own libx264: no system ffmpeg needed
 
 
 @pytest.fixture(scope="module")
