@@ -4,7 +4,7 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [cam|cam3|grad|seg2|more|more2]  # rerun a fine-tune tried and not
+    python -m export.defaults tried [transfer|transfer-t2|cam|cam3|grad|seg2|more|more2]  # rerun one tried, not
                                         # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
@@ -36,6 +36,22 @@ SEGMENT = ("python -m export.train_segment --dives {train} --val {val} --out run
 SEGMENT_FT = ("python -m export.train_segment --dives {train_ft} --val {val_ft} --out runs/segment_cam "
               "--size 384x224 --backbone light --batch 8 --lr 5e-4 --steps 3000 --balance 0.5 --threads 2 "
               "--save-every 250 --init runs/segment/best.pt --minutes 80")
+# the transfer candidates of 2026-12-22 (docs/decisions.md, "Thirteenth session"), tried and not shipped: an
+# ImageNet MobileNetV2 encoder (Google's quantised TFLite, dequantised; lower half frozen) and a light decoder,
+# trained on the eight camera-like dives with the real clip's frames as unlabelled style (Fourier domain
+# adaptation) and underwater photometric augmentation; T2 adds two rounds of confident pseudo-labels on the real
+# frames. On the real clip's report frames T1 reads 75.4% of points right as sand or hard (the shipped net
+# 59.8%), on synthetic test dive 3001 83.3% / 65.9% pixel / mean class (the shipped net 89.0% / 82.5%)
+TFLITE = "../shared/data/pretrained/mobilenet_v2_1.0_224_quant.tflite"
+REAL_STYLE = "../shared/data/reef/demo_input.mp4"
+SEGMENT_TRANSFER_T1_TRIED = (
+    "python -m export.train_transfer --dives data/synth/train_camera/dive1100 data/synth/train_camera/dive1101 "
+    "data/synth/train_camera/dive1102 data/synth/train_camera/dive1103 data/synth/train_camera/dive1104 "
+    "data/synth/train_camera/dive1105 data/synth/train_camera/dive1106 data/synth/train_camera/dive1107 "
+    f"--real {REAL_STYLE} --tflite {TFLITE} --samples 3000 --steps 1200 --batch 12 --threads 1 --out runs/seg_t1")
+SEGMENT_TRANSFER_T2_TRIED = SEGMENT_TRANSFER_T1_TRIED.replace("--out runs/seg_t1", "--pseudo-rounds 2 --out runs/seg_t2")
+EXPORT_TRANSFER_TRIED = ("python -m export.onnx_export segment runs/seg_t1/best.pt --out runs/seg_t1/cand.onnx "
+                         "--patch 5312x2988 --overlap 0.1")
 # a depth-pose fine-tune on the camera-like dives, tried and not shipped (docs/decisions.md, "Tried again on
 # 2026-12-17"): its cover on the validation dives was worse (python -m export.defaults tried cam)
 DEPTHPOSE_CAM_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives {train_ft} "
@@ -92,7 +108,8 @@ DEPTHPOSE_MORE2_TRIED = ("python -m export.train_depthpose --init runs/depthpose
                          "--sup-depth 1 --sup-grad 2 --sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
 EXPORT_MORE2_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_more2/best.pt "
                       "--out runs/depthpose_more2/cand.onnx --calib data/synth/val/dive2000")
-TRIED = {"cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
+TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
+         "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
          "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED],
          "seg2": [RENDER_CAM2_TRIED, SEGMENT_CAM2_TRIED, EXPORT_SEG_CAM2_TRIED],
          "more": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED],

@@ -545,3 +545,15 @@ def test_set_patch_changes_the_metadata_only(tmp_path):
     entry = json.loads(manifest.read_text())["models"]["seg"]
     assert entry["sha256"] == sha256(g) and entry["contract"]["reeffield.patch"] == [5312, 2988]
     assert entry["metadata_command"].endswith("--patch 5312x2988 --manifest " + str(manifest) + " --name seg")
+
+
+def test_the_recorded_transfer_commands_still_parse():
+    """The transfer candidates tried on 2026-12-22 (export.train_transfer), as recorded."""
+    from export import defaults
+    from export.train_transfer import parser
+
+    for cmd in (defaults.SEGMENT_TRANSFER_T1_TRIED, defaults.SEGMENT_TRANSFER_T2_TRIED):
+        args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
+        assert len(args.dives) == 8 and args.steps == 1200 and args.samples == 3000 and args.real
+    assert "--pseudo-rounds 2" in defaults.SEGMENT_TRANSFER_T2_TRIED
+    assert "pseudo" not in defaults.SEGMENT_TRANSFER_T1_TRIED
