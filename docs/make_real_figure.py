@@ -2,7 +2,7 @@
 models side by side, the eye-labelled points on each (green ring: the model agrees with the label's
 group, red: not).
 
-    python docs/make_real_figure.py --before runs/segment_synthetic_only.onnx --after segment \\
+    python docs/make_real_figure.py --before segment --after runs/seg_t1/cand.onnx \\
         --frames 41,165 --out docs/real_before_after.png
 
 Frames 41 and 165 are report frames (docs/decisions.md, "Thirteenth session"): never used to choose
@@ -79,7 +79,7 @@ def main(argv=None) -> None:
             info, kept = results[tag]
             fr = kept[f]
             n_ok = sum(s.predicted_coarse == s.target.coarse for s, _, _ in fr.points)
-            name = "synthetic-only net (before)" if tag == "before" else "shipped net (after)"
+            name = "shipped net (synthetic only)" if tag == "before" else "transfer candidate T1"
             cells.append(panel(fr, info.classes, f"{name}: {n_ok} of {len(fr.points)} points agree", W))
             for i in np.unique(fr.labels):
                 c = info.classes.by_id(int(i))

@@ -243,8 +243,11 @@ class SegDataset(Dataset):
     model was trained without it)."""
 
     def __init__(self, size: tuple[int, int], class_ids: list[int], arrays=(), files=(), augment=True, seed=0,
-                 zoom_out: bool = False, scale_range: tuple[float, float] = (0.5, 1.4)):
+                 zoom_out: bool = False, scale_range: tuple[float, float] = (0.5, 1.4), restyle=None):
         self.size = size
+        # restyle(image (H, W, 3) u1 at the output size, rng) -> image: a look of another domain
+        # (export.train_transfer's Fourier style of real frames and underwater augmentation)
+        self.restyle = restyle
         self.zoom_out = zoom_out
         self.scale_range = scale_range
         self.lut = label_lut(class_ids)
@@ -301,6 +304,8 @@ class SegDataset(Dataset):
             img = colour_jitter(img[None], rng)[0]
         img = cv2.resize(np.ascontiguousarray(img), (W, H), interpolation=cv2.INTER_AREA)
         mask = cv2.resize(np.ascontiguousarray(mask), (W, H), interpolation=cv2.INTER_NEAREST)
+        if self.augment and self.restyle is not None:
+            img = self.restyle(img, rng)
         return {"image": torch.from_numpy(img), "target": torch.from_numpy(self.lut[mask].astype(np.int64))}
 
 

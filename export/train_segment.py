@@ -82,8 +82,32 @@ def parser() -> argparse.ArgumentParser:
                     help="range of the random crops' zoom, relative to the whole frame fitted to the input "
                          "(below 1: the whole frame, unless --zoom-out). A zoom z shows what the runtime's "
                          "tiles of 1/z of the frame show, if the source size has the pixels for it")
+    ap.add_argument("--real", nargs="*", default=[],
+                    help="real, unlabelled reef videos: their frames' low-frequency amplitude restyles the training "
+                         "crops (Fourier domain adaptation, export.train_transfer.fda), with underwater augmentation")
+    ap.add_argument("--real-camera", default="hero10-linear-housing")
+    ap.add_argument("--fda", type=float, default=0.7, help="probability of a Fourier style swap (with --real)")
+    ap.add_argument("--fda-beta", type=float, default=0.03)
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
     return ap
+
+
+def real_restyler(videos, size, camera: str, cache: Path, p: float, beta: float):
+    """restyle(img, rng) for SegDataset: a random real frame's Fourier style (probability ``p``), then
+    underwater augmentation."""
+    from reeffield.camera import profile
+
+    from .data import load_video
+    from .train_transfer import fda, underwater
+
+    styles = np.concatenate([load_video(Path(v), size, 6.0, cache, profile(camera)).frames for v in videos])
+
+    def restyle(img, rng):
+        if rng.random() < p:
+            img = fda(img, styles[rng.integers(len(styles))], rng.uniform(0.005, beta))
+        return underwater(img, rng)
+
+    return restyle, len(styles)
 
 
 def main(argv=None) -> None:
@@ -110,8 +134,12 @@ def main(argv=None) -> None:
         files += cityscapes_pairs(args.cityscapes)
     if args.images and args.masks:
         files += folder_pairs(args.images, args.masks)
+    restyle = None
+    if args.real:
+        restyle, n_styles = real_restyler(args.real, size, args.real_camera, args.cache, args.fda, args.fda_beta)
+        print(f"restyling with {n_styles} real frames", flush=True)
     train = SegDataset(size, class_ids, arrays, files, augment=True, seed=args.seed, zoom_out=args.zoom_out,
-                       scale_range=zoom)
+                       scale_range=zoom, restyle=restyle)
     if not len(train):
         ap.error("no training samples: give --dives, --cityscapes or --images/--masks")
     loader = DataLoader(train, batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)
@@ -133,7 +161,9 @@ def main(argv=None) -> None:
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "class_ids": class_ids, "size": list(size), "backbone": args.backbone, "act": "relu",
             "class_weights": None if weight is None else weight.tolist(),
-            "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])}
+            "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])
+            + [f"{Path(v).name} (unlabelled: style)" for v in args.real],
+            "domain": "synthetic+real" if args.real else "synthetic"}
     if args.init:
         load_init(net, args.init, meta)
     run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)
