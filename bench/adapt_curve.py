@@ -94,7 +94,7 @@ def write(result: dict, out: Path) -> None:
              "| training points | sand vs hard | sand recall | hard recall | coarse groups | live vs other hard (rough) "
              "| minutes (median) |", "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
-        lines.append(f"| {r['points'] or 'none (the model as shipped)'} | {100 * r['sand_vs_hard']:.1f}% | "
+        lines.append(f"| {r['points'] or 'none (the starting model)'} | {100 * r['sand_vs_hard']:.1f}% | "
                      f"{100 * r['sand_recall']:.1f}% | {100 * r['hard_recall']:.1f}% | {100 * r['coarse']:.1f}% | "
                      f"{100 * r['live_vs_other_hard']:.1f}% | {r['minutes_median']:.2f} |")
     lines += ["", f"Held-out points scored per row: {result['rows'][0]['scored']}. Training points actually used per "

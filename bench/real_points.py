@@ -1,0 +1,60 @@
+"""Segmentation nets on real reef footage: the real clip's eye-labelled points, scored through
+`reeffield map`'s own segmentation path, on the frames never used to choose a model (report) and on
+those that were (choose); docs/decisions.md, "Thirteenth session", fixed the split.
+
+    python -m bench.real_points                                   # the shipped net
+    python -m bench.real_points segment runs/seg_t1/cand.onnx     # side by side with candidates
+
+Writes bench/results/real_points.md. Needs ../shared/data/reef.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from reeffield import points as P
+from reeffield.config import preset
+from reeffield.models import resolve
+
+from .common import write_section
+
+REEF = Path(__file__).resolve().parents[2] / "shared/data/reef"
+SPLIT = {"report": (41, 103, 165, 227, 289), "choose": (10, 72, 134, 196, 258)}
+
+
+def score_model(model: str, frames) -> dict:
+    pts = [p for p in P.read_points(REEF / "demo_points.csv") if p.source in frames]
+    scored, skipped, names, _ = P.predict_points(pts, model, preset("balanced").segment, "hero10-linear-housing",
+                                                 REEF / "demo_input.mp4")
+    return P.score(scored, names, skipped).summary()
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("models", nargs="*", default=["segment"])
+    args = ap.parse_args(argv)
+    if not (REEF / "demo_points.csv").exists():
+        raise SystemExit(f"{REEF} is not here: this bench needs the real clip and its points")
+    lines = ["| model | sha256 | frames | points | sand vs hard | always 'hard' | sand recall | sand precision | "
+             "hard recall | live vs other hard (rough) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for model in args.models:
+        sha = resolve(model, "segment").sha256[:12]
+        for split, frames in SPLIT.items():
+            s = score_model(model, frames)
+            sh, lh = s["sand_vs_hard"], s["live_vs_other_hard"]
+            lines.append(f"| {model} | {sha} | {split} | {sh['points']} | **{100 * sh['accuracy']:.1f}%** | "
+                         f"{100 * sh['always_hard']:.1f}% | {100 * sh['sand_recall']:.1f}% | "
+                         f"{100 * sh['sand_precision']:.1f}% | {100 * sh['hard_recall']:.1f}% | "
+                         f"{100 * lh['accuracy']:.1f}% |")
+    body = ("The real Red Sea clip (`../shared/data/reef/demo_input.mp4`, 1280x720) and its 300 eye-labelled points, "
+            "`unsure` skipped; sand vs hard benthos is the firm number (live coral + other hard = hard; any other "
+            "answer counts wrong), live coral vs other hard a rough one (its labels are often a guess). Segmented as "
+            "the balanced preset maps (HERO10 lens rectified, whole-frame patch, flip-averaged). Goal (issue 34): "
+            ">= 90% sand vs hard and >= 85% sand recall on the report frames.\n\n" + "\n".join(lines))
+    write_section("real_points", "Segmentation on real footage (point labels)",
+                  "python -m bench.real_points " + " ".join(args.models), body)
+
+
+if __name__ == "__main__":
+    main()
