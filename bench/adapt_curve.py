@@ -88,8 +88,9 @@ def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: i
 def write(result: dict, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
-    lines = [f"# Site adaptation from point labels ({result['date']}, {result['machine']})", "",
-             f"`{result['command']}` — model `{result['base']}` ({result['base_sha256'][:12]}), decoder adapted "
+    lines = ["## Site adaptation from point labels", "", f"_Measured {result['date']} on {result['machine']}._  ",
+             f"_Command:_ `{result['command']}`", "",
+             f"Model `{result['base']}` ({result['base_sha256'][:12]}), decoder adapted "
              f"{result['steps']} steps; five folds of two held-out frames of the real clip, each point scored once.", "",
              "| training points | sand vs hard | sand recall | hard recall | coarse groups | live vs other hard (rough) "
              "| minutes (median) |", "|---|---|---|---|---|---|---|"]
