@@ -24,11 +24,12 @@ SECTIONS = {
     "cover_sources": ["-m", "bench.cover_sources"],
     "depth_oracles": ["-m", "bench.depth_oracles"],
     "real_points": ["-m", "bench.real_points"],
+    "peer_models": ["-m", "bench.peer_models"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve)
 ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover", "cover_sources", "depth_oracles",
-         "accuracy", "real_points", "adapt_curve"]
+         "accuracy", "real_points", "adapt_curve", "peer_models"]
 
 
 def assemble() -> Path:
