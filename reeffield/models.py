@@ -128,7 +128,8 @@ class ModelInfo:
             return given
         text = self.trained_on.lower()
         synthetic = "synthetic" in text or "reeffield synth" in text
-        real = any(w in text for w in ("real", "coralscapes", "kitti", "video", "point labels"))
+        real = any(w in text for w in ("real", "coralscapes", "kitti", "video", "point labels", ".mp4", ".mov",
+                                       "unlabelled"))
         return "synthetic+real" if synthetic and real else ("synthetic" if synthetic else "real")
 
     @property
