@@ -138,3 +138,33 @@ def test_the_real_clip_is_scored_on_its_points(tmp_path):
     s = json.loads(out.read_text())["points"]
     assert s["frames"] == [41, 103]
     assert s["points"] + s["skipped"] == 60  # 30 points a frame
+
+
+@needs_models
+def test_coralnet_points_on_still_images_are_scored(lens_dive, tmp_path):
+    """CoralNet's export on stills: Name,Row,Column,Label with --images; the images go through the same
+    lens rectification as a video of that size."""
+    import av
+
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    with av.open(str(lens_dive / "dive.mp4")) as c:
+        for k, frame in enumerate(c.decode(video=0)):
+            if k in (0, 15):
+                cv2.imwrite(str(imgs / f"img{k}.png"), cv2.cvtColor(frame.to_ndarray(format="rgb24"), cv2.COLOR_RGB2BGR))
+            if k > 15:
+                break
+    rows = []
+    for k in (0, 15):
+        lab = cv2.imread(str(lens_dive / f"gt/labels/{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+        names = {c.id: c.name for c in __import__("reeffield.classes", fromlist=["CORALSCAPES"]).CORALSCAPES}
+        for y, x in ((100, 200), (200, 300), (250, 400), (150, 500)):
+            rows.append([f"img{k}.png", y, x, names[int(lab[y, x])]])
+    pts = _write(tmp_path / "coralnet.csv", ["Name", "Row", "Column", "Label"], rows)
+    out = tmp_path / "c.json"
+    r = runner.invoke(app, ["eval", "--points", str(pts), "--images", str(imgs), "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    s = json.loads(out.read_text())["points"]
+    assert s["points"] == 8 and s["frames"] == [str(imgs / "img0.png"), str(imgs / "img15.png")]
+    r = runner.invoke(app, ["eval", "--points", str(pts), str(lens_dive / "dive.mp4")])
+    assert r.exit_code == 1 and "CoralNet image points" in r.output
