@@ -28,19 +28,13 @@ SEG_PER_S = 3.75 * 2  # balanced: every second depth frame at 7.5 fps, flip-aver
 DEPTH_FPS = 7.5
 
 
-def _time(fn, repeat: int) -> float:
-    from export.onnx_export import time_ms
-
-    return time_ms(fn, repeat)
-
-
 def main(argv=None) -> None:
     import torch
     import transformers
 
     from export.convert import (ScDispResNet, ScPoseResNet, ScSfmWrapper, SegformerWrapper, convert_scsfm,
                                 convert_segformer, coralscapes_segformer_config)
-    from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint, ort_session
+    from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint, ort_session, time_ms
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=5)
@@ -56,9 +50,9 @@ def main(argv=None) -> None:
         convert_segformer(seg, tmp / "segformer.onnx", size=(1024, 1024))
         wrapper = SegformerWrapper(seg).eval()
         with torch.no_grad():
-            t_ms = _time(lambda: wrapper(torch.from_numpy(x)), args.repeat)
+            t_ms = time_ms(lambda: wrapper(torch.from_numpy(x)), args.repeat)
         s = ort_session(tmp / "segformer.onnx")
-        o_ms = _time(lambda: s.run(None, {"image": x}), args.repeat)
+        o_ms = time_ms(lambda: s.run(None, {"image": x}), args.repeat)
         rows.append(("Coralscapes SegFormer (MiT-B2), segment", "1024x1024", t_ms, o_ms, SEG_PER_S * o_ms))
 
         disp, pose = ScDispResNet(18), ScPoseResNet(18)
@@ -66,9 +60,9 @@ def main(argv=None) -> None:
         frames = rng.integers(0, 255, (1, 2, 256, 832, 3), dtype=np.uint8)
         w = ScSfmWrapper(disp.eval(), pose.eval()).eval()
         with torch.no_grad():
-            t_ms = _time(lambda: w(torch.from_numpy(frames)), args.repeat)
+            t_ms = time_ms(lambda: w(torch.from_numpy(frames)), args.repeat)
         s = ort_session(tmp / "scsfm.onnx")
-        o_ms = _time(lambda: s.run(None, {"frames": frames}), args.repeat)
+        o_ms = time_ms(lambda: s.run(None, {"frames": frames}), args.repeat)
         rows.append(("SC-SfMLearner ResNet-18 (disp + pose), depthpose N=2", "2 x 832x256", t_ms, o_ms,
                      DEPTH_FPS / (2 - 1) * o_ms))
 
@@ -84,10 +78,10 @@ def main(argv=None) -> None:
             feed = rng.integers(0, 255, (1, N, H, W, 3), dtype=np.uint8)
             per_s, label = DEPTH_FPS / (N - 1), f"shipped `{name}` (light, window {N})"
         with torch.no_grad():
-            t_ms = _time(lambda: wrapper(torch.from_numpy(feed)), args.repeat)
+            t_ms = time_ms(lambda: wrapper(torch.from_numpy(feed)), args.repeat)
         s = ort_session(MODELS / f"{name}.onnx")
         input_name = s.get_inputs()[0].name
-        o_ms = _time(lambda: s.run(None, {input_name: feed}), args.repeat)
+        o_ms = time_ms(lambda: s.run(None, {input_name: feed}), args.repeat)
         size = f"{W}x{H}" if kind == "segment" else f"{N} x {W}x{H}"
         rows.append((label, size, t_ms, o_ms, per_s * o_ms))
 

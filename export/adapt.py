@@ -52,12 +52,10 @@ def load_net(checkpoint: Path) -> tuple[SegNet, dict]:
 def prepare_frames(points: list[P.PointLabel], info, camera: str, video: Path | None):
     """(network inputs (F, h, w, 3) u1, per frame the points as (u, v, target) in input pixels,
     skipped count) through the map's segmentation path for a one-tile patch."""
-    from reeffield.points import _image_frames, _video_frames
-
     by_source: dict = {}
     for p in points:
         by_source.setdefault(p.source, []).append(p)
-    frames = _video_frames(Path(video), set(by_source)) if video is not None else _image_frames(set(by_source))
+    frames = P.labelled_frames(set(by_source), video)
     iw, ih = info.input_size
     images, labelled, skipped = [], [], 0
     for source, rgb in frames:

@@ -57,7 +57,13 @@ def class_weights(arrays, class_ids: list[int], power: float) -> np.ndarray:
     counts = np.zeros(256, np.float64)
     for _, labels in arrays:
         counts += np.bincount(labels[::4].ravel(), minlength=256)
-    freq = counts[class_ids] / max(counts[class_ids].sum(), 1.0)
+    return frequency_weights(counts[class_ids], power)
+
+
+def frequency_weights(counts: np.ndarray, power: float) -> np.ndarray:
+    """Pixel counts per channel -> weights frequency^-power, normalised to a pixel-weighted mean of
+    1; channels never seen get the largest weight."""
+    freq = counts / max(counts.sum(), 1.0)
     w = np.where(freq > 0, np.maximum(freq, 1e-6) ** -power, 0.0)
     w[freq == 0] = w.max() if w.max() > 0 else 1.0
     return w / max((w * freq).sum(), 1e-12)

@@ -38,7 +38,7 @@ from reeffield.camera import profile
 from .data import SegDataset, load_synth_dive, load_video
 from .mobilenet import freeze_below, load_tflite
 from .nets import SegNet, normalise
-from .train_segment import SYNTH_CLASSES
+from .train_segment import SYNTH_CLASSES, frequency_weights
 from .training import parse_size
 
 FROZEN_BLOCKS = 6  # stem + blocks 0-5: the encoder up to stride 8
@@ -160,16 +160,12 @@ def pseudo_labels(net, real: np.ndarray, threshold: float, batch: int = 8) -> tu
 
 
 def channel_weights(targets, n: int, power: float) -> torch.Tensor:
-    """Cross-entropy weights frequency^-power per channel (pixel-weighted mean 1; as
-    train_segment.class_weights, on channel-index targets)."""
+    """Cross-entropy weights (train_segment.frequency_weights) from channel-index targets."""
     counts = np.zeros(n, np.float64)
     for t in targets:
         v = t.numpy().ravel()
         counts += np.bincount(v[v != 255], minlength=n)[:n]
-    freq = counts / max(counts.sum(), 1.0)
-    w = np.where(freq > 0, np.maximum(freq, 1e-6) ** -power, 0.0)
-    w[freq == 0] = w.max() if w.max() > 0 else 1.0
-    return torch.from_numpy(w / max((w * freq).sum(), 1e-12)).float()
+    return torch.from_numpy(frequency_weights(counts, power)).float()
 
 
 def parser() -> argparse.ArgumentParser:

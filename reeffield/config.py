@@ -26,25 +26,20 @@ class DepthConfig:
     refine: bool = True  # polish each pair's pose by photometric alignment with the predicted depth
     # refine each fused frame's depth against the frames this many seconds before and after it,
     # with the network's poses (reeffield.mvs); 0: the network's depth as is. Adopted on the
-    # validation dives 2100-2105 by a rule written before the run (mean worst major-class error
-    # down by >= 0.3 points, no dive worse by > 1.0; bench.cover_bench, 2026-12-17): 5.08 -> 4.67
+    # validation dives by a rule written before the run (docs/decisions.md, "Code comments' figures")
     sweep_baseline_s: float = 0.53
     # pixels whose surface (from the depth map's own gradient) the ray meets more obliquely than
     # this cosine are not fused (0: all kept): a network's depth smears a colony's edge along the
     # ray into points between it and the seabed behind, and a grazing view's depth error runs
-    # along the seabed. Chosen on the validation dives 2100-2105 by a rule written before each
-    # run (bench.cover_sources --set depth.min_incidence=C, 2026-12-17: mean worst major-class
-    # map error down by >= 0.3 points from the sweep's 4.66, no dive worse by > 1.0): 0.4 -> 4.07
-    # (2105 +1.08), 0.45 -> 3.79 (worst +0.90), 0.5 -> 3.46 (2105 +1.29: dome tops seen at 26
-    # degrees are cut); a weight (cos / 0.5)^p instead of the cut did nothing on 2103 (p = 2, 4)
+    # along the seabed. Chosen on the validation dives by a rule written before each run; a
+    # larger cut also removes dome tops seen obliquely (docs/decisions.md, "Code comments' figures")
     min_incidence: float = 0.45
     drop_uncertain: float = 0.35  # per frame, this fraction of the most uncertain pixels is not fused
     max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
     # a pixel beyond the frame's median depth m is fused with weight (m / depth)^p (0: all alike),
-    # so far views yield where nearer ones saw. Chosen on the validation dives 2100-2105 by a rule
-    # written before the runs (python -m bench.cover_sources --set depth.far_weight_power=P,
-    # 2026-12-17): mean worst major-class map error 5.16 / 5.07 / 5.02 with p = 2 / 4 / 6, 4 kept
-    # unless another is lower by more than 0.1; the ground-truth path within 1 point on all six
+    # so far views yield where nearer ones saw. Chosen on the validation dives by a rule written
+    # before the runs (python -m bench.cover_sources --set depth.far_weight_power=P; the figures in
+    # docs/decisions.md, "Code comments' figures")
     far_weight_power: float = 4.0
 
 
@@ -57,8 +52,8 @@ class SegmentConfig:
     # patch): far colonies reach the network larger, at the cost of more tiles
     zoom: float | None = None
     overlap: float | None = None
-    # average with the mirrored frame: +1.2 points pixel / +2.2 mean class accuracy on the
-    # camera-like validation dives for the shipped model, at twice the network time
+    # average with the mirrored frame: better pixel and mean class accuracy for the shipped model
+    # (docs/decisions.md), at twice the network time
     flip: bool = True
 
 
@@ -70,9 +65,8 @@ class FusionConfig:
     idle_frames: int = 40  # fused frames after which a block out of view is finalised and released
     # every frame also carves the blocks it sees through (not only those around its own surface),
     # so a surface made of one frame's wrong depth goes once later frames see past it. Not adopted:
-    # on the validation dives 2100-2105 the mean worst major-class map error went 3.79 -> 3.68
-    # (bench.cover_sources --set fusion.carve=true, 2026-12-17; the rule written before the run
-    # asked for 0.3), the ground-truth path unchanged
+    # it gained less on the validation dives than its rule asked (bench.cover_sources --set
+    # fusion.carve=true; docs/decisions.md, "Code comments' figures")
     carve: bool = False
     drop_uncertain_points: float = 0.2  # fraction of the most uncertain points dropped at the end
 
@@ -90,19 +84,14 @@ class OrthoConfig:
     cell_per_depth: float = 1.0 / 40.0  # otherwise: this fraction of the median scene depth
     # the highest fraction of each cell's points vote. The paper's 0.3 suits exact geometry; with a
     # network's depth noise the highest points of a cell are mostly the noise of taller neighbours
-    # (colonies, algal turf), and flat rock and sand lose cover. Chosen on the six camera-like
-    # validation dives 2100-2105 (bench.cover_bench --roles validation, 2026-12-17): the mean worst
-    # major-class error is 7.0 / 6.2 / 5.9 / 5.3 points with 0.3 / 0.5 / 0.7 / 1.0 (1.0 better on
-    # five dives, 0.2 worse on 2101). Through the ground-truth path (GT depth, poses, labels) 1.0
-    # and 0.7 are alike (mean 0.99 / 0.88 points; bench.cover_sources' truth column). With the depth
-    # sweep and the incidence cut (13:52) 4.4 / 4.2 / 3.9 / 3.8: still 1.0
+    # (colonies, algal turf), and flat rock and sand lose cover. Chosen on the camera-like
+    # validation dives (bench.cover_bench --roles validation; docs/decisions.md, "Code comments'
+    # figures"): all of a cell's points voting was best with and without the depth sweep
     top_fraction: float = 1.0
     # a map whose camera looked less steeply down than this (median over the dive, degrees below
     # the horizon) gets a warning: seen that obliquely, depth errors run along the seabed and
-    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench, 2026-12-17
-    # 16:25: two of the four dives filmed 11-20 degrees down are 5.04 and 6.2 points off; of the 15
-    # filmed 24-40 degrees down 13 are within 4.4, and 2108 and 2111 miss for other reasons: the
-    # depth network's worst dive, dead massive coral read as alive)
+    # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench: the dives
+    # filmed less steeply miss more often; docs/decisions.md, "Code comments' figures")
     oblique_deg: float = 20.0
 
 

@@ -12,9 +12,8 @@ DepthFrame carries them times depth / the frame's median depth, i.e. the expecte
 point's position in units of the scene's depth. A point's place in the map is off by its relative
 error times its distance, so this is what ranks pixels for fusion: a relative ranking keeps the
 far, oblique part of each frame (low relative error, large metric error) and drops the close-up
-part. Measured on 7 synthetic dives (validation 2100-2101, test 3001-3003, bench 3101-3102,
-shipped models, balanced preset): cloud-to-seabed median 14-37 cm instead of 16-54 cm (lower on
-6 of 7, median 32.4 -> 16.1 cm); worst major cover class 4.9 instead of 7.1 points on average.
+part. On the synthetic dives it was measured on, the cloud lies nearer the seabed and the cover is
+closer with it (docs/decisions.md, "Code comments' figures").
 """
 
 from __future__ import annotations

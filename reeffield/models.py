@@ -275,8 +275,8 @@ def create_session(info: ModelInfo, device: str = "auto", threads: int | None = 
     so.intra_op_num_threads = threads or os.cpu_count() or 1
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # onnxruntime's pool threads otherwise spin for a while after each call, taking a core from
-    # the numba fusion and numpy refinement that run between calls (reeffield map on a 20 s dive:
-    # fusion 5.6 -> 4.4 s, whole map 31.1 -> 29.4 s, medians of 5, 2 cores)
+    # the numba fusion and numpy refinement that run between calls (docs/decisions.md, "Code
+    # comments' figures")
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     sess = ort.InferenceSession(str(info.path), so, providers=providers)
     if device == "cuda" and "CUDAExecutionProvider" not in sess.get_providers():
@@ -292,7 +292,6 @@ def add_model(source: Path, name: str | None = None, force: bool = False, folder
     and class table, where it came from). Returns the entry. Refuses a name already taken (by a
     shipped model always, by an added one without ``force``)."""
     import shutil
-    import tempfile
 
     source = Path(source)
     if not source.is_file():
@@ -309,28 +308,22 @@ def add_model(source: Path, name: str | None = None, force: bool = False, folder
     manifest = _read_manifest(folder)
     if name in manifest["models"] and not force:
         raise ModelError(f"a model named '{name}' is already added ({folder})", "pass --force to replace it, or --name")
-    tmp = None
+    from .io.atomic import atomic_path, write_text_atomic
+
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".partial", dir=folder)
-        os.close(fd)
-        shutil.copyfile(source, tmp)
-        digest = sha256(Path(tmp))
-        entry = {"file": f"{name}.onnx", "sha256": digest, "bytes": Path(tmp).stat().st_size, "kind": kind,
-                 "contract": {k: meta[k] for k in (*REQUIRED_KEYS, *KIND_KEYS[kind]) if k in meta},
-                 "license": meta["reeffield.license"], "trained_on": meta["reeffield.trained_on"],
-                 "added_from": str(source.resolve())}
-        if kind == "segment":
-            entry["classes"] = meta["reeffield.classes"]
+        target = folder / f"{name}.onnx"
+        with atomic_path(target) as tmp:  # renamed onto target only once copied whole
+            shutil.copyfile(source, tmp)
+            entry = {"file": target.name, "sha256": sha256(tmp), "bytes": tmp.stat().st_size, "kind": kind,
+                     "contract": {k: meta[k] for k in (*REQUIRED_KEYS, *KIND_KEYS[kind]) if k in meta},
+                     "license": meta["reeffield.license"], "trained_on": meta["reeffield.trained_on"],
+                     "added_from": str(source.resolve())}
+            if kind == "segment":
+                entry["classes"] = meta["reeffield.classes"]
         manifest["models"][name] = entry
-        os.replace(tmp, folder / entry["file"])
-        mtmp = folder / ".manifest.json.partial"
-        mtmp.write_text(json.dumps(manifest, indent=2) + "\n")
-        os.replace(mtmp, folder / "manifest.json")
+        write_text_atomic(folder / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     except OSError as e:
         raise ModelError(f"cannot install into {folder} ({e.strerror or e})",
                          "set REEFFIELD_USER_MODELS to a writable folder") from None
-    finally:
-        if tmp is not None and Path(tmp).exists():
-            Path(tmp).unlink()
     return {**entry, "folder": str(folder)}

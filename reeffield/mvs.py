@@ -15,9 +15,8 @@ untextured sand between sure pixels follows them. Where no sure pixel is near, t
 as it was. The whole window is scaled alike, so each of its pixels moves with its own network
 depth and a window across a colony's edge still compares like with like.
 
-bench.depth_sweep measures it against the true depth (validation 2102-2104, test 3004: the mean
-absolute relative error of the network's depth 0.082 / 0.103 / 0.055 / 0.134 -> 0.060 / 0.076 /
-0.047 / 0.119); bench.cover_bench measures what it does to cover.
+bench.depth_sweep measures it against the true depth; bench.cover_bench measures what it does to
+cover (docs/decisions.md, "Code comments' figures").
 
 Frames: gray float32 (H, W) in [0, 1]; depth (H, W) float32 (the map's units, 0 = none);
 K 3x3 of those images; poses T_world_cam 4x4 (the contract's convention).
@@ -58,12 +57,10 @@ class SweepSettings:
     pass spreads); support: the spread's weight sum (in sure pixels at the centre) below which the
     correction fades to none.
 
-    Chosen with bench.depth_sweep on validation dives 2102-2104 and test dive 3004 (2026-12-17): a
-    half-resolution pass (5-pixel window) has a noise floor of 2.7% on true depth (0.8% at full
-    resolution; tests/test_mvs.py), as large as the network's whole error on 2104 (and it made
-    2102 and 2104's cover worse); at full resolution 11 scales over exp(+-0.25) are as good as 21
-    over exp(+-0.2), two neighbours (+-0.53 s) as four (+-0.27, +-0.53 s) within 0.002, at a third
-    of the time."""
+    Chosen with bench.depth_sweep (docs/decisions.md, "Code comments' figures"): a half-resolution
+    pass has a noise floor on true depth as large as the network's whole error on some dives
+    (tests/test_mvs.py checks the floors), so the pass runs at full resolution, with as few scales
+    and neighbours as matched more of both."""
 
     levels: tuple[SweepLevel, ...] = (SweepLevel(1.0, 0.25, 11, 7),)
     min_zncc: float = 0.7

@@ -7,8 +7,8 @@
 Three threads: the decoder (video.prefetch), the segmentation of keyframes (a worker thread, fed
 as frames are decoded) and this one (depth/pose, masks, fusion, outputs). Each network session gets
 half the CPU threads, one each on 2 cores: on 2 cores the stages running side by side on one
-thread each use less CPU than each network in turn on both (the 60 s 1080p bench dive, balanced:
-105.3 s instead of 112.7 s, interleaved runs, docs/decisions.md). Masks are joined to their frames in order,
+thread each use less CPU than each network in turn on both (docs/decisions.md, "Speed on two
+cores"). Masks are joined to their frames in order,
 so the map is the one a serial run makes.
 
 Outputs (all next to ``out``, written atomically; existing ones are refused without ``force``):

@@ -20,7 +20,7 @@ video can promise. ``unsure`` (and anything mapped to it) is skipped. A mapping 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -165,7 +165,6 @@ class PointScores:
     fine: np.ndarray
     fine_names: list[str]
     skipped: int = 0
-    sources: list = field(default_factory=list)
 
     @property
     def points(self) -> int:
@@ -230,7 +229,7 @@ def score(scored: list[ScoredPoint], class_names: list[str], skipped: int = 0) -
         coarse[COARSE.index(s.target.coarse), COARSE.index(s.predicted_coarse)] += 1
         if s.target.fine in index:
             fine[index[s.target.fine], index[s.predicted]] += 1
-    return PointScores(coarse, fine, list(class_names), skipped, sorted({s.point.source for s in scored}, key=lambda v: (isinstance(v, str), v)))
+    return PointScores(coarse, fine, list(class_names), skipped)
 
 
 def rectified_pixels(camera, target, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,7 +260,7 @@ class LabelledFrame:
     points: list[tuple[ScoredPoint, float, float]]
 
 
-def _video_frames(video: Path, wanted: set[int]):
+def video_frames(video: Path, wanted: set[int]):
     """(index, rgb) of the wanted frames, decoded in order (never by seeking)."""
     from .video import Dive
 
@@ -280,7 +279,7 @@ def _video_frames(video: Path, wanted: set[int]):
                          f"video has {dive.expected_frames(1)})", "are the labels for this video? frames count from 0")
 
 
-def _image_frames(paths: set[str]):
+def image_frames(paths: set[str]):
     import cv2
 
     for p in sorted(paths):
@@ -288,6 +287,18 @@ def _image_frames(paths: set[str]):
         if bgr is None:
             raise InputError(f"labelled image not found or not readable: {p}", "give --images the folder of the images")
         yield p, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def labelled_frames(sources: set, video: Path | None = None):
+    """(source, rgb) of the frames points are on: decoded from ``video`` for frame indices, read
+    from their files for CoralNet image paths; a mix-up of the two is one clear error."""
+    if video is not None:
+        if not all(isinstance(s, int) for s in sources):
+            raise InputError("these are CoralNet image points, not video points", "give --images DIR, not a video")
+        return video_frames(Path(video), sources)
+    if not all(isinstance(s, str) for s in sources):
+        raise InputError("these points are on video frames", "give the video they were labelled on")
+    return image_frames(sources)
 
 
 def predict_points(points: list[PointLabel], model: str, segment_cfg, camera_spec: str, video: Path | None = None,
@@ -321,25 +332,18 @@ def predict_points(points: list[PointLabel], model: str, segment_cfg, camera_spe
             by_source.setdefault(p.source, []).append(p)
     if not by_source:
         raise InputError("every labelled point is 'unsure'", "label some points with a class or group")
-    if video is not None:
-        if not all(isinstance(s, int) for s in by_source):
-            raise InputError("these are CoralNet image points, not video points", "give --images DIR, not a video")
-        frames = _video_frames(Path(video), set(by_source))
-    else:
-        if not all(isinstance(s, str) for s in by_source):
-            raise InputError("these points are on video frames", "give the video they were labelled on")
-        frames = _image_frames(set(by_source))
+    frames = labelled_frames(set(by_source), video)
     scored: list[ScoredPoint] = []
     kept: list[LabelledFrame] = []
     seg = None
     for n, (source, rgb) in enumerate(frames):
         H, W = rgb.shape[:2]
-        camera = load_camera(camera_spec, W, H)
-        patch = zoom_patch((W, H), segment_cfg.zoom, segment_cfg.patch)
-        if seg is None or seg[0] != (W, H):
+        if seg is None or seg[0] != (W, H):  # once per frame size: the camera, its rectification, the tiles
+            camera = load_camera(camera_spec, W, H)
+            patch = zoom_patch((W, H), segment_cfg.zoom, segment_cfg.patch)
             segmenter = Segmenter(info, sess, (W, H), patch, segment_cfg.overlap, flip=segment_cfg.flip)
-            seg = ((W, H), segmenter, FrameAdapter(camera, segmenter.canvas_size))
-        _, segmenter, adapter = seg
+            seg = ((W, H), camera, segmenter, FrameAdapter(camera, segmenter.canvas_size))
+        _, camera, segmenter, adapter = seg
         canvas = adapter(rgb)
         rect = adapter.camera.scaled(W, H)  # the rectified camera at the video's own size
         labels = segmenter(canvas, (W, H)).labels

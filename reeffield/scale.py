@@ -75,9 +75,8 @@ class MarkerDetector:
         """Corners ((1, 4, 2) f4 each, full-frame pixels) and ids of the markers in a gray frame.
         A frame whose longer side exceeds ``side`` is searched at that size, and the corners found there are
         refined again in the full frame: the search is what costs, the corners keep the full
-        frame's precision (python -m bench.resolution_bench, a 4K upscale of a 720p dive: 50 ms a
-        frame -> 18 ms, corner error against the truth's median 0.54 -> 0.51 px of the 720p
-        original, 164 sightings instead of 171)."""
+        frame's precision (python -m bench.resolution_bench; docs/decisions.md, "Code comments'
+        figures")."""
         s = min(1.0, side / max(gray.shape))
         if s >= 1.0:
             corners, ids, _ = self.detector.detectMarkers(gray)

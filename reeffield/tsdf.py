@@ -30,8 +30,7 @@ from numba import get_num_threads, njit, prange
 
 # numba runs these kernels on OpenMP (libgomp), whose threads by default spin for a while after
 # each parallel region; in a map that takes a core from the segmentation and decoder threads that
-# run beside fusion (first 30 s of the 1080p bench dive, balanced: 49.6 instead of 55.5 s wall,
-# medians of 5 interleaved pairs; fusion 4.7-5.8 instead of 6.5-7.6 s). libgomp reads this when it
+# run beside fusion (docs/decisions.md, "Code comments' figures"). libgomp reads this when it
 # loads, at the first parallel kernel; a policy the user set stays. Benchmarks start their peers
 # (Open3D) without it when it was set here (bench.common.peer_env).
 WAIT_POLICY_SET_HERE = "OMP_WAIT_POLICY" not in os.environ

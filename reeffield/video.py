@@ -7,9 +7,8 @@ Two decoders, the same frames bit for bit (tests/test_video.py):
 - PyAV (the default): FFmpeg's decoder driven packet by packet. A frame that is not wanted and that
   no other frame references (most B-frames) is not decoded at all; everything a wanted frame
   depends on still is, so what comes out is exactly what a full decode gives. At camera bitrates
-  decoding is the largest single cost of a map on 2 cores; taking every 4th frame this cuts it
-  by a fifth to a third on streams with B-frames (2026-12-16, CPU seconds: dive 3001, 720p at
-  27 Mbit/s, 8.9 -> 5.9; bench dive map60, 1080p at 57 Mbit/s, 56.0 -> 45.4). Streams without
+  decoding is the largest single cost of a map on 2 cores, and taking every 4th frame this cuts
+  it on streams with B-frames (docs/decisions.md, "Code comments' figures"). Streams without
   B-frames (the GoPro HERO5 and MAX samples in ../shared/data) decode as before: every frame is a
   reference.
 - OpenCV (``REEFFIELD_DECODER=opencv``, or where PyAV is missing): unwanted frames pass with

@@ -168,3 +168,12 @@ def test_coralnet_points_on_still_images_are_scored(lens_dive, tmp_path):
     assert s["points"] == 8 and s["frames"] == [str(imgs / "img0.png"), str(imgs / "img15.png")]
     r = runner.invoke(app, ["eval", "--points", str(pts), str(lens_dive / "dive.mp4")])
     assert r.exit_code == 1 and "CoralNet image points" in r.output
+
+
+def test_bad_frames_and_a_missing_video_are_one_clear_error(lens_dive, tmp_path):
+    pts = _write(tmp_path / "p.csv", ["frame", "x", "y", "label"], [[0, 10, 10, "sand"]])
+    for args, says in ((["--frames", "ten"], "not a list of frame numbers"), (["--frames", "7"], "no labelled point"),
+                       ([], "needs the video")):
+        video = [] if not args else [str(lens_dive / "dive.mp4")]
+        r = runner.invoke(app, ["eval", "--points", str(pts), *video, *args])
+        assert r.exit_code == 1 and says in r.output and "Traceback" not in r.output, r.output
