@@ -19,7 +19,6 @@ import numpy as np
 
 from reeffield import points as P
 from reeffield.camera import FrameAdapter
-from reeffield.config import preset
 from reeffield.models import create_session, resolve
 from reeffield.pipeline import load_camera
 from reeffield.segment import Segmenter
