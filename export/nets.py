@@ -231,11 +231,44 @@ class DepthPoseNet(nn.Module):
         return depth, uncertainty, axis_angle_to_matrix(vec)
 
 
-class SegNet(nn.Module):
-    """Benthic segmentation U-Net. forward(x -- [B, 3, H, W] normalised) -> logits [B, C, H, W]."""
+class ImageStatsNorm(nn.Module):
+    """A BatchNorm2d's affine part applied with the statistics of each image itself (mean and
+    variance over H, W per channel and per sample, as instance normalisation): prediction-time
+    normalisation that needs no pass over the dive, gives each image the same answer whatever else
+    is in its batch, and takes out a frame's colour cast and contrast layer by layer."""
 
-    def __init__(self, n_classes: int, backbone: str = "light", dec_widths=(16, 32, 48, 64, 128), act: str = "relu"):
+    def __init__(self, bn: nn.BatchNorm2d):
         super().__init__()
+        self.weight, self.bias, self.eps = bn.weight, bn.bias, bn.eps
+
+    def forward(self, x):
+        mean = x.mean(dim=(2, 3), keepdim=True)
+        var = (x - mean).pow(2).mean(dim=(2, 3), keepdim=True)
+        return (x - mean) * torch.rsqrt(var + self.eps) * self.weight[None, :, None, None] + self.bias[None, :, None, None]
+
+
+def per_image_statistics(net: nn.Module) -> int:
+    """Swap every BatchNorm2d of ``net`` for an ImageStatsNorm with the same weight and bias (their
+    state-dict names stay; the running statistics go). Returns how many were swapped."""
+    n = 0
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.BatchNorm2d):
+                setattr(parent, name, ImageStatsNorm(child))
+                n += 1
+    return n
+
+
+class SegNet(nn.Module):
+    """Benthic segmentation U-Net. forward(x -- [B, 3, H, W] normalised) -> logits [B, C, H, W].
+    ``norm="image"`` normalises with each image's own statistics instead of BatchNorm's running ones
+    (ImageStatsNorm)."""
+
+    def __init__(self, n_classes: int, backbone: str = "light", dec_widths=(16, 32, 48, 64, 128), act: str = "relu",
+                 norm: str = "batch"):
+        super().__init__()
+        if norm not in ("batch", "image"):
+            raise ValueError(f"norm must be 'batch' or 'image', not {norm!r}")
         if backbone == "mobilenetv2":  # ImageNet-initialisable from a TFLite file (export.mobilenet)
             from .mobilenet import MobileDecoder, MobileNetV2Encoder
 
@@ -244,6 +277,8 @@ class SegNet(nn.Module):
             return
         self.encoder = Encoder(backbone, 3)
         self.decoder = UNetDecoder(self.encoder.channels, n_classes, dec_widths, act)
+        if norm == "image":
+            per_image_statistics(self)
 
     def forward(self, x):
         return self.decoder(self.encoder(x))

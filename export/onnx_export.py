@@ -211,7 +211,7 @@ def load_checkpoint(kind: str, path: Path):
     if kind == "depthpose":
         net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"))
     else:
-        net = SegNet(len(meta["class_ids"]), meta["backbone"], act=meta.get("act", "relu"))
+        net = SegNet(len(meta["class_ids"]), meta["backbone"], act=meta.get("act", "relu"), norm=meta.get("norm", "batch"))
     net.load_state_dict(state["model"])
     net.eval()
     return net, meta, state

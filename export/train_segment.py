@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 from reeffield import classes as C
 
 from .data import SegDataset, cityscapes_pairs, folder_pairs, load_synth_dive
-from .nets import SegNet, load_imagenet, normalise
+from .nets import ImageStatsNorm, SegNet, load_imagenet, normalise, per_image_statistics
 from .training import Run, add_common_args, load_init, parse_size
 
 # the classes a synthetic dive can show (reeffield.synth)
@@ -92,6 +92,9 @@ def parser() -> argparse.ArgumentParser:
                     help="real, unlabelled reef videos: their frames' low-frequency amplitude restyles the training "
                          "crops (Fourier domain adaptation, export.train_transfer.fda), with underwater augmentation")
     ap.add_argument("--real-camera", default="hero10-linear-housing")
+    ap.add_argument("--norm", choices=["batch", "image"], default="batch",
+                    help="image: normalise with each image's own statistics (nets.ImageStatsNorm), not "
+                         "BatchNorm's running ones; a --init net's BatchNorm weights carry over")
     ap.add_argument("--fda", type=float, default=0.7, help="probability of a Fourier style swap (with --real)")
     ap.add_argument("--fda-beta", type=float, default=0.03)
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
@@ -171,7 +174,15 @@ def main(argv=None) -> None:
             + [f"{Path(v).name} (unlabelled: style)" for v in args.real],
             "domain": "synthetic+real" if args.real else "synthetic"}
     if args.init:
+        init_norm = torch.load(args.init, map_location="cpu", weights_only=True).get("meta", {}).get("norm", "batch")
+        if init_norm == "image" and args.norm != "image":
+            ap.error(f"--init {args.init} normalises with each image's statistics: add --norm image")
+        if init_norm == "image":
+            per_image_statistics(net)
         load_init(net, args.init, meta)
+    if args.norm == "image" and not isinstance(net.encoder.bn1, ImageStatsNorm):
+        per_image_statistics(net)  # after the init: its BatchNorm weights carry over, its running statistics go
+    meta["norm"] = args.norm
     run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)
     if val_loader is not None:
         run.validate, run.metric = (lambda: evaluate(net, val_loader, len(class_ids))), "mean_class_acc"

@@ -11,6 +11,9 @@ What it does against the synthetic-to-real gap (docs/decisions.md has what each 
   synthetic image's (``--fda`` probability, ``--fda-beta`` band), so colour cast, haze and
   illumination gradients look like the real water's;
 - underwater photometric augmentation: blue-green cast, haze towards a water colour, blur, noise;
+- optional real-looking sand (``--sand-look`` probability): the synthetic sand's pixels, found by
+  their GT label, made what real sand is under water: the brightest, smoothest surface in view,
+  with faint broad ripples (real sand is read as rubble by nets that saw only the synthetic sand);
 - optional self-training (``--pseudo-rounds``): the net's confident labels on real frames
   (flip-averaged, probability >= ``--pseudo-threshold``) join the training set.
 
@@ -33,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from reeffield import classes as C
 from reeffield.camera import profile
 
 from .data import SegDataset, load_synth_dive, load_video
@@ -42,6 +46,7 @@ from .train_segment import SYNTH_CLASSES, frequency_weights
 from .training import parse_size
 
 FROZEN_BLOCKS = 6  # stem + blocks 0-5: the encoder up to stride 8
+SAND_CHANNEL = SYNTH_CLASSES.index(C.SAND)
 
 
 def fda(image: np.ndarray, style: np.ndarray, beta: float) -> np.ndarray:
@@ -77,6 +82,31 @@ def underwater(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if rng.random() < 0.4:
         x += rng.normal(0, rng.uniform(1, 6), x.shape).astype(np.float32)
     return np.clip(x, 0, 255).astype(np.uint8)
+
+
+def real_sand(image: np.ndarray, sand: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``image`` (H, W, 3) u1 with the pixels where ``sand`` (H, W) bool made to look like real
+    sand under water: blurred (fine texture gone), lifted towards a pale, bright tone above the
+    frame's other surfaces, with a faint ripple of 8-24 px period in a random direction. The
+    transition is feathered over a few pixels so no hard edge marks the label boundary."""
+    if not sand.any():
+        return image
+    x = image.astype(np.float32)
+    smooth = cv2.GaussianBlur(x, (0, 0), rng.uniform(1.5, 3.5))
+    lum = x.mean(axis=2)
+    # target brightness: above most of the frame (sand is the brightest benthos in real footage)
+    bright = np.percentile(lum, rng.uniform(85, 99)) * rng.uniform(1.0, 1.25)
+    tint = np.array([rng.uniform(0.92, 1.05), 1.0, rng.uniform(0.95, 1.1)], np.float32)
+    own = smooth / np.maximum(smooth.mean(axis=2, keepdims=True), 1.0)  # keep some of its own hue
+    tone = np.clip(bright, 120, 250) * (0.5 * own + 0.5 * tint)
+    H, W = sand.shape
+    theta, period = rng.uniform(0, np.pi), rng.uniform(8, 24)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    ripple = 1 + rng.uniform(0.01, 0.05) * np.sin(2 * np.pi * (xx * np.cos(theta) + yy * np.sin(theta)) / period)
+    keep = rng.uniform(0.15, 0.4)  # share of the original (shaded, shadowed) sand kept
+    sandy = (keep * smooth + (1 - keep) * tone) * ripple[..., None]
+    alpha = cv2.GaussianBlur(sand.astype(np.float32), (0, 0), 1.5)[..., None]
+    return np.clip(alpha * sandy + (1 - alpha) * x, 0, 255).astype(np.uint8)
 
 
 @torch.no_grad()
@@ -128,6 +158,8 @@ def synthetic_samples(net, dives, size, n, real_styles, args, cache: FeatureCach
     for k, i in enumerate(order):
         item = ds[int(i)]
         img = item["image"].numpy()
+        if args.sand_look > 0 and rng.random() < args.sand_look:
+            img = real_sand(img, item["target"].numpy() == SAND_CHANNEL, rng)
         if real_styles is not None and rng.random() < args.fda:
             style = real_styles[rng.integers(len(real_styles))]
             img = fda(img, style, rng.uniform(0.005, args.fda_beta))
@@ -185,6 +217,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--balance", type=float, default=0.5)
     ap.add_argument("--fda", type=float, default=0.7, help="probability of a Fourier style swap from a real frame")
     ap.add_argument("--fda-beta", type=float, default=0.03)
+    ap.add_argument("--sand-look", type=float, default=0.0,
+                    help="probability that a sample's sand is made to look like real sand (real_sand)")
     ap.add_argument("--real-fps", type=float, default=6.0, help="frames a second taken from each real video")
     ap.add_argument("--pseudo-rounds", type=int, default=0, help="self-training rounds on the real frames")
     ap.add_argument("--pseudo-threshold", type=float, default=0.8)

@@ -55,3 +55,22 @@ def test_depth_blend_keeps_the_networks_error_to_the_power_alpha():
     half = blended(true, net, 0.5)
     np.testing.assert_allclose(np.log(half[0] / true[0]), 0.5 * np.log(net[0] / true[0]), rtol=1e-5)
     assert half[1, 0] == 3.0 and half[1, 1] == 0.0
+
+
+def test_adabn_takes_the_batchnorm_statistics_of_the_frames_it_is_given():
+    torch = pytest.importorskip("torch")
+    import numpy as np
+
+    from bench.experiments.adabn import adapt_batchnorm
+    from export.nets import SegNet, normalise
+
+    net = SegNet(3, "light")
+    frames = np.random.default_rng(0).integers(0, 120, (8, 64, 96, 3), dtype=np.uint8)
+    assert adapt_batchnorm(net, frames, batch=4, flip=False) == 8
+    assert not net.training
+    # the first BatchNorm's running mean is the mean of its input over the frames (two equal batches)
+    with torch.no_grad():
+        expected = net.encoder.conv1(normalise(torch.from_numpy(frames))).mean((0, 2, 3))
+    assert torch.allclose(net.encoder.bn1.running_mean, expected, atol=1e-4)
+    with pytest.raises(ValueError, match="no BatchNorm"):
+        adapt_batchnorm(torch.nn.Conv2d(3, 3, 1), frames)

@@ -72,6 +72,56 @@ def test_fourier_style_takes_the_low_frequencies_of_the_real_frame():
     assert np.corrcoef(hp(out[..., 2]).ravel(), hp(src[..., 2]).ravel())[0, 1] > 0.8
 
 
+def test_real_looking_sand_changes_only_the_sand_and_makes_it_the_brightest_smoothest_surface():
+    from export.train_transfer import real_sand
+
+    rng = np.random.default_rng(0)
+    img = np.clip(110 + rng.normal(0, 30, (64, 96, 3)), 0, 255).astype(np.uint8)
+    sand = np.zeros((64, 96), bool)
+    sand[:, 48:] = True
+    out = real_sand(img, sand, np.random.default_rng(1))
+    # away from the feathered edge the other pixels are untouched
+    assert np.array_equal(out[:, :40], img[:, :40])
+    inner = out[:, 56:].astype(float)
+    assert inner.mean() > img[:, :40].astype(float).mean() + 20  # lifted above the rest of the frame
+    assert inner.std(axis=(0, 1)).max() < 0.5 * img[:, 56:].astype(float).std(axis=(0, 1)).min()  # fine texture gone
+    assert np.array_equal(real_sand(img, np.zeros_like(sand), rng), img)
+
+
+def test_image_statistics_normalisation_is_per_image_exports_and_takes_batchnorm_weights(tmp_path):
+    from export.nets import ImageStatsNorm, SegNet, per_image_statistics
+    from export.onnx_export import SegmentWrapper, export_graph, parity
+
+    torch.manual_seed(0)
+    net = SegNet(3, "light")
+    with torch.no_grad():
+        net.encoder.bn1.weight.uniform_(0.5, 1.5)
+    w = net.encoder.bn1.weight.detach().clone()
+    n = per_image_statistics(net)
+    assert n > 10 and isinstance(net.encoder.bn1, ImageStatsNorm)
+    assert torch.equal(net.encoder.bn1.weight, w)
+    assert not any("running_mean" in k for k in net.state_dict())
+    # the same keys as SegNet(norm="image") builds, so its checkpoints load back for export
+    assert net.state_dict().keys() == SegNet(3, "light", norm="image").state_dict().keys()
+    net.eval()
+    rng = np.random.default_rng(1)
+    a = rng.integers(0, 255, (1, 64, 96, 3), dtype=np.uint8)
+    b = rng.integers(0, 255, (3, 64, 96, 3), dtype=np.uint8)
+    wrapper = SegmentWrapper(net).eval()
+    with torch.no_grad():
+        alone = wrapper(torch.from_numpy(a))
+        batched = wrapper(torch.from_numpy(np.concatenate([a, b])))[:1]
+        # a colour cast (a per-channel gain) is what the first normalisation takes out
+        cast = wrapper(torch.from_numpy(np.clip(a * np.array([0.8, 1.0, 1.0]), 0, 255).astype(np.uint8)))
+    assert torch.allclose(alone, batched, atol=1e-5)  # whatever else is in the batch
+    assert (alone - cast).abs().max() < (alone - wrapper(torch.from_numpy(b[:1]))).abs().max()
+    out = tmp_path / "seg.onnx"
+    export_graph(wrapper, torch.from_numpy(a), out, "image", ["probs"], {"image": {0: "batch"}, "probs": {0: "batch"}})
+    assert parity(wrapper, out, [a, b], "image") < 1e-3
+    with pytest.raises(ValueError, match="norm"):
+        SegNet(3, "light", norm="group")
+
+
 def test_the_coralscapes_segformer_is_the_published_architecture(tmp_path):
     transformers = pytest.importorskip("transformers")
     from export.convert import CORALSCAPES_SEGFORMER, convert_segformer, coralscapes_segformer_config

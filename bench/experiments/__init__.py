@@ -13,6 +13,7 @@ Each is a module with a ``main(argv)``, run from the repository root on rendered
     python -m bench.experiments.depth_blend data/synth/val_camera/*     # the network's depth error shrunk
     python -m bench.experiments.hires                                      # needs torch (export extras)
     python -m bench.experiments.label_shift runs/seg_t1/cand.onnx --source data/synth/train_camera/dive1100
+    python -m bench.experiments.adabn --mode dive --out runs/adabn        # needs torch and ../shared/data/reef
 
 They print rather than write a results file: docs/decisions.md quotes their output with the date,
 next to the rule each was read against. Unlike bench/'s tables they are not rerun by bench.run;
