@@ -22,7 +22,7 @@ import numpy as np
 
 from reeffield import metrics as M
 
-from .common import median, write_section
+from .common import write_section
 
 DIVES = [(3101, -25.0, 2.0), (3102, -35.0, 3.0)]  # seed, pitch, altitude — never used for training
 MAJOR_PERCENT = 5.0  # a "major" class covers at least this much of the true corridor

@@ -14,13 +14,10 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 
 from reeffield.synth import Dive, DiveSpec, write_dive
-from reeffield.synth.render import Optics
 
 from .common import median, rss_mb, write_section
 

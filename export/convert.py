@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from reeffield import classes as C
 
-from .nets import BasicBlock, Bottleneck, Encoder
+from .nets import Bottleneck, Encoder
 from .onnx_export import export_graph, parity, set_metadata, SCHEMA
 
 

@@ -266,7 +266,6 @@ def cover_cmd(
 ) -> None:
     """Recompute the benthic cover of a cloud with another cell size, ignore list or scale."""
     with user_errors():
-        import numpy as np
 
         from .classes import CORALSCAPES, ClassTable
         from .errors import InputError

@@ -10,7 +10,6 @@ there put a cloud seen from 8 m a metre off and crop the wrong corridor for cove
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -85,7 +84,7 @@ def apply_sim3(xyz: np.ndarray, sim) -> np.ndarray:
 def surface_distance(xyz: np.ndarray, truth, sample: int = 200_000) -> dict:
     """Vertical distance of points (truth frame) to the true seabed (an upper bound on the distance
     to the surface), over a sample of the points."""
-    from .synth import Dive, DiveSpec
+    from .synth import Dive
     from .synth.dive import spec_from_record
 
     dive = Dive(spec_from_record(truth["scene"]))
