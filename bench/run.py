@@ -25,11 +25,12 @@ SECTIONS = {
     "depth_oracles": ["-m", "bench.depth_oracles"],
     "real_points": ["-m", "bench.real_points"],
     "peer_models": ["-m", "bench.peer_models"],
+    "fuzz": ["-m", "bench.fuzz"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve)
 ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover", "cover_sources", "depth_oracles",
-         "accuracy", "real_points", "adapt_curve", "peer_models"]
+         "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz"]
 
 
 def assemble() -> Path:

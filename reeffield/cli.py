@@ -6,6 +6,7 @@ Every user-facing failure is a :class:`~reeffield.errors.ReeffieldError`; it bec
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import signal
@@ -17,6 +18,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from . import __version__
@@ -105,6 +107,15 @@ def _unwind_on_termination():
         _terminating.clear()
 
 
+_DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
+
+
+def printable(text: str) -> str:
+    """``text`` without terminal control characters (corrupt telemetry or a file name can carry
+    ESC sequences that would clear or recolour the terminal): each becomes a visible escape."""
+    return "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text)
+
+
 @contextmanager
 def user_errors():
     """Turn a ReeffieldError into one red line and exit 1; Ctrl-C into exit 130; SIGTERM or
@@ -113,7 +124,15 @@ def user_errors():
         with _unwind_on_termination():
             yield
     except ReeffieldError as e:
-        console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        console.print(f"[bold red]error:[/] {escape(printable(str(e)))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+    except OSError as e:
+        # the disk, not the program: full, read-only, over quota, or a file the system will not grow
+        if e.errno not in _DISK_ERRNOS:
+            raise
+        where = f" writing {e.filename}" if e.filename else ""
+        console.print(f"[bold red]error:[/] {escape(printable(f'{e.strerror or e}{where}'))} — nothing was written; "
+                      "free some space or choose another --out", highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None
     except KeyboardInterrupt:
         console.print("[bold red]interrupted[/] — nothing was written", highlight=False)
@@ -249,7 +268,7 @@ def map_(
             console.print("cover: " + ", ".join(f"{c['name']} {c['percent']:.1f}%" for c in top if c["percent"] > 0),
                           highlight=False)
         for w in r["warnings"]:
-            console.print(f"[yellow]warning:[/] {w}", highlight=False)
+            console.print(f"[yellow]warning:[/] {escape(printable(w))}", highlight=False)
 
 
 @app.command("cover")
@@ -298,6 +317,10 @@ def cover_cmd(
             raise InputError(f"cannot read --ignore '{ignore}'", "give class ids like 8,15") from None
         if not 0.0 < top_fraction <= 1.0:
             raise InputError(f"--top-fraction {top_fraction:g} is not a share of a cell's points", "give a number in (0, 1]")
+        from .config import ScaleConfig
+
+        OrthoConfig(cell_m=cell, top_fraction=top_fraction)  # refuses a cell that is not a finite positive size
+        ScaleConfig(factor=scale)
         target = out or cloud.with_suffix(".cover.csv")
         check_writable(target, force)
         table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
@@ -523,7 +546,7 @@ def info(video: Annotated[Path, typer.Argument(help="A video file.")]) -> None:
         typer.echo(f"camera: {cam or 'unknown'}")
         typer.echo(f"telemetry: {tel.summary()}")
         for w in tel.warnings:
-            console.print(f"[yellow]warning:[/] {w}", highlight=False)
+            console.print(f"[yellow]warning:[/] {escape(printable(w))}", highlight=False)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,42 @@ whole configuration back, so a map always says how it was made.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, replace
 
 from .errors import InputError
+
+# the command-line flag of a setting, so a refused value is named as the user typed it
+CLI_FLAGS = {
+    "depth.rate_fps": "--rate", "depth.sweep_baseline_s": "--sweep", "segment.zoom": "--seg-zoom",
+    "fusion.voxel": "--voxel", "scale.factor": "--scale", "scale.transect_length_m": "--transect-length",
+    "scale.marker_size_m": "--markers", "ortho.cell_m": "--cell", "threads": "--threads",
+}
+
+
+def _check(section: str, obj, name: str, low: float | None = None, high: float | None = None,
+           low_open: bool = False, high_open: bool = False, optional: bool = False, integer: bool = False) -> None:
+    """Refuse (InputError) a setting that is not a finite number within [low, high] (an end is
+    excluded where ``low_open`` / ``high_open``); None passes where ``optional``."""
+    value = getattr(obj, name)
+    if value is None and optional:
+        return
+    key = f"{section}.{name}" if section else name
+    flag = CLI_FLAGS.get(key)
+    text = f"{value:g}" if isinstance(value, float) else str(value)
+    shown = f"{flag} {text}" if flag else f"{key} = {text}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not float(value).is_integer()):
+        raise InputError(f"{shown}: not {'a whole number' if integer else 'a number'}",
+                         f"give {flag or key} a {'whole ' if integer else ''}number")
+    ok = math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if not ok:
+        lo = "" if low is None else f"{'>' if low_open else '>='} {low:g}"
+        hi = "" if high is None else f"{'<' if high_open else '<='} {high:g}"
+        raise InputError(f"{shown} is out of range", f"give {flag or key} a finite number {' and '.join(x for x in (lo, hi) if x)}")
 
 
 @dataclass(frozen=True)
@@ -42,6 +75,15 @@ class DepthConfig:
     # docs/decisions.md, "Code comments' figures")
     far_weight_power: float = 4.0
 
+    def __post_init__(self):
+        _check("depth", self, "rate_fps", 0, low_open=True)
+        _check("depth", self, "stride", 1, optional=True, integer=True)
+        _check("depth", self, "sweep_baseline_s", 0)
+        _check("depth", self, "min_incidence", 0, 1, high_open=True)
+        _check("depth", self, "drop_uncertain", 0, 1, high_open=True)
+        _check("depth", self, "max_depth_factor", 0, low_open=True)
+        _check("depth", self, "far_weight_power", 0)
+
 
 @dataclass(frozen=True)
 class SegmentConfig:
@@ -55,6 +97,13 @@ class SegmentConfig:
     # average with the mirrored frame: better pixel and mean class accuracy for the shipped model
     # (docs/decisions.md), at twice the network time
     flip: bool = True
+
+    def __post_init__(self):
+        _check("segment", self, "every", 1, integer=True)
+        _check("segment", self, "zoom", 0, low_open=True, optional=True)
+        _check("segment", self, "overlap", 0, 1, high_open=True, optional=True)
+        if self.patch is not None and (len(self.patch) != 2 or min(self.patch) < 1):
+            raise InputError(f"segment.patch = {self.patch} is not a size", "give two positive pixel counts (W, H)")
 
 
 @dataclass(frozen=True)
@@ -70,12 +119,23 @@ class FusionConfig:
     carve: bool = False
     drop_uncertain_points: float = 0.2  # fraction of the most uncertain points dropped at the end
 
+    def __post_init__(self):
+        _check("fusion", self, "voxel", 0, low_open=True, optional=True)
+        _check("fusion", self, "voxel_per_depth", 0, low_open=True)
+        _check("fusion", self, "trunc_voxels", 0, low_open=True)
+        _check("fusion", self, "idle_frames", 1, integer=True)
+        _check("fusion", self, "drop_uncertain_points", 0, 1, high_open=True)
+
 
 @dataclass(frozen=True)
 class ScaleConfig:
     factor: float | None = None  # multiply the map by this (model units -> metres)
     transect_length_m: float | None = None  # the tape's visible extent, metres
     marker_size_m: float | None = None  # side of the black square of the ArUco markers, metres
+
+    def __post_init__(self):
+        for name in ("factor", "transect_length_m", "marker_size_m"):
+            _check("scale", self, name, 0, low_open=True, optional=True)
 
 
 @dataclass(frozen=True)
@@ -94,6 +154,12 @@ class OrthoConfig:
     # filmed less steeply miss more often; docs/decisions.md, "Code comments' figures")
     oblique_deg: float = 20.0
 
+    def __post_init__(self):
+        _check("ortho", self, "cell_m", 0, low_open=True)
+        _check("ortho", self, "cell_per_depth", 0, low_open=True)
+        _check("ortho", self, "top_fraction", 0, 1, low_open=True)
+        _check("ortho", self, "oblique_deg", -90, 90)
+
 
 @dataclass(frozen=True)
 class MapConfig:
@@ -106,6 +172,11 @@ class MapConfig:
     device: str = "auto"
     threads: int | None = None  # CPU threads of the two networks together (None: all cores)
     preset: str = "balanced"
+
+    def __post_init__(self):
+        _check("", self, "threads", 1, optional=True, integer=True)
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise InputError(f"--device {self.device} is not a device", "use auto, cpu or cuda")
 
     def to_dict(self) -> dict:
         return asdict(self)

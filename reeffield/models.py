@@ -183,7 +183,9 @@ def check_contract(path: Path, meta: dict, inputs: dict, outputs: dict, expect_k
     missing = [k for k in KIND_KEYS[kind] if k not in meta]
     if missing:
         raise _refuse(path, f"metadata lacks {', '.join(missing)}")
-    W, H = meta["reeffield.input_size"]
+    if not _whole_numbers(meta["reeffield.input_size"], 2, low=1):
+        raise _refuse(path, f"input_size {meta['reeffield.input_size']!r} is not two positive whole numbers [W, H]")
+    W, H = (int(v) for v in meta["reeffield.input_size"])
 
     def need(table, name, dtype, rank, side):
         if name not in table:
@@ -196,6 +198,8 @@ def check_contract(path: Path, meta: dict, inputs: dict, outputs: dict, expect_k
         return shape
 
     if kind == "depthpose":
+        if not _whole_numbers([meta["reeffield.window"]], 1, low=0):
+            raise _refuse(path, f"window {meta['reeffield.window']!r} is not a whole number")
         N = int(meta["reeffield.window"])
         if N < 2:
             raise _refuse(path, f"window {N} < 2")
@@ -216,11 +220,38 @@ def check_contract(path: Path, meta: dict, inputs: dict, outputs: dict, expect_k
         C = len(meta["reeffield.classes"])
         if isinstance(out[1], int) and out[1] != C:
             raise _refuse(path, f"'probs' has {out[1]} channels but the class table has {C}")
+        if not _whole_numbers(meta["reeffield.patch"], 2, low=1):
+            raise _refuse(path, f"patch {meta['reeffield.patch']!r} is not two positive whole numbers [W, H]")
+        ov = meta["reeffield.overlap"]
+        if isinstance(ov, bool) or not isinstance(ov, (int, float)) or not 0 <= ov < 1:
+            raise _refuse(path, f"overlap {ov!r} is not a number in [0, 1)")
         try:
-            ClassTable.from_metadata(meta["reeffield.classes"])
-        except (KeyError, TypeError, ValueError) as e:
+            table = ClassTable.from_metadata(meta["reeffield.classes"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise _refuse(path, f"class table is malformed ({e})") from None
+        _check_class_table(path, table)
     return kind
+
+
+def _whole_numbers(values, n: int, low: int) -> bool:
+    """``values`` is a list of ``n`` whole numbers >= ``low`` (JSON ints, not strings or floats)."""
+    return (isinstance(values, (list, tuple)) and len(values) == n
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in values))
+
+
+def _check_class_table(path: Path, table: ClassTable) -> None:
+    """Every class must fit the outputs that carry it: an id 0-255 (a PLY's byte), unique; a
+    name of printable ASCII (it goes into the PLY header, a CSV and the report); a colour of three
+    bytes."""
+    seen = set()
+    for c in table:
+        if not 0 <= c.id <= 255 or c.id in seen:
+            raise _refuse(path, f"class id {c.id} is {'repeated' if c.id in seen else 'outside 0-255'}")
+        seen.add(c.id)
+        if not c.name or not c.name.isascii() or not c.name.isprintable():
+            raise _refuse(path, f"class {c.id}'s name {c.name!r} is not printable ASCII")
+        if len(c.color) != 3 or not all(0 <= v <= 255 for v in c.color):
+            raise _refuse(path, f"class {c.id}'s colour {list(c.color)} is not three values 0-255")
 
 
 def resolve(name_or_path: str, kind: str | None = None) -> ModelInfo:

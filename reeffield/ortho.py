@@ -25,10 +25,15 @@ from numba import njit
 
 from .classes import COVER_GROUPS, ClassTable
 from .config import OrthoConfig
+from .errors import InputError
 from .io.cover_csv import CoverRow, cover_rows
 
 # a source of point chunks: called once per pass, yields (xyz (n, 3), rgb (n, 3) u1, label (n,) u1)
 Chunks = Callable[[], Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]]
+# The grid is a dense box over the cloud's extent, about 50 bytes a cell while it is built: this
+# many cells (a 250 m x 250 m box at 5 cm) keep it near 1 GB. A cloud that needs more is refused
+# with its extent: almost always a few stray points far from the reef, not a reef that large.
+MAX_CELLS = 25_000_000
 BINS = 64  # histogram bins per level; two levels resolve 1/4096 of a cell's height range
 
 
@@ -72,12 +77,21 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
             if len(xyz):
                 lo = np.minimum(lo, np.min(xyz[:, :2], axis=0))
                 hi = np.maximum(hi, np.max(xyz[:, :2], axis=0))
-        if not np.isfinite(lo).all():
-            raise ValueError("no points to grid")
+        if not np.isfinite(lo).all() or not np.isfinite(hi).all():
+            raise InputError("the cloud has no points, or points at infinite or undefined positions",
+                             "map the dive again; a cloud edited elsewhere must keep finite x, y, z")
         x0, y0 = np.floor(lo / cell) * cell
         x1, y1 = hi
     else:
         x0, y0, x1, y1 = bounds
+    if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(x1) and math.isfinite(y1)):
+        raise InputError("the cloud has points at infinite or undefined positions", "map the dive again")
+    cells = math.ceil((x1 - x0) / cell) * math.ceil((y1 - y0) / cell)
+    if cells > MAX_CELLS:
+        raise InputError(
+            f"the cloud spans {x1 - x0:.4g} x {y1 - y0:.4g} (x {x0:.4g} to {x1:.4g}, y {y0:.4g} to {y1:.4g}): "
+            f"{cells:.3g} cells of {cell:g}, more than the {MAX_CELLS:,} an ortho grid holds",
+            "stray points far from the reef? remove them (e.g. in CloudCompare), or give a larger --cell")
     W = max(1, int(math.ceil((x1 - x0) / cell)))
     H = max(1, int(math.ceil((y1 - y0) / cell)))
     n = H * W

@@ -38,7 +38,7 @@ from .classes import ClassTable
 from .config import MapConfig
 from .depthpose import DepthFrame, DepthPoseEstimator
 from .errors import InputError
-from .io.atomic import check_writable, write_text_atomic
+from .io.atomic import StagedOutputs, check_writable, output_folder, write_text_atomic
 from .io.ply import PlyStreamWriter
 from .io.trajectory import format_tum
 from .models import create_session, resolve
@@ -142,10 +142,25 @@ class RunResult:
 
 def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         progress: Progress | None = None) -> RunResult:
+    """Map ``videos`` into the outputs next to ``out`` (:func:`output_paths`). Every output is
+    staged and renamed into place together at the end: a run that fails or is stopped before that
+    leaves the earlier results as they were, and a second run into the same ``out`` is refused
+    while this one holds it. A missing output folder is created (and removed again on failure)."""
     progress = progress or (lambda *a: None)
     paths = output_paths(out)
-    for p in paths.values():
-        check_writable(p, force)
+    with output_folder(paths["ply"].parent), StagedOutputs(paths, force) as staged:
+        for p in paths.values():
+            check_writable(p, force)
+        record = _map(cfg, videos, staged, progress)
+        # the last safe point: a signal that arrived after the last frame stops the run here,
+        # before anything is renamed into place
+        progress("writing", 1, 1)
+        staged.commit()
+    return RunResult(paths, record)
+
+
+def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Progress) -> dict:
+    """The map itself, writing each output to its staged path ``paths[role]``; returns the run record."""
     dive = Dive.open(videos, cfg.video.start, cfg.video.end)
     warnings_: list[str] = []
     camera = load_camera(cfg.video.camera, dive.width, dive.height, warnings_)
@@ -168,6 +183,10 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     units = "metres" if metric else "model units"
     step = max(1, int(round(dive.fps / cfg.depth.rate_fps)))
     n_expected = dive.expected_frames(step)
+    if n_expected < dp_info.window:
+        raise InputError(f"the video is too short to map: {n_expected} frame(s) of its {dive.window_s:.2f} s reach the "
+                         f"depth-pose network at {cfg.depth.rate_fps:g} fps, and it needs {dp_info.window}",
+                         "give a longer video or --start/--end window, or a higher --rate")
     log.info("video: %d chapter(s), %dx%d at %.3f fps, window %.1f s; every %d-th frame to depth/pose",
              len(dive.chapters), dive.width, dive.height, dive.fps, dive.window_s, step)
     log.info("models: %s (%s, window %d), %s (%d classes); camera %s -> %s", dp_info.path.name, dp_info.depth_units,
@@ -214,9 +233,6 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         finally:
             it.close()  # stops the decoder thread when the map ends early (error, Ctrl-C)
 
-    writer = PlyStreamWriter(paths["ply"], units, __version__, classes, cfg.fusion.drop_uncertain_points)
-    writer.keep_classes = {TRANSECT_LINE}
-    fuser = Fuser(cfg.fusion, writer.append, timer)
     depths_seen: list[float] = []
     # only (time, pose) per frame: the images and depth maps are released as soon as they are fused,
     # so memory does not grow with the length of the dive
@@ -224,7 +240,11 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     skipped_empty = 0
     frame_stream = frames()
     stream = depth_stream(estimator.run(frame_stream), K, cfg, lambda df: df.payload is not None, timer)
+    writer = None
     try:
+        writer = PlyStreamWriter(paths["ply"], units, __version__, classes, cfg.fusion.drop_uncertain_points)
+        writer.keep_classes = {TRANSECT_LINE}
+        fuser = Fuser(cfg.fusion, writer.append, timer)
         while True:
             # the frame generator decodes inside next(): book that time to decode, not depth_pose
             before = timer.seconds["decode"] + timer.seconds["depth_sweep"]
@@ -280,7 +300,8 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
             poses_out[:, :3, 3] = scale * poses[:, :3, 3] @ R.T
             write_text_atomic(paths["trajectory"], format_tum(times, poses_out))
     except BaseException:
-        writer.abort()
+        if writer is not None:
+            writer.abort()
         raise
     finally:
         # stop the decoder first, so nothing is submitted to the worker while it shuts down. The
@@ -303,6 +324,10 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
         centres = {int(i): (scale * R @ c).tolist() for i, c in observations.centres().items()}
         write_text_atomic(paths["markers"], json.dumps({"units": units, "markers": centres,
                                                         "detections": len(observations)}, indent=2))
+    if dive.stats.get("same_slot"):
+        warnings_.append(f"the video's frame rate varies: {dive.stats['same_slot']} frames fell in a time slot of the "
+                         f"nominal {dive.fps:g} fps another frame already held and were left out; re-export it "
+                         "at a constant frame rate for every frame to count")
     if skipped_empty:
         warnings_.append(f"{skipped_empty} keyframes had nothing to fuse (all masked)")
     if len(trajectory) < n_expected - 1:
@@ -346,7 +371,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     area_units = "m²" if metric else "model units²"
     ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))
     write_text_atomic(paths["report"], report_html(png.tobytes(), rows, classes, facts, warnings_, area_units))
-    return RunResult(paths, record)
+    return record
 
 
 def is_synthetic_video(telemetry) -> bool:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, ModelError
 from .models import ModelInfo
 
 
@@ -123,6 +123,11 @@ class Segmenter:
             x = np.concatenate([x, x[:, :, ::-1]])
         probs = self.session.run(["probs"], {"image": np.ascontiguousarray(x)})[0]
         self.calls += 1
+        if probs.ndim != 4 or probs.shape[:2] != (len(x), len(self.ids)):
+            # a graph whose channel count is symbolic passes the load-time check; the first call tells
+            raise ModelError(f"{self.info.path.name} gives probabilities of shape {list(probs.shape)} for "
+                             f"{len(x)} images, but its class table has {len(self.ids)} classes",
+                             "export it with export/onnx_export.py (see docs/model-contract.md)")
         if self.flip:
             probs = 0.5 * (probs[:B] + probs[B:, :, :, ::-1])
         return probs

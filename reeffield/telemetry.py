@@ -49,13 +49,13 @@ class KLV:
     def values(self) -> np.ndarray | str | list:
         """Decoded data: (repeat, elements) float/int array, or a string for type c/U."""
         if self.type in ("c", "U"):
-            return self.raw[: self.size * self.repeat].split(b"\x00")[0].decode("latin-1").strip()
+            return _text(self.raw[: self.size * self.repeat])
         if self.type not in _TYPES:
             return self.raw
         fmt, width = _TYPES[self.type]
         if self.type == "F":
             n = self.size // 4
-            return [self.raw[i * 4:i * 4 + 4].decode("latin-1") for i in range(n * self.repeat)]
+            return [_text(self.raw[i * 4:i * 4 + 4]) for i in range(n * self.repeat)]
         n = self.size // width
         count = n * self.repeat
         if count == 0:
@@ -66,6 +66,12 @@ class KLV:
         elif self.type == "Q":
             arr = arr / 4294967296.0
         return arr.reshape(self.repeat, n)
+
+
+def _text(raw: bytes) -> str:
+    """A GPMF or ``udta`` string: up to its first NUL, printable characters only (a corrupt file's
+    control bytes must not reach the terminal or the report)."""
+    return "".join(c for c in raw.split(b"\x00")[0].decode("latin-1") if c.isprintable()).strip()
 
 
 def parse_klv(buf: bytes, start: int = 0, end: int | None = None) -> list[KLV]:
@@ -162,6 +168,8 @@ class _Track:
 
 def _sample_table(f, stbl_off: int, stbl_size: int):
     kids = _children(f, stbl_off, stbl_size)
+    f.seek(0, 2)
+    max_samples = f.tell()  # a sample is at least a byte of the file
 
     def box(name):
         if name not in kids:
@@ -171,24 +179,30 @@ def _sample_table(f, stbl_off: int, stbl_size: int):
 
     stsd = box(b"stsd")
     fmt = stsd[12:16] if stsd and len(stsd) >= 16 else b""
+    # every count below is bounded by the bytes that could hold it: a damaged table claiming
+    # billions of entries must not become a billion-element list
     sizes = []
     stsz = box(b"stsz")
     if stsz:
         uniform, count = struct.unpack(">II", stsz[4:12])
-        sizes = [uniform] * count if uniform else list(struct.unpack(f">{count}I", stsz[12:12 + 4 * count]))
+        if uniform:
+            sizes = [uniform] * min(count, max_samples)
+        else:
+            sizes = list(struct.unpack(f">{count}I", _entries(stsz, 12, count, 4)))
     offsets_chunks = []
     if box(b"co64") is not None:
         co = box(b"co64")
         n = struct.unpack(">I", co[4:8])[0]
-        offsets_chunks = list(struct.unpack(f">{n}Q", co[8:8 + 8 * n]))
+        offsets_chunks = list(struct.unpack(f">{n}Q", _entries(co, 8, n, 8)))
     elif box(b"stco") is not None:
         co = box(b"stco")
         n = struct.unpack(">I", co[4:8])[0]
-        offsets_chunks = list(struct.unpack(f">{n}I", co[8:8 + 4 * n]))
+        offsets_chunks = list(struct.unpack(f">{n}I", _entries(co, 8, n, 4)))
     stsc = box(b"stsc")
     runs = []
     if stsc:
         n = struct.unpack(">I", stsc[4:8])[0]
+        _entries(stsc, 8, n, 12)
         runs = [struct.unpack(">III", stsc[8 + 12 * i:20 + 12 * i]) for i in range(n)]
     # expand sample-to-chunk into per-sample file offsets
     offsets = []
@@ -209,10 +223,21 @@ def _sample_table(f, stbl_off: int, stbl_size: int):
     stts = box(b"stts")
     if stts:
         n = struct.unpack(">I", stts[4:8])[0]
+        _entries(stts, 8, n, 8)
         for i in range(n):
             cnt, delta = struct.unpack(">II", stts[8 + 8 * i:16 + 8 * i])
-            durations += [delta] * cnt
+            durations += [delta] * min(cnt, len(sizes) - len(durations))
+            if len(durations) >= len(sizes):
+                break
     return fmt, sizes, offsets, durations
+
+
+def _entries(table: bytes, start: int, count: int, width: int) -> bytes:
+    """The ``count`` entries of ``width`` bytes from ``start`` of a sample table box; GpmfError if
+    the box is shorter than its count says."""
+    if count * width > len(table) - start:
+        raise GpmfError(f"a sample table claims {count} entries in {len(table)} bytes")
+    return table[start:start + count * width]
 
 
 def _tracks(f, moov_off: int, moov_size: int) -> list[_Track]:
@@ -233,7 +258,8 @@ def _tracks(f, moov_off: int, moov_size: int) -> list[_Track]:
                 timescale, dur = struct.unpack(">IQ", mdhd[20:32])
             else:
                 timescale, dur = struct.unpack(">II", mdhd[12:20])
-            duration = dur / max(timescale, 1)
+            timescale = max(timescale, 1)  # a damaged mdhd's 0 would divide every sample time
+            duration = dur / timescale
         if b"minf" not in mdia:
             continue
         minf = _children(f, *mdia[b"minf"][0])
@@ -286,7 +312,11 @@ class Telemetry:
 def _scale_of(strm: list[KLV], n_elems: int) -> np.ndarray:
     for k in strm:
         if k.key == "SCAL":
-            v = np.asarray(k.values(), dtype=np.float64).ravel()
+            vals = k.values()
+            if not isinstance(vals, np.ndarray):  # a SCAL of text or an unknown type: no usable scale
+                continue
+            v = vals.ravel()
+            v = np.where((v == 0) | ~np.isfinite(v), 1.0, v)
             if len(v) == 1:
                 return np.full(n_elems, v[0])
             if len(v) == n_elems:
@@ -310,13 +340,14 @@ def _streams_of_payload(tree: list[KLV]) -> dict[str, np.ndarray]:
                         continue
                     vals = vals / _scale_of(strm.children, vals.shape[1])[None, :]
                     out.setdefault(item.key, []).append(vals)
-    return {k: np.concatenate(v) for k, v in out.items()}
+    # a damaged payload can give one stream rows of different widths: keep the common columns
+    return {k: np.concatenate([a[:, :min(a.shape[1] for a in v)] for a in v]) for k, v in out.items()}
 
 
 def _udta_info(tel: Telemetry, f, udta_off: int, udta_size: int) -> None:
     kids = _children(f, udta_off, udta_size)
     if b"FIRM" in kids:
-        tel.firmware = _read(f, *kids[b"FIRM"][0]).split(b"\x00")[0].decode("latin-1").strip() or None
+        tel.firmware = _text(_read(f, *kids[b"FIRM"][0])) or None
     if b"GPMF" not in kids:
         return
     try:

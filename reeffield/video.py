@@ -65,6 +65,11 @@ def probe(path: str | Path) -> VideoInfo:
         raise InputError(f"{path} is a folder, not a video", "give the video file (e.g. GX010001.MP4)")
     if path.stat().st_size == 0:
         raise InputError(f"{path} is empty (0 bytes)", "copy the video from the camera again")
+    with open(path, "rb") as f:
+        head = f.read(8)
+    for magic, kind in _STILL_IMAGES:
+        if head.startswith(magic):
+            raise InputError(f"{path} is a still image ({kind}), not a video", "give the dive's video file (MP4/MOV)")
     cap = cv2.VideoCapture(str(path))
     try:
         if not cap.isOpened():
@@ -82,7 +87,15 @@ def probe(path: str | Path) -> VideoInfo:
         raise InputError(f"{path} has no decodable video frames", "is it a video? try playing it")
     if fps <= 0 or not math.isfinite(fps):
         raise InputError(f"{path} does not say its frame rate", "re-export it with a constant frame rate")
+    if frames <= 0 or frames > _MAX_FRAMES:
+        raise InputError(f"{path} does not say how many frames it holds", "re-export it as MP4 (e.g. with ffmpeg -c copy)")
     return VideoInfo(path, width, height, fps, frames, codec)
+
+
+# first bytes of still-image files FFmpeg would open as one-frame "videos"
+_STILL_IMAGES = ((b"\xff\xd8\xff", "JPEG"), (b"\x89PNG", "PNG"), (b"GIF8", "GIF"), (b"BM", "BMP"),
+                 (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"))
+_MAX_FRAMES = 10**9  # more than a year at 30 fps: a container's "unknown" read as a count
 
 
 def unreadable(path: Path) -> InputError:
@@ -192,7 +205,7 @@ class Dive:
         first = int(round(self.start_s * self.fps))
         last = int(round(self.end_s * self.fps)) if self.end_s is not None else None
         k = 0  # frame index in the whole dive
-        self.stats.update(decoded=0, passed=0, decoder="pyav" if use_pyav else "opencv")
+        self.stats.update(decoded=0, passed=0, same_slot=0, decoder="pyav" if use_pyav else "opencv")
         for chapter in self.chapters:
             if k + chapter.frames <= first:
                 k += chapter.frames  # the window starts in a later chapter
@@ -265,6 +278,7 @@ def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step
             # so the seek's landing point does not shift any index)
             container.seek(int(t0 + (first - k) / chapter.fps / tb), stream=stream, backward=True, any_frame=False)
         n_out = 0
+        last_out = -1  # index of the last frame given out
         try:
             for packet in container.demux(stream):
                 if packet.pts is not None:
@@ -277,6 +291,12 @@ def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step
                 for frame in packet.decode():
                     i = index(frame.pts) if frame.pts is not None else n_out
                     n_out += 1
+                    if i <= last_out:
+                        # variable frame rate: a second frame in one slot of the nominal rate would
+                        # repeat a time; the first one keeps it (counted, so the map can warn)
+                        stats["same_slot"] += 1
+                        continue
+                    last_out = i
                     seen = max(seen, i)
                     if last is not None and k + i >= last:
                         return seen + 1

@@ -339,7 +339,9 @@ def test_chunked_grid_of_a_flat_cell_and_bounds():
     g = ortho_grid(xyz, rgb, label, 0.1, top_fraction=1.0, bounds=(0.0, 0.0, 0.2, 0.2))
     assert g.shape == (2, 2) and g.count.sum() == 10  # the far point is outside the bounds
     assert g.label[0, 0] == 9 and g.height[0, 0] == 1.0
-    with pytest.raises(ValueError):
+    from reeffield.errors import InputError
+
+    with pytest.raises(InputError, match="no points"):  # a user's cloud can be empty: one error line
         ortho_grid_chunked(lambda: [], 0.1)
 
 

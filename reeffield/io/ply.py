@@ -175,9 +175,7 @@ def read_header(path: str | Path) -> tuple[int, int, dict]:
         if line.startswith("comment units "):
             info["units"], info["units_stated"] = line[len("comment units "):], True
         elif line.startswith("comment class ") and len(parts) >= 5:
-            cid, name, hexcol = parts[2], parts[3], parts[4]
-            info["classes"].append({"id": int(cid), "name": name.replace("_", " "),
-                                    "color": [int(hexcol[i:i + 2], 16) for i in (1, 3, 5)]})
+            info["classes"].append(_class_line(parts, line, path))
         elif parts[:1] == ["format"] and len(parts) > 1:
             info["format"] = _FORMATS.get(parts[1])
         elif parts[:1] == ["element"] and len(parts) > 2:
@@ -186,11 +184,17 @@ def read_header(path: str | Path) -> tuple[int, int, dict]:
                                  "save the cloud alone (points only) as PLY")
             element = parts[1]
             if element == "vertex":
+                if not parts[2].isdigit():
+                    raise InputError(f"{path}: its point count '{parts[2]}' is not a whole number",
+                                     "the header is damaged: write the cloud again")
                 n = int(parts[2])
         elif parts[:1] == ["property"] and element == "vertex":
-            if parts[1] == "list" or parts[1] not in _PLY_TYPES or len(parts) != 3:
+            if len(parts) != 3 or parts[1] == "list" or parts[1] not in _PLY_TYPES:
                 raise InputError(f"{path}: cannot read the point property '{' '.join(parts[1:])}'",
                                  "save the cloud as a plain PLY point cloud")
+            if any(parts[2] == name for name, _ in fields):
+                raise InputError(f"{path}: the point property '{parts[2]}' is named twice",
+                                 "the header is damaged: write the cloud again")
             fields.append((parts[2], _PLY_TYPES[parts[1]]))
     if info["format"] is None:
         raise InputError(f"{path} is a PLY of an unknown format", "save it as binary or ASCII PLY")
@@ -205,6 +209,21 @@ def read_header(path: str | Path) -> tuple[int, int, dict]:
     if info["format"] != "ascii" and size - offset < n * info["dtype"].itemsize:
         raise InputError(f"{path} is truncated ({size - offset} bytes for {n} points)", "write the cloud again")
     return offset, n, info
+
+
+def _class_line(parts: list[str], line: str, path: Path) -> dict:
+    """One ``comment class ID NAME #RRGGBB`` line -> {id, name, color}; a damaged one is refused."""
+    cid, name, hexcol = parts[2], parts[3], parts[4]
+    ok = cid.isdigit() and int(cid) <= 255 and len(hexcol) == 7 and hexcol[0] == "#"
+    try:
+        color = [int(hexcol[i:i + 2], 16) for i in (1, 3, 5)] if ok else None
+    except ValueError:
+        color, ok = None, False
+    if not ok or not name.isprintable():
+        shown = line if len(line) <= 80 else line[:79] + "…"
+        raise InputError(f"{path}: cannot read its class table line {shown!r}",
+                         "the header is damaged: write the cloud again, or save it with reeffield's header")
+    return {"id": int(cid), "name": name.replace("_", " "), "color": color}
 
 
 def _class_field(names) -> str | None:
@@ -240,8 +259,15 @@ def _read_records(f, info: dict, count: int) -> np.ndarray:
     if info["format"] != "ascii":
         raw = np.fromfile(f, info["dtype"], count=count)
     else:
-        lines = [f.readline() for _ in range(count)]
-        if not lines or not lines[-1].strip():
+        if count == 0:
+            return np.empty(0, info["dtype"])
+        lines = []
+        for _ in range(count):  # stops at the end of the file, whatever count the header claims
+            line = f.readline()
+            if not line:
+                break
+            lines.append(line)
+        if len(lines) < count or (lines and not lines[-1].strip()):
             raise InputError(f"{f.name} is truncated (fewer points than its header says)", "write the cloud again")
         try:
             values = np.loadtxt(lines, dtype=np.float64, ndmin=2)
@@ -252,8 +278,9 @@ def _read_records(f, info: dict, count: int) -> np.ndarray:
             raise InputError(f"{f.name}: a point has {values.shape[1]} values, the header names "
                              f"{len(info['dtype'].names)}", "write the cloud again")
         raw = np.empty(len(values), info["dtype"])
-        for i, name in enumerate(info["dtype"].names):
-            raw[name] = values[:, i]
+        with np.errstate(invalid="ignore", over="ignore"):  # out-of-range words are judged by _as_vertex
+            for i, name in enumerate(info["dtype"].names):
+                raw[name] = values[:, i]
     if len(raw) < count:
         raise InputError(f"{f.name} is truncated ({len(raw)} of {count} points)", "write the cloud again")
     return raw
@@ -284,7 +311,8 @@ def ply_points(path: str | Path, transform=None, chunk: int = 1 << 20):
 
     def chunks():
         for v in ply_chunks(path, chunk):
-            xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
+            with np.errstate(invalid="ignore", over="ignore"):
+                xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
             yield (transform(xyz) if transform is not None else xyz,
                    np.stack([v["red"], v["green"], v["blue"]], 1), np.ascontiguousarray(v["scalar_class"]))
 

@@ -75,6 +75,11 @@ def ortho_panels(grid: OrthoGrid, table: ClassTable, units: str) -> np.ndarray:
     return np.concatenate(out, 0)
 
 
+def _text(value) -> str:
+    """HTML-escaped, with control characters (from a file name or corrupt telemetry) dropped."""
+    return html.escape("".join(c for c in str(value) if c.isprintable() or c in " \t"))
+
+
 def write_png(path: Path, rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
@@ -113,8 +118,8 @@ def report_html(ortho_png: bytes, rows: list[CoverRow], table: ClassTable, facts
     gchart = _bar_svg([(g, p, GROUP_COLORS.get(g, "#888")) for g, p in groups.items()])
     table_rows = "".join(f"<tr><td>{r.id}</td><td>{html.escape(r.name)}</td><td>{html.escape(r.group)}</td>"
                          f"<td>{r.cells}</td><td>{r.area:.3f}</td><td>{r.percent:.2f}</td></tr>" for r in by_class)
-    fact_rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
-    warn = "".join(f"<li>{html.escape(w)}</li>" for w in warnings) or "<li>none</li>"
+    fact_rows = "".join(f"<tr><th>{_text(k)}</th><td>{_text(v)}</td></tr>" for k, v in facts.items())
+    warn = "".join(f"<li>{_text(w)}</li>" for w in warnings) or "<li>none</li>"
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>reeffield report</title>
 <style>
