@@ -237,7 +237,6 @@ def test_scsfm_converter(tmp_path):
     info = resolve(str(out), "depthpose")
     assert info.window == 3 and info.depth_units == "relative"
     # the contract pose is the inverse of what SC-SfMLearner's pose net predicts for (k, k+1)
-    x = torch.randn(1, 3, 3, 64, 128)
     w = ScSfmWrapper(disp.eval(), pose.eval())
     frames = torch.from_numpy(np.random.default_rng(4).integers(0, 255, (1, 3, 64, 128, 3), dtype=np.uint8))
     with torch.no_grad():
