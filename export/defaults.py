@@ -4,7 +4,7 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [transfer|transfer-t2|cam|cam3|grad|seg2|more|more2]  # rerun one tried, not
+    python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2]  # rerun one tried, not
                                         # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
@@ -108,7 +108,19 @@ DEPTHPOSE_MORE2_TRIED = ("python -m export.train_depthpose --init runs/depthpose
                          "--sup-depth 1 --sup-grad 2 --sup-pose 10 --threads 2 --save-every 100 --rank-by absrel_scaled")
 EXPORT_MORE2_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_more2/best.pt "
                       "--out runs/depthpose_more2/cand.onnx --calib data/synth/val/dive2000")
+# the shipped net normalising each image by its own statistics, trained through the real clip's colours
+# (docs/decisions.md, "Fourteenth session"): real report frames 59.8% -> 84.4% sand vs hard, synthetic dive
+# 3001 89.0% / 82.5% -> 80.7% / 73.6%; not shipped. Its AdaBN relatives: python -m bench.experiments.adabn
+SEGMENT_IMAGENORM_T5_TRIED = (
+    "python -m export.train_segment --init models/torch/segment.pt --dives data/synth/train_camera/dive1100 "
+    "data/synth/train_camera/dive1101 data/synth/train_camera/dive1102 data/synth/train_camera/dive1103 "
+    "data/synth/train_camera/dive1104 data/synth/train_camera/dive1105 data/synth/train_camera/dive1106 "
+    f"data/synth/train_camera/dive1107 --real {REAL_STYLE} --out runs/seg_t5 --size 384x224 --backbone light "
+    "--batch 8 --lr 4e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 --norm image")
+EXPORT_IMAGENORM_T5_TRIED = ("python -m export.onnx_export segment runs/seg_t5/best.pt --out runs/seg_t5/cand.onnx "
+                             "--patch 5312x2988 --overlap 0.1")
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
+         "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
          "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
          "grad": [DEPTHPOSE_GRAD_TRIED, EXPORT_GRAD_TRIED],
          "seg2": [RENDER_CAM2_TRIED, SEGMENT_CAM2_TRIED, EXPORT_SEG_CAM2_TRIED],

@@ -17,6 +17,7 @@ y down, z forward — the OpenCV frame reeffield uses (checked on the GoPro MAX 
 from __future__ import annotations
 
 import logging
+import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +61,8 @@ class KLV:
         count = n * self.repeat
         if count == 0:
             return np.zeros((0, 0))
-        arr = np.frombuffer(self.raw[: count * width], dtype=np.dtype(">" + fmt)).astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):  # damaged values are judged by their use
+            arr = np.frombuffer(self.raw[: count * width], dtype=np.dtype(">" + fmt)).astype(np.float64)
         if self.type == "q":
             arr = arr / 65536.0
         elif self.type == "Q":
@@ -148,6 +150,9 @@ def _children(f, off: int, size: int) -> dict:
 
 
 def _read(f, off: int, size: int) -> bytes:
+    # a damaged box or sample size can claim exabytes: never ask the file for more than it holds
+    if off < 0 or size < 0 or off + size > os.fstat(f.fileno()).st_size:
+        raise GpmfError("file ends inside a box (truncated?)")
     f.seek(off)
     data = f.read(size)
     if len(data) < size:

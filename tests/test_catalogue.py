@@ -292,6 +292,55 @@ def test_a_signal_after_the_last_frame_still_stops_the_map(kit, previous, tmp_pa
     assert _snapshot(out) == before
 
 
+@pytest.mark.parametrize("phase", ["opening the models", "the first frame", "writing the outputs"])
+@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_a_signal_at_every_phase_stops_the_map_with_nothing_written(kit, previous, tmp_path, monkeypatch, phase,
+                                                                   signame, code):
+    """Before any frame (models loading), at the first frame's progress update, and while the last
+    outputs are written (the mid-map case is tests/test_errors.py's): the signal's exit code, its one
+    line, and the earlier results as they were."""
+    from reeffield import pipeline
+
+    sig = getattr(signal, signame)
+    send = lambda: os.kill(os.getpid(), sig)  # noqa: E731
+    if phase == "opening the models":
+        real_resolve = pipeline.resolve
+
+        def resolve(*a, **k):
+            send()
+            return real_resolve(*a, **k)
+
+        monkeypatch.setattr(pipeline, "resolve", resolve)
+    elif phase == "the first frame":
+        real_frames = pipeline.Dive.frames
+
+        def frames(self, *a, **k):
+            for i, f in enumerate(real_frames(self, *a, **k)):
+                if i == 0:
+                    send()
+                yield f
+
+        monkeypatch.setattr(pipeline.Dive, "frames", frames)
+    else:
+        real_write = pipeline.write_text_atomic
+
+        def write(path, text):
+            if ".report.html" in str(path):
+                send()
+            return real_write(path, text)
+
+        monkeypatch.setattr(pipeline, "write_text_atomic", write)
+    out, before = _copy_of(previous, tmp_path)
+    started_with = signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
+    try:
+        r = _map(kit, kit["video"], out / "reef.ply", "--force")
+    finally:
+        signal.signal(sig, started_with)
+    assert r.exit_code == code, r.output
+    assert "nothing was written" in r.output and "Traceback" not in r.output, r.output
+    assert _snapshot(out) == before
+
+
 def test_outputs_commit_all_or_nothing_under_sigkill(tmp_path):
     """A process that commits staged outputs over and over is SIGKILLed at random moments; after
     each kill, what the next run does first (recover) leaves either the complete previous set or
@@ -313,7 +362,7 @@ def test_outputs_commit_all_or_nothing_under_sigkill(tmp_path):
     """))
     rng = np.random.default_rng(0)
     outcomes = set()
-    for _ in range(12):
+    for _ in range(20):
         proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stderr=subprocess.PIPE)
         time.sleep(0.3 + rng.uniform(0, 0.4))
         proc.kill()
@@ -347,17 +396,20 @@ def test_a_killed_map_leaves_the_previous_or_the_new_result(kit, previous, tmp_p
     subprocess.run(cmd, check=True, capture_output=True)
     full = time.perf_counter() - t0
     rng = np.random.default_rng(1)
-    for frac in sorted(rng.uniform(0.3, 1.0, 4)):
+    interrupted = 0
+    for frac in sorted(rng.uniform(0.3, 1.0, 10)):
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         time.sleep(frac * full)
         proc.kill()
         proc.wait()
+        interrupted += any(p.name.startswith(".") for p in out.iterdir())  # it died mid-run
         with StagedOutputs({r: out / n for r, n in zip(range(6), OUTPUTS)}):
             pass
         names = _left(out)
         assert names == set(OUTPUTS), names
         record = json.loads((out / "reef.run.json").read_text())
         assert record["points"] == read_header(out / "reef.ply")[1]  # the cloud and its record belong together
+    assert interrupted >= 3, interrupted  # most kills landed inside a run, not after it
 
 
 def test_numba_caches_in_a_temporary_folder_when_neither_the_package_nor_home_is_writable(tmp_path, monkeypatch):
@@ -458,3 +510,32 @@ def test_fuzzed_readers_raise_only_the_projects_errors(name):
 
     result = getattr(fuzz, name)(1500, seed=7)
     assert result["findings"] == [], result["findings"][:5]
+
+
+@pytest.mark.parametrize("size", [b"\xff\xff\xff\xf0", b"\x00\x00\x00\x01"])
+def test_a_telemetry_box_claiming_more_than_the_file_is_a_warning(tmp_path, size):
+    """Found by bench.fuzz: a udta GPMF box whose size (32-bit, or 64-bit after size 1) claims
+    exabytes made the reader ask the file for them (MemoryError)."""
+    from bench.fuzz import seed_mp4
+    from reeffield.telemetry import read_telemetry
+
+    data = bytearray(seed_mp4(tmp_path).read_bytes())
+    at = data.rfind(b"GPMF")
+    data[at - 4:at] = size
+    if size == b"\x00\x00\x00\x01":  # the 64-bit size follows the type
+        data[at + 4:at + 12] = (2**62).to_bytes(8, "big")
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(bytes(data))
+    tel = read_telemetry([bad])
+    assert tel.warnings, tel
+
+
+def test_an_unwritable_output_folder_is_one_line(kit, tmp_path, monkeypatch):
+    """(Tests run as root here, where chmod does not stop writes: the permission check is what is
+    tested, with os.access saying no for the output folder.)"""
+    import reeffield.io.atomic as atomic
+
+    real = os.access
+    monkeypatch.setattr(atomic.os, "access", lambda p, m: False if Path(p) == tmp_path else real(p, m))
+    _one_error(_map(kit, kit["video"], tmp_path / "reef.ply"), f"cannot write into {tmp_path}")
+    assert _left(tmp_path) == set()

@@ -513,13 +513,14 @@ def test_the_recorded_depthpose_commands_still_parse():
 
 
 def test_the_recorded_segmentation_commands_still_parse():
-    """The same for the segmentation runs: the shipped net's two and the fine-tune tried on it."""
+    """The same for the segmentation runs: the shipped net's two, the fine-tune tried on it and the
+    per-image normalisation tried (T5)."""
     from export import defaults
     from export.train_segment import parser
 
     commands = [defaults.SEGMENT, defaults.SEGMENT_FT, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     trainings = sorted({c for c in commands if "export.train_segment" in c})
-    assert len(trainings) == 3
+    assert len(trainings) == 4
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.size == "384x224" and args.backbone == "light" and args.balance == 0.5
