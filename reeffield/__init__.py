@@ -39,3 +39,35 @@ def _writable(path: str) -> bool:
 _cache = numba_cache_dir(os.path.dirname(os.path.abspath(__file__)), os.path.expanduser("~"), dict(os.environ))
 if _cache:
     os.environ["NUMBA_CACHE_DIR"] = _cache
+
+
+def map_video(videos, out, config=None, force: bool = False, progress=None):
+    """Map a dive: ``videos`` (one path, or a recording's chapters in order) into ``out`` (the
+    cloud, e.g. ``reef.ply``; every other output goes next to it), as ``reeffield map`` does.
+
+    ``config``: a :class:`reeffield.config.MapConfig` (default: the balanced preset; start from
+    ``preset("fast")`` and ``with_overrides(cfg, **{"depth.rate_fps": 10})``); ``progress``: a
+    callable ``(stage, done, total)``. Returns a RunResult: ``paths`` (role -> file) and ``record``
+    (what ``reef.run.json`` holds). Raises ReeffieldError subclasses for bad input."""
+    from pathlib import Path
+
+    from .config import preset
+    from .pipeline import run
+
+    paths = [videos] if isinstance(videos, (str, os.PathLike)) else list(videos)
+    return run(config or preset("balanced"), [Path(v) for v in paths], Path(out), force=force, progress=progress)
+
+
+_LAZY = {"MapConfig": "config", "preset": "config", "with_overrides": "config", "cover_from_cloud": "cover",
+         "RunResult": "pipeline", "ReeffieldError": "errors"}
+__all__ += ["map_video", *_LAZY]
+
+
+def __getattr__(name):
+    # the API's names load their modules on first use: `import reeffield` (and the CLI's --help)
+    # stays free of numba and onnxruntime
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'reeffield' has no attribute {name!r}")

@@ -213,26 +213,26 @@ def synth(
 
 @app.command("map")
 def map_(
-    videos: Annotated[list[Path], typer.Argument(help="The dive video; several chapter files play as one dive.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Point cloud to write (reef.ply); the other outputs go next to it.")],
-    preset: Annotated[str, typer.Option(help="fast, balanced or paper (the paper's settings).")] = "balanced",
-    start: Annotated[Optional[str], typer.Option(help="Start of the survey (seconds or m:ss).")] = None,
-    end: Annotated[Optional[str], typer.Option(help="End of the survey (seconds or m:ss).")] = None,
-    rate: Annotated[Optional[float], typer.Option(help="Frames per second fed to depth/pose (overrides the preset).")] = None,
-    camera: Annotated[Optional[str], typer.Option(help="Camera profile name or FILE.json (default: HERO10 Linear in housing).")] = None,
-    voxel: Annotated[Optional[float], typer.Option(help="Voxel size in the map's units (default: from scene depth).")] = None,
-    scale: Annotated[Optional[float], typer.Option(help="Multiply the map by this factor (model units to metres).")] = None,
-    transect_length: Annotated[Optional[float], typer.Option(help="Metres of transect tape in view: scales the map.")] = None,
-    markers: Annotated[Optional[float], typer.Option(help="Side (m) of the ArUco DICT_4X4_50 markers on the reef: scales the map.")] = None,
-    depth_model: Annotated[Optional[str], typer.Option(help="Depth/pose model: manifest name or .onnx path.")] = None,
-    segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
-    refine: Annotated[Optional[bool], typer.Option("--refine/--no-refine", help="Polish poses by photometric alignment (default: on).")] = None,
-    sweep: Annotated[Optional[float], typer.Option(help="Refine each fused frame's depth against the frames this many seconds before and after it; 0: off (default 0.53, paper preset 0).")] = None,
-    flip: Annotated[Optional[bool], typer.Option("--flip/--no-flip", help="Average each segmentation with the mirrored frame's (default: on in balanced).")] = None,
-    seg_zoom: Annotated[Optional[float], typer.Option(help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
-    threads: Annotated[Optional[int], typer.Option(help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
-    force: Annotated[bool, typer.Option(help="Overwrite existing outputs.")] = False,
+    videos: Annotated[list[Path], typer.Argument(rich_help_panel="Dive", help="The dive video; several chapter files play as one dive.")],
+    out: Annotated[Path, typer.Option("--out", "-o", rich_help_panel="Outputs", help="Point cloud to write (reef.ply); the other outputs go next to it.")],
+    preset: Annotated[str, typer.Option(rich_help_panel="Window, camera, preset", help="fast, balanced or paper (the paper's settings).")] = "balanced",
+    start: Annotated[Optional[str], typer.Option(rich_help_panel="Window, camera, preset", help="Start of the survey (seconds or m:ss).")] = None,
+    end: Annotated[Optional[str], typer.Option(rich_help_panel="Window, camera, preset", help="End of the survey (seconds or m:ss).")] = None,
+    rate: Annotated[Optional[float], typer.Option(rich_help_panel="Tracking and fusion", help="Frames per second fed to depth/pose (overrides the preset).")] = None,
+    camera: Annotated[Optional[str], typer.Option(rich_help_panel="Window, camera, preset", help="Camera profile name or FILE.json (default: HERO10 Linear in housing).")] = None,
+    voxel: Annotated[Optional[float], typer.Option(rich_help_panel="Tracking and fusion", help="Voxel size in the map's units (default: from scene depth).")] = None,
+    scale: Annotated[Optional[float], typer.Option(rich_help_panel="Scale", help="Multiply the map by this factor (model units to metres).")] = None,
+    transect_length: Annotated[Optional[float], typer.Option(rich_help_panel="Scale", help="Metres of transect tape in view: scales the map.")] = None,
+    markers: Annotated[Optional[float], typer.Option(rich_help_panel="Scale", help="Side (m) of the ArUco DICT_4X4_50 markers on the reef: scales the map.")] = None,
+    depth_model: Annotated[Optional[str], typer.Option(rich_help_panel="Models", help="Depth/pose model: manifest name or .onnx path.")] = None,
+    segment_model: Annotated[Optional[str], typer.Option(rich_help_panel="Models", help="Segmentation model: manifest name or .onnx path.")] = None,
+    refine: Annotated[Optional[bool], typer.Option("--refine/--no-refine", rich_help_panel="Tracking and fusion", help="Polish poses by photometric alignment (default: on).")] = None,
+    sweep: Annotated[Optional[float], typer.Option(rich_help_panel="Tracking and fusion", help="Refine each fused frame's depth against the frames this many seconds before and after it; 0: off (default 0.53, paper preset 0).")] = None,
+    flip: Annotated[Optional[bool], typer.Option("--flip/--no-flip", rich_help_panel="Models", help="Average each segmentation with the mirrored frame's (default: on in balanced).")] = None,
+    seg_zoom: Annotated[Optional[float], typer.Option(rich_help_panel="Models", help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
+    device: Annotated[str, typer.Option(rich_help_panel="Performance", help="auto, cpu or cuda.")] = "auto",
+    threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
+    force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs.")] = False,
 ) -> None:
     """Turn a dive video into a semantic 3D point cloud (PLY), a trajectory and a run record."""
     with user_errors():
@@ -285,51 +285,26 @@ def cover_cmd(
 ) -> None:
     """Recompute the benthic cover of a cloud with another cell size, ignore list or scale."""
     with user_errors():
-
-        from .classes import CORALSCAPES, ClassTable
+        from .cover import cloud_cell, cover_from_cloud
         from .errors import InputError
         from .io.atomic import check_writable
         from .io.cover_csv import write_cover
-        from .io.ply import ply_points, read_header
-        from .ortho import cover, group_cover, ortho_grid_chunked
 
-        _, n, info = read_header(cloud)
-        if not n:
-            raise InputError(f"{cloud} has no points", "map the dive again")
-        if units is not None:
-            if units not in ("metres", "model"):
-                raise InputError(f"--units {units}: unknown", "give --units metres or --units model")
-            if info["units_stated"] and (info["units"] == "metres") != (units == "metres"):
-                raise InputError(f"--units {units}, but {cloud.name} says it is in {info['units']}",
-                                 "leave --units out for a cloud whose header states its units")
-            info["units"] = "metres" if units == "metres" else "model units"
-        metric = info["units"] == "metres" or scale != 1.0
-        if cell is None:
-            if not metric and not info["units_stated"]:
-                raise InputError(f"{cloud.name} does not say its units (saved again by another program?)",
-                                 "give --units metres if reeffield map wrote it in metres, or --cell")
-            if not metric:
-                raise InputError("the cloud is in model units", "give --cell (model units) or --scale to metres")
-            cell = 0.05
         try:
             ignored = tuple(int(x) for x in ignore.split(",")) if ignore else ()
         except ValueError:
             raise InputError(f"cannot read --ignore '{ignore}'", "give class ids like 8,15") from None
         if not 0.0 < top_fraction <= 1.0:
             raise InputError(f"--top-fraction {top_fraction:g} is not a share of a cell's points", "give a number in (0, 1]")
-        from .config import ScaleConfig
-
-        OrthoConfig(cell_m=cell, top_fraction=top_fraction)  # refuses a cell that is not a finite positive size
-        ScaleConfig(factor=scale)
+        cloud_cell(cloud, cell, scale, units, top_fraction)  # the cloud's problems are named before the output's
         target = out or cloud.with_suffix(".cover.csv")
         check_writable(target, force)
-        table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
-        grid = ortho_grid_chunked(ply_points(cloud, lambda xyz: xyz * scale), cell, top_fraction)
-        rows = cover(grid, table, ignored)
-        write_cover(target, rows, metric)
+        result = cover_from_cloud(cloud, cell, ignored, scale, units, top_fraction)
+        rows = result.rows
+        write_cover(target, rows, result.metric)
         for r in sorted(rows, key=lambda r: -r.percent):
             typer.echo(f"{r.percent:6.2f}%  {r.name}")
-        typer.echo("groups: " + ", ".join(f"{g} {p:.1f}%" for g, p in group_cover(rows).items() if p > 0))
+        typer.echo("groups: " + ", ".join(f"{g} {p:.1f}%" for g, p in result.groups.items() if p > 0))
         console.print(f"wrote {target}", highlight=False)
 
 

@@ -17,15 +17,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import metrics as M
 from .camera import Camera, FrameAdapter
 from .classes import CORALSCAPES, ClassTable
 from .config import OrthoConfig
+from .cover import cover, cover_rows
 from .errors import InputError
-from .io.cover_csv import cover_rows, read_cover
+from .io.cover_csv import read_cover
 from .io.ply import ply_points, read_header
 from .io.trajectory import read_tum
-from . import metrics as M
-from .ortho import OrthoGrid, cover, ortho_grid_chunked, tie_ranks, world_cells
+from .ortho import OrthoGrid, ortho_grid_chunked, tie_ranks, world_cells
 
 
 def _require(path: Path, what: str) -> Path:

@@ -1,4 +1,4 @@
-"""Gravity-aligned ortho grid of a levelled cloud (+z up), and benthic cover.
+"""Gravity-aligned ortho grid of a levelled cloud (+z up); benthic cover from it is ``cover``'s.
 
 Per cell of the grid (5 cm when metric): the cell's points vote — all of them by default, the
 highest 30% in the paper's preset (see OrthoConfig) — class by majority (a tie broken by a hash of
@@ -23,10 +23,8 @@ from typing import Callable, Iterable
 import numpy as np
 from numba import njit
 
-from .classes import COVER_GROUPS, ClassTable
 from .config import OrthoConfig
 from .errors import InputError
-from .io.cover_csv import CoverRow, cover_rows
 
 # a source of point chunks: called once per pass, yields (xyz (n, 3), rgb (n, 3) u1, label (n,) u1)
 Chunks = Callable[[], Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]]
@@ -276,29 +274,3 @@ def enclosed_holes(occupied: np.ndarray) -> np.ndarray:
     border = set(np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]])).tolist())
     holes = (lab > 0) & ~np.isin(lab, list(border))
     return holes
-
-
-def cover_counts(grid: OrthoGrid, table: ClassTable, ignore: tuple[int, ...] = ()) -> dict[int, int]:
-    """Occupied cells per class id, without the classes that do not count for cover."""
-    ids, n = np.unique(grid.label[grid.occupied], return_counts=True)
-    counts = {}
-    for cid, k in zip(ids.tolist(), n.tolist()):
-        if cid in ignore or cid not in table.ids:
-            continue
-        if table.by_id(cid).in_cover:
-            counts[cid] = k
-    return counts
-
-
-def cover(grid: OrthoGrid, table: ClassTable, ignore: tuple[int, ...] = (), scale: float = 1.0) -> list[CoverRow]:
-    """Cover rows; areas in (units x scale)²."""
-    return cover_rows(cover_counts(grid, table, ignore), (grid.cell * scale) ** 2, table)
-
-
-def group_cover(rows: list[CoverRow]) -> dict[str, float]:
-    """Percent cover per field group (hard coral alive, bleached, dead coral, algae, ...)."""
-    out = {g: 0.0 for g in COVER_GROUPS}
-    for r in rows:
-        if r.group:
-            out[r.group] = out.get(r.group, 0.0) + r.percent
-    return out

@@ -34,23 +34,22 @@ import numpy as np
 
 from . import __version__
 from .camera import Camera, FrameAdapter, profile
-from .classes import ClassTable
+from .classes import TRANSECT_LINE, ClassTable
 from .config import MapConfig
+from .cover import cover, group_cover
 from .depthpose import DepthFrame, DepthPoseEstimator
 from .errors import InputError
+from .gravity import Levelling, from_gravity, from_plane, heading, view_elevation_deg
 from .io.atomic import StagedOutputs, check_writable, output_folder, write_text_atomic
-from .io.ply import PlyStreamWriter
+from .io.cover_csv import write_cover
+from .io.ply import PlyStreamWriter, ply_points
+from .io.report import ortho_panels, report_html, write_png
 from .io.trajectory import format_tum
 from .models import create_session, resolve
 from .mvs import neighbour_offsets, swept
-from .segment import Segmenter, zoom_patch
-from .classes import TRANSECT_LINE
-from .gravity import Levelling, from_gravity, from_plane, heading, view_elevation_deg
-from .io.cover_csv import write_cover
-from .io.ply import ply_points
-from .io.report import ortho_panels, report_html, write_png
-from .ortho import cover, enclosed_holes, group_cover, ortho_grid_chunked
+from .ortho import enclosed_holes, ortho_grid_chunked
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
+from .segment import Segmenter, zoom_patch
 from .telemetry import read_telemetry
 from .tsdf import TsdfVolume
 from .video import Dive, prefetch

@@ -17,7 +17,8 @@ from reeffield.errors import InputError
 from reeffield.evaluate import gt_frames, load_truth, seen_truth
 from reeffield.gravity import from_gravity, from_plane, heading, rotation_between, view_elevation_deg
 from reeffield.io.cover_csv import read_cover
-from reeffield.ortho import cover, enclosed_holes, group_cover, ortho_grid, ortho_grid_chunked, tie_rank
+from reeffield.cover import cover, group_cover
+from reeffield.ortho import enclosed_holes, ortho_grid, ortho_grid_chunked, tie_rank
 from reeffield.pipeline import Fuser
 from reeffield.scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from reeffield.synth import DiveSpec, write_dive

@@ -13,7 +13,8 @@ import numpy as np
 
 from reeffield import classes as C
 from reeffield.evaluate import load_truth
-from reeffield.ortho import cover, ortho_grid
+from reeffield.cover import cover
+from reeffield.ortho import ortho_grid
 from reeffield.synth import Dive as World
 from reeffield.synth.dive import spec_from_record
 

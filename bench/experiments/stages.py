@@ -22,7 +22,7 @@ import numpy as np
 
 from reeffield import classes as C
 from reeffield.evaluate import corridor_cover, load_truth, seen_truth
-from reeffield.io.cover_csv import cover_rows
+from reeffield.cover import cover_rows
 from reeffield.ortho import ortho_grid
 from reeffield.synth import Dive as World
 from reeffield.synth.dive import spec_from_record

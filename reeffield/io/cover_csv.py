@@ -9,34 +9,11 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass
 from pathlib import Path
 
-from ..classes import ClassTable
+from ..cover import CoverRow
 from ..errors import InputError
 from .atomic import write_text_atomic
-
-
-@dataclass(frozen=True)
-class CoverRow:
-    id: int
-    name: str
-    group: str
-    cells: int
-    area: float
-    percent: float
-
-
-def cover_rows(counts: dict[int, int], cell_area: float, table: ClassTable) -> list[CoverRow]:
-    """Cover rows from cell counts per class id; classes outside cover are dropped."""
-    kept = {cid: n for cid, n in counts.items() if n > 0 and cid in table.ids and table.by_id(cid).in_cover}
-    total = sum(kept.values())
-    rows = []
-    for cid in sorted(kept):
-        c = table.by_id(cid)
-        n = kept[cid]
-        rows.append(CoverRow(cid, c.name, c.group or "", n, n * cell_area, 100.0 * n / total))
-    return rows
 
 
 def format_cover(rows: list[CoverRow], metric: bool) -> str:

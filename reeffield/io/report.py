@@ -15,9 +15,9 @@ import cv2
 import numpy as np
 
 from ..classes import ClassTable
-from ..ortho import OrthoGrid, group_cover
+from ..cover import CoverRow, group_cover
+from ..ortho import OrthoGrid
 from .atomic import atomic_path
-from .cover_csv import CoverRow
 
 
 def _upsample(img: np.ndarray, target_w: int) -> np.ndarray:

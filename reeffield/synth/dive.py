@@ -30,7 +30,8 @@ from .. import classes as C
 from ..camera import Camera, profile
 from ..errors import InputError, OutputError
 from ..io.atomic import atomic_dir
-from ..io.cover_csv import cover_rows, format_cover
+from ..cover import cover_rows
+from ..io.cover_csv import format_cover
 from ..io.trajectory import tum_line
 from . import gpmf
 from .fish import FishSchool, screen_boxes
