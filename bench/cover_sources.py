@@ -42,6 +42,7 @@ as bench.cover_bench does. A column near "map" says that source alone explains t
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -49,16 +50,14 @@ import numpy as np
 
 from reeffield import classes as C
 from reeffield import metrics as M
-from reeffield.camera import FrameAdapter
 from reeffield.config import preset, with_overrides
 from reeffield.depthpose import DepthPoseEstimator
 from reeffield.errors import ReeffieldError
 from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, seen_truth
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import ortho_grid
-from reeffield.models import create_session, resolve
-from reeffield.pipeline import Fuser, depth_stream, far_pixel_rules, fusion_pixels, load_camera
-from reeffield.segment import Segmenter
+from reeffield.models import resolve
+from reeffield.pipeline import Fuser, depth_stream, far_pixel_rules, fusion_pixels, inputs_for
 from reeffield.tsdf import Points
 from reeffield.video import Dive
 
@@ -79,20 +78,16 @@ class Runtime:
         overrides: other settings than the preset's, as dotted names (``{"fusion.voxel_per_depth": 0.004}``)."""
         self.cfg = with_overrides(preset("balanced"), **{"depth.model": depth_model, "segment.model": segment_model,
                                                          **(overrides or {})})
-        cfg = self.cfg
-        self.dp = resolve(cfg.depth.model, "depthpose")
-        self.seg_info = resolve(cfg.segment.model, "segment")
-        # one network at a time here (the map runs them side by side, a core each)
-        self.dp_sess = create_session(self.dp, "cpu", 2)
-        seg_sess = create_session(self.seg_info, "cpu", 2)
-        camera = load_camera(cfg.video.camera, video.width, video.height)
-        self.camera = camera
-        self.depth_adapter = FrameAdapter(camera, self.dp.input_size)
-        self.K = self.depth_adapter.camera.K
-        self.segmenter = Segmenter(self.seg_info, seg_sess, (video.width, video.height), cfg.segment.patch,
-                                   cfg.segment.overlap, flip=cfg.segment.flip)
-        self.seg_adapter = FrameAdapter(camera, self.segmenter.canvas_size)
+        # the map's own stage 1 (pipeline.inputs_for), so a setting acts here as in the map; two
+        # threads a session (the networks run one at a time here, side by side in the map)
+        inputs = inputs_for(replace(self.cfg, threads=4), video)
+        self.inputs = inputs
+        self.dp, self.seg_info = inputs.dp_info, inputs.seg_info
+        self.dp_sess = inputs.estimator.session
+        self.camera, self.depth_adapter, self.K = inputs.camera, inputs.depth_adapter, inputs.K
+        self.segmenter, self.seg_adapter = inputs.segmenter, inputs.seg_adapter
         self.in_cloud = self.seg_info.classes.lut("in_point_cloud")
+        camera = self.camera
         # GT maps (distorted, full size) straight into the depth network's rectified image
         self.maps = camera.rectify_maps(self.depth_adapter.camera)
 

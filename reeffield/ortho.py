@@ -66,22 +66,22 @@ def ortho_grid(xyz: np.ndarray, rgb: np.ndarray, label: np.ndarray, cell: float,
     return ortho_grid_chunked(lambda: [(xyz, rgb, label)], cell, top_fraction, bounds)
 
 
-def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoConfig.top_fraction,
-                       bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
-    """:func:`ortho_grid` over a cloud given as chunks (``chunks()`` is called once per pass)."""
-    if bounds is None:
-        lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
-        for xyz, _, _ in chunks():
-            if len(xyz):
-                lo = np.minimum(lo, np.min(xyz[:, :2], axis=0))
-                hi = np.maximum(hi, np.max(xyz[:, :2], axis=0))
-        if not np.isfinite(lo).all() or not np.isfinite(hi).all():
-            raise InputError("the cloud has no points, or points at infinite or undefined positions",
-                             "map the dive again; a cloud edited elsewhere must keep finite x, y, z")
-        x0, y0 = np.floor(lo / cell) * cell
-        x1, y1 = hi
-    else:
-        x0, y0, x1, y1 = bounds
+def cloud_extent(chunks: Chunks, cell: float) -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1) of the cloud's points, x0 and y0 on the cell lattice; one pass."""
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for xyz, _, _ in chunks():
+        if len(xyz):
+            lo = np.minimum(lo, np.min(xyz[:, :2], axis=0))
+            hi = np.maximum(hi, np.max(xyz[:, :2], axis=0))
+    if not np.isfinite(lo).all() or not np.isfinite(hi).all():
+        raise InputError("the cloud has no points, or points at infinite or undefined positions",
+                         "map the dive again; a cloud edited elsewhere must keep finite x, y, z")
+    x0, y0 = np.floor(lo / cell) * cell
+    return float(x0), float(y0), float(hi[0]), float(hi[1])
+
+
+def check_grid_size(x0: float, y0: float, x1: float, y1: float, cell: float) -> None:
+    """Refuse (InputError) a grid over [x0, x1] x [y0, y1] of more than MAX_CELLS cells."""
     if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(x1) and math.isfinite(y1)):
         raise InputError("the cloud has points at infinite or undefined positions", "map the dive again")
     cells = math.ceil((x1 - x0) / cell) * math.ceil((y1 - y0) / cell)
@@ -90,6 +90,13 @@ def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoC
             f"the cloud spans {x1 - x0:.4g} x {y1 - y0:.4g} (x {x0:.4g} to {x1:.4g}, y {y0:.4g} to {y1:.4g}): "
             f"{cells:.3g} cells of {cell:g}, more than the {MAX_CELLS:,} an ortho grid holds",
             "stray points far from the reef? remove them (e.g. in CloudCompare), or give a larger --cell")
+
+
+def ortho_grid_chunked(chunks: Chunks, cell: float, top_fraction: float = OrthoConfig.top_fraction,
+                       bounds: tuple[float, float, float, float] | None = None) -> OrthoGrid:
+    """:func:`ortho_grid` over a cloud given as chunks (``chunks()`` is called once per pass)."""
+    x0, y0, x1, y1 = bounds if bounds is not None else cloud_extent(chunks, cell)
+    check_grid_size(x0, y0, x1, y1, cell)
     W = max(1, int(math.ceil((x1 - x0) / cell)))
     H = max(1, int(math.ceil((y1 - y0) / cell)))
     n = H * W

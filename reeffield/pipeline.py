@@ -159,27 +159,78 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
 
 
 def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Progress) -> dict:
-    """The map itself, writing each output to its staged path ``paths[role]``; returns the run record."""
-    dive = Dive.open(videos, cfg.video.start, cfg.video.end)
+    """The map itself, stage by stage, writing each output to its staged path ``paths[role]``;
+    returns the run record. The stages, in order (each a function a harness can call):
+
+    1. :func:`open_inputs` — the video, camera, models and their sessions, telemetry;
+    2. :func:`track_and_fuse` — every frame through depth-pose; keyframes segmented, masked and
+       fused; finished blocks streamed to the cloud on disk;
+    3. :func:`place` — levelled along gravity (or the dominant plane), scaled; the cloud and
+       trajectory written in that frame;
+    4. :func:`ortho_and_cover` — the ortho grid from the written cloud, cover, the ortho picture;
+    5. :func:`write_record` — markers, the run record and the report.
+    """
+    inputs = open_inputs(cfg, videos)
+    tracked = track_and_fuse(cfg, inputs, paths["ply"], progress)
+    try:
+        placed = place(cfg, inputs, tracked, paths["trajectory"])
+    except BaseException:
+        tracked.writer.abort()
+        raise
+    ortho = ortho_and_cover(cfg, inputs, tracked, placed, paths)
+    return write_record(cfg, inputs, tracked, placed, ortho, paths)
+
+
+@dataclass
+class Inputs:
+    """What stage 1 opens: the dive, its camera and the networks' views of it, the models and
+    their sessions, the telemetry, and the warnings gathered so far (the later stages add theirs)."""
+
+    dive: Dive
+    camera: Camera
+    dp_info: object  # ModelInfo of the depth-pose network
+    seg_info: object  # ModelInfo of the segmentation network
+    depth_adapter: FrameAdapter  # video frames -> the depth-pose network's pinhole images
+    seg_adapter: FrameAdapter  # video frames -> the segmenter's canvas
+    segmenter: Segmenter
+    estimator: DepthPoseEstimator
+    telemetry: object
+    markers: MarkerDetector | None
+    step: int  # every step-th video frame goes to depth-pose
+    n_expected: int
+    timer: StageTimer
+    warnings: list[str]
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.depth_adapter.camera.K
+
+    @property
+    def classes(self) -> ClassTable:
+        return self.seg_info.classes
+
+
+def open_inputs(cfg: MapConfig, videos: list[Path]) -> Inputs:
+    """Stage 1: open the video (its window), camera, models and sessions; refuse what cannot map."""
+    return inputs_for(cfg, Dive.open(videos, cfg.video.start, cfg.video.end))
+
+
+def inputs_for(cfg: MapConfig, dive: Dive) -> Inputs:
+    """Stage 1 for a dive already opened (a harness's): camera, models, sessions, telemetry."""
     warnings_: list[str] = []
     camera = load_camera(cfg.video.camera, dive.width, dive.height, warnings_)
     dp_info = resolve(cfg.depth.model, "depthpose")
     seg_info = resolve(cfg.segment.model, "segment")
-    timer = StageTimer()
     session_threads = network_threads(cfg.threads)
     dp_sess = create_session(dp_info, cfg.device, session_threads)
     seg_sess = create_session(seg_info, cfg.device, session_threads)
     depth_adapter = FrameAdapter(camera, dp_info.input_size)
-    K = depth_adapter.camera.K
     seg_patch = zoom_patch((dive.width, dive.height), cfg.segment.zoom, cfg.segment.patch)
     segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), seg_patch, cfg.segment.overlap,
                           flip=cfg.segment.flip)
     seg_adapter = FrameAdapter(camera, segmenter.canvas_size)
-    estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=K, refine=cfg.depth.refine)
-    classes: ClassTable = seg_info.classes
-    in_cloud = classes.lut("in_point_cloud")
-    metric = dp_info.depth_units == "metres"
-    units = "metres" if metric else "model units"
+    estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=depth_adapter.camera.K,
+                                   refine=cfg.depth.refine)
     step = max(1, int(round(dive.fps / cfg.depth.rate_fps)))
     n_expected = dive.expected_frames(step)
     if n_expected < dp_info.window:
@@ -196,52 +247,81 @@ def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Pro
     warnings_ += domain_warnings(seg_info, telemetry)
     log.info("telemetry: %s", telemetry.summary())
     markers = MarkerDetector(camera, depth_adapter.camera) if cfg.scale.marker_size_m else None
-    observations = MarkerObservations()
+    return Inputs(dive, camera, dp_info, seg_info, depth_adapter, seg_adapter, segmenter, estimator, telemetry,
+                  markers, step, n_expected, StageTimer(), warnings_)
 
-    memory: list[tuple[float, float]] = []  # (video seconds, resident MiB) every 10 s of video
 
-    seg_worker = ThreadPoolExecutor(1, thread_name_prefix="reeffield-segment")
+@dataclass
+class Tracked:
+    """What stage 2 leaves: the camera path, the cloud writer (open: stage 3 closes it in the
+    levelled frame), the TSDF, the fused frames' median depths, marker sightings, and the memory
+    timeline."""
+
+    trajectory: list[tuple[float, np.ndarray]]  # (video seconds, T_world_cam) per frame with a pose
+    writer: PlyStreamWriter
+    volume: TsdfVolume
+    fused: int
+    depths_seen: list[float]
+    observations: MarkerObservations
+    skipped_empty: int
+    memory: list[tuple[float, float]]  # (video seconds, resident MiB) every 10 s of video
+
+
+def _frames(cfg: MapConfig, inp: Inputs, seg_worker: ThreadPoolExecutor, progress: Progress,
+            memory: list[tuple[float, float]]):
+    """(index, seconds, network image, keyframe payload) of the dive's depth-pose frames, decoded
+    ahead in a thread (prefetch); a keyframe's payload is (its segmentation as a Future of
+    ``seg_worker``, the full frame for the marker detector or None)."""
+    dive, timer = inp.dive, inp.timer
 
     def decoded():
-        """(frame, network image, keyframe payload) — run ahead in a thread by prefetch(); a
-        keyframe's payload is (its segmentation, as a Future of the worker, full frame for markers)."""
-        for n, f in enumerate(dive.frames(step)):
+        for n, f in enumerate(dive.frames(inp.step)):
             payload = None
             if n % cfg.segment.every == 0:
-                mask = seg_worker.submit(segmenter, seg_adapter(f.rgb), dp_info.input_size)
-                payload = (mask, f.rgb if markers is not None else None)
-            yield f, depth_adapter(f.rgb), payload
+                mask = seg_worker.submit(inp.segmenter, inp.seg_adapter(f.rgb), inp.dp_info.input_size)
+                payload = (mask, f.rgb if inp.markers is not None else None)
+            yield f, inp.depth_adapter(f.rgb), payload
 
-    def frames():
-        it = prefetch(decoded())
-        n = 0
-        next_sample = 0.0
-        try:
-            while True:
-                with timer("decode"):  # what the pipeline waits for the decoder thread
-                    item = next(it, None)
-                if item is None:
-                    return
-                f, rgb, payload = item
-                n += 1
-                progress("frames", n, n_expected)
-                if f.t - dive.start_s >= next_sample:
-                    memory.append((round(f.t - dive.start_s, 2), _rss_mb()))
-                    next_sample += 10.0
-                yield f.index, f.t, rgb, payload
-        finally:
-            it.close()  # stops the decoder thread when the map ends early (error, Ctrl-C)
+    it = prefetch(decoded())
+    n = 0
+    next_sample = 0.0
+    try:
+        while True:
+            with timer("decode"):  # what the pipeline waits for the decoder thread
+                item = next(it, None)
+            if item is None:
+                return
+            f, rgb, payload = item
+            n += 1
+            progress("frames", n, inp.n_expected)
+            if f.t - dive.start_s >= next_sample:
+                memory.append((round(f.t - dive.start_s, 2), _rss_mb()))
+                next_sample += 10.0
+            yield f.index, f.t, rgb, payload
+    finally:
+        it.close()  # stops the decoder thread when the map ends early (error, Ctrl-C)
 
+
+def track_and_fuse(cfg: MapConfig, inp: Inputs, ply_path: Path, progress: Progress) -> Tracked:
+    """Stage 2: every frame through depth-pose (keyframes segmented in a worker thread meanwhile);
+    each keyframe's fusable pixels into the TSDF, whose finished blocks stream to ``ply_path``.
+    On failure the cloud's temporary files are removed and the threads stopped."""
+    timer = inp.timer
+    memory: list[tuple[float, float]] = []
+    observations = MarkerObservations()
+    seg_worker = ThreadPoolExecutor(1, thread_name_prefix="reeffield-segment")
     depths_seen: list[float] = []
     # only (time, pose) per frame: the images and depth maps are released as soon as they are fused,
     # so memory does not grow with the length of the dive
     trajectory: list[tuple[float, np.ndarray]] = []
     skipped_empty = 0
-    frame_stream = frames()
-    stream = depth_stream(estimator.run(frame_stream), K, cfg, lambda df: df.payload is not None, timer)
+    frame_stream = _frames(cfg, inp, seg_worker, progress, memory)
+    stream = depth_stream(inp.estimator.run(frame_stream), inp.K, cfg, lambda df: df.payload is not None, timer)
+    in_cloud = inp.classes.lut("in_point_cloud")
+    units = "metres" if inp.dp_info.depth_units == "metres" else "model units"
     writer = None
     try:
-        writer = PlyStreamWriter(paths["ply"], units, __version__, classes, cfg.fusion.drop_uncertain_points)
+        writer = PlyStreamWriter(ply_path, units, __version__, inp.classes, cfg.fusion.drop_uncertain_points)
         writer.keep_classes = {TRANSECT_LINE}
         fuser = Fuser(cfg.fusion, writer.append, timer)
         while True:
@@ -259,45 +339,19 @@ def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Pro
             mask, full = df.payload
             with timer("segmentation"):  # what this thread waits for the worker
                 seg = mask.result()
-            if markers is not None:
+            if inp.markers is not None:
                 with timer("scale"):
-                    markers(full, df.depth, df.T_world_cam, observations)
-            valid, weight = fusion_pixels(df, seg.labels, in_cloud, cfg, K)
+                    inp.markers(full, df.depth, df.T_world_cam, observations)
+            valid, weight = fusion_pixels(df, seg.labels, in_cloud, cfg, inp.K)
             if not valid.any():
                 skipped_empty += 1
                 continue
-            fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, K, df.T_world_cam, valid, weight)
+            fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, inp.K, df.T_world_cam, valid, weight)
             depths_seen.append(float(np.median(df.depth[valid])))
         if fuser.volume is None:
             raise InputError("no frame could be fused (every pixel was masked or had no depth)",
                              "check that the video shows the reef; try --start/--end on the survey part")
         fuser.close()
-        volume = fuser.volume
-        fused = fuser.fused
-        poses = np.stack([T for _, T in trajectory])
-        times = np.array([t for t, _ in trajectory])
-        with timer("levelling"):
-            level = level_map(poses, times, telemetry, writer.sample_xyz)
-            log.info("levelled by %s", level.source)
-            R = level.R
-            elevation = float(np.median(view_elevation_deg(poses, R)))
-            if elevation > -cfg.ortho.oblique_deg:
-                warnings_.append(f"the camera looked {-elevation:.0f}° below the horizon (median): cover from such "
-                                 f"oblique views over-counts tall colonies; film at least {cfg.ortho.oblique_deg:.0f}° "
-                                 "down for cover")
-            scale, scale_source = find_scale(cfg, writer.class_points(TRANSECT_LINE) @ R.T, observations)
-            metric = metric or scale_source is not None
-            log.info("scale %.6g (%s)", scale, scale_source or "none: model units")
-            units = "metres" if metric else "model units"
-            writer.units = units
-        with timer("writing"):
-            kept = writer.close([f"voxel {volume.voxel * scale:.6g} {units}", f"up +z ({level.source})",
-                                 f"scale {scale:.6g} ({scale_source or 'none: relative units'})"],
-                                transform=(scale * R, np.zeros(3)))
-            poses_out = poses.copy()
-            poses_out[:, :3, :3] = R @ poses[:, :3, :3]
-            poses_out[:, :3, 3] = scale * poses[:, :3, 3] @ R.T
-            write_text_atomic(paths["trajectory"], format_tum(times, poses_out))
     except BaseException:
         if writer is not None:
             writer.abort()
@@ -310,67 +364,163 @@ def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Pro
         stream.close()
         frame_stream.close()
         seg_worker.shutdown(wait=True, cancel_futures=True)
-    with timer("ortho"):
-        cell = cfg.ortho.cell_m if metric else float(np.median(depths_seen)) * cfg.ortho.cell_per_depth
-        # streamed from the written cloud: memory follows the map's area, not its point count
+    return Tracked(trajectory, writer, fuser.volume, fuser.fused, depths_seen, observations, skipped_empty, memory)
+
+
+@dataclass
+class Placed:
+    """What stage 3 decides: the levelling rotation R (+z up), the scale, the units, and the cloud
+    as written (its point count)."""
+
+    level: Levelling
+    elevation: float  # median view elevation, degrees (negative: looking down)
+    scale: float
+    scale_source: str | None
+    metric: bool
+    points: int
+
+    @property
+    def R(self) -> np.ndarray:
+        return self.level.R
+
+    @property
+    def units(self) -> str:
+        return "metres" if self.metric else "model units"
+
+
+def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path) -> Placed:
+    """Stage 3: level along gravity (or the dominant plane), scale (markers, transect, factor),
+    then write the cloud (closing stage 2's writer) and the trajectory in that frame."""
+    timer, writer = inp.timer, tracked.writer
+    poses = np.stack([T for _, T in tracked.trajectory])
+    times = np.array([t for t, _ in tracked.trajectory])
+    with timer("levelling"):
+        level = level_map(poses, times, inp.telemetry, writer.sample_xyz)
+        log.info("levelled by %s", level.source)
+        R = level.R
+        elevation = float(np.median(view_elevation_deg(poses, R)))
+        if elevation > -cfg.ortho.oblique_deg:
+            inp.warnings.append(f"the camera looked {-elevation:.0f}° below the horizon (median): cover from such "
+                                f"oblique views over-counts tall colonies; film at least {cfg.ortho.oblique_deg:.0f}° "
+                                "down for cover")
+        scale, scale_source = find_scale(cfg, writer.class_points(TRANSECT_LINE) @ R.T, tracked.observations)
+        metric = inp.dp_info.depth_units == "metres" or scale_source is not None
+        log.info("scale %.6g (%s)", scale, scale_source or "none: model units")
+        units = "metres" if metric else "model units"
+        writer.units = units
+    with timer("writing"):
+        kept = writer.close([f"voxel {tracked.volume.voxel * scale:.6g} {units}", f"up +z ({level.source})",
+                             f"scale {scale:.6g} ({scale_source or 'none: relative units'})"],
+                            transform=(scale * R, np.zeros(3)))
+        poses_out = poses.copy()
+        poses_out[:, :3, :3] = R @ poses[:, :3, :3]
+        poses_out[:, :3, 3] = scale * poses[:, :3, 3] @ R.T
+        write_text_atomic(trajectory_path, format_tum(times, poses_out))
+    return Placed(level, elevation, scale, scale_source, metric, kept)
+
+
+@dataclass
+class Ortho:
+    cell: float
+    grid: object  # OrthoGrid
+    holes: np.ndarray
+    rows: list
+    panels: np.ndarray
+
+
+def ortho_and_cover(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, paths) -> Ortho:
+    """Stage 4: the ortho grid streamed from the written cloud (memory follows the map's area, not
+    its point count), the cover table and the ortho picture."""
+    with inp.timer("ortho"):
+        cell = cfg.ortho.cell_m if placed.metric else float(np.median(tracked.depths_seen)) * cfg.ortho.cell_per_depth
         grid = ortho_grid_chunked(ply_points(paths["ply"]), cell, cfg.ortho.top_fraction)
         holes = enclosed_holes(grid.occupied)
-        rows = cover(grid, classes)
-        write_cover(paths["cover"], rows, metric)
-        panels = ortho_panels(grid, classes, units)
+        rows = cover(grid, inp.classes)
+        write_cover(paths["cover"], rows, placed.metric)
+        panels = ortho_panels(grid, inp.classes, placed.units)
         write_png(paths["ortho"], panels)
-    if markers is not None:
-        centres = {int(i): (scale * R @ c).tolist() for i, c in observations.centres().items()}
-        write_text_atomic(paths["markers"], json.dumps({"units": units, "markers": centres,
-                                                        "detections": len(observations)}, indent=2))
+    return Ortho(cell, grid, holes, rows, panels)
+
+
+def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, paths) -> dict:
+    """Stage 5: the markers' positions (with --markers), the run record and the report; returns the
+    record."""
+    if inp.markers is not None:
+        centres = {int(i): (placed.scale * placed.R @ c).tolist() for i, c in tracked.observations.centres().items()}
+        write_text_atomic(paths["markers"], json.dumps({"units": placed.units, "markers": centres,
+                                                        "detections": len(tracked.observations)}, indent=2))
+    inp.warnings.extend(_late_warnings(inp, tracked))
+    record = run_record(cfg, inp, tracked, placed, ortho)
+    write_text_atomic(paths["run"], json.dumps(record, indent=2) + "\n")
+    area_units = "m²" if placed.metric else "model units²"
+    ok, png = cv2.imencode(".png", cv2.cvtColor(ortho.panels, cv2.COLOR_RGB2BGR))
+    write_text_atomic(paths["report"], report_html(png.tobytes(), ortho.rows, inp.classes,
+                                                   report_facts(cfg, inp, tracked, placed, ortho, record),
+                                                   inp.warnings, area_units))
+    return record
+
+
+def _late_warnings(inp: Inputs, tracked: Tracked) -> list[str]:
+    """What only the finished run can say: frames that shared a time slot, keyframes with nothing
+    to fuse, frames without a pose."""
+    out = []
+    dive = inp.dive
     if dive.stats.get("same_slot"):
-        warnings_.append(f"the video's frame rate varies: {dive.stats['same_slot']} frames fell in a time slot of the "
-                         f"nominal {dive.fps:g} fps another frame already held and were left out; re-export it "
-                         "at a constant frame rate for every frame to count")
-    if skipped_empty:
-        warnings_.append(f"{skipped_empty} keyframes had nothing to fuse (all masked)")
-    if len(trajectory) < n_expected - 1:
-        warnings_.append(f"only {len(trajectory)} of {n_expected} frames got a pose")
+        out.append(f"the video's frame rate varies: {dive.stats['same_slot']} frames fell in a time slot of the "
+                   f"nominal {dive.fps:g} fps another frame already held and were left out; re-export it "
+                   "at a constant frame rate for every frame to count")
+    if tracked.skipped_empty:
+        out.append(f"{tracked.skipped_empty} keyframes had nothing to fuse (all masked)")
+    if len(tracked.trajectory) < inp.n_expected - 1:
+        out.append(f"only {len(tracked.trajectory)} of {inp.n_expected} frames got a pose")
+    return out
+
+
+def run_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho) -> dict:
+    """What ``reef.run.json`` holds: inputs, configuration, models, units, levelling, scale,
+    telemetry, ortho grid, cover, frames, timings, warnings, memory."""
+    dive, tel, timer = inp.dive, inp.telemetry, inp.timer
     wall = sum(timer.seconds.values())
-    record = {
+    return {
         "reeffield_version": __version__, "inputs": [str(c.path) for c in dive.chapters],
         "video": {"width": dive.width, "height": dive.height, "fps": dive.fps, "window_s": dive.window_s,
                   "start_s": dive.start_s, "end_s": dive.end_s, "decoder": dive.stats.get("decoder"),
                   "frames_decoded": dive.stats.get("decoded"), "frames_passed": dive.stats.get("passed")},
-        "config": cfg.to_dict(), "camera": camera.to_dict(), "model_camera": depth_adapter.camera.to_dict(),
+        "config": cfg.to_dict(), "camera": inp.camera.to_dict(), "model_camera": inp.depth_adapter.camera.to_dict(),
         "models": {kind: {"path": str(info.path), "sha256": info.sha256, "trained_on": info.trained_on,
                           "domain": info.domain, "license": info.metadata.get("reeffield.license")}
-                   for kind, info in (("depthpose", dp_info), ("segment", seg_info))},
-        "units": units, "voxel": volume.voxel * scale, "frame_step": step,
-        "levelling": {"source": level.source, "spread_deg": level.spread_deg, "R": R.tolist(),
-                      "view_elevation_deg": elevation},
-        "scale": {"factor": scale, "source": scale_source},
-        "telemetry": {"camera": telemetry.camera, "firmware": telemetry.firmware, "lens": telemetry.lens,
-                      "stabilization": telemetry.stabilization, "streams": telemetry.summary()},
-        "ortho": {"cell": cell, "shape": list(grid.shape), "origin": list(grid.origin),
-                  "occupied_cells": int(grid.occupied.sum()), "hole_cells": int(holes.sum())},
-        "cover": [r.__dict__ for r in rows], "cover_groups": group_cover(rows),
-        "frames": {"expected": n_expected, "with_pose": len(trajectory), "fused": fused,
-                   "depth_windows": estimator.windows_run, "segmentation_calls": segmenter.calls},
-        "points": kept, "timings_s": timer.seconds, "wall_s": wall,
+                   for kind, info in (("depthpose", inp.dp_info), ("segment", inp.seg_info))},
+        "units": placed.units, "voxel": tracked.volume.voxel * placed.scale, "frame_step": inp.step,
+        "levelling": {"source": placed.level.source, "spread_deg": placed.level.spread_deg, "R": placed.R.tolist(),
+                      "view_elevation_deg": placed.elevation},
+        "scale": {"factor": placed.scale, "source": placed.scale_source},
+        "telemetry": {"camera": tel.camera, "firmware": tel.firmware, "lens": tel.lens,
+                      "stabilization": tel.stabilization, "streams": tel.summary()},
+        "ortho": {"cell": ortho.cell, "shape": list(ortho.grid.shape), "origin": list(ortho.grid.origin),
+                  "occupied_cells": int(ortho.grid.occupied.sum()), "hole_cells": int(ortho.holes.sum())},
+        "cover": [r.__dict__ for r in ortho.rows], "cover_groups": group_cover(ortho.rows),
+        "frames": {"expected": inp.n_expected, "with_pose": len(tracked.trajectory), "fused": tracked.fused,
+                   "depth_windows": inp.estimator.windows_run, "segmentation_calls": inp.segmenter.calls},
+        "points": placed.points, "timings_s": timer.seconds, "wall_s": wall,
         "realtime_factor": dive.window_s / wall if wall > 0 else None,
-        "warnings": warnings_, "machine": f"{platform.machine()} {platform.system()}",
-        "memory_mb": {"timeline": memory, "peak": _peak_rss_mb()},
+        "warnings": inp.warnings, "machine": f"{platform.machine()} {platform.system()}",
+        "memory_mb": {"timeline": tracked.memory, "peak": _peak_rss_mb()},
     }
-    write_text_atomic(paths["run"], json.dumps(record, indent=2) + "\n")
-    facts = {"video": ", ".join(c.path.name for c in dive.chapters), "window": f"{dive.start_s:.1f}–{dive.start_s + dive.window_s:.1f} s",
-             "preset": cfg.preset, "frames with a pose": len(trajectory), "frames fused": fused,
-             "points": kept, "units": units, "levelled by": level.source,
-             "scale": f"{scale:.4g} ({scale_source or 'none'})", "ortho cell": f"{cell:.3g} {units}",
-             "holes (cells)": int(holes.sum()),
-             "wall time": f"{wall:.1f} s ({record['realtime_factor']:.2f}x real time)",
-             "segmentation model": f"{seg_info.name} ({seg_info.domain} footage): {seg_info.trained_on}",
-             "depth-pose model": f"{dp_info.name} ({dp_info.domain} footage): {dp_info.trained_on}",
-             "reeffield": __version__}
-    area_units = "m²" if metric else "model units²"
-    ok, png = cv2.imencode(".png", cv2.cvtColor(panels, cv2.COLOR_RGB2BGR))
-    write_text_atomic(paths["report"], report_html(png.tobytes(), rows, classes, facts, warnings_, area_units))
-    return record
+
+
+def report_facts(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, record: dict) -> dict:
+    """The report's table of run facts."""
+    dive, units = inp.dive, placed.units
+    return {"video": ", ".join(c.path.name for c in dive.chapters),
+            "window": f"{dive.start_s:.1f}–{dive.start_s + dive.window_s:.1f} s",
+            "preset": cfg.preset, "frames with a pose": len(tracked.trajectory), "frames fused": tracked.fused,
+            "points": placed.points, "units": units, "levelled by": placed.level.source,
+            "scale": f"{placed.scale:.4g} ({placed.scale_source or 'none'})", "ortho cell": f"{ortho.cell:.3g} {units}",
+            "holes (cells)": int(ortho.holes.sum()),
+            "wall time": f"{record['wall_s']:.1f} s ({record['realtime_factor']:.2f}x real time)",
+            "segmentation model": f"{inp.seg_info.name} ({inp.seg_info.domain} footage): {inp.seg_info.trained_on}",
+            "depth-pose model": f"{inp.dp_info.name} ({inp.dp_info.domain} footage): {inp.dp_info.trained_on}",
+            "reeffield": __version__}
 
 
 def is_synthetic_video(telemetry) -> bool:

@@ -33,3 +33,19 @@ def test_importing_the_package_stays_light():
     code = "import sys, reeffield; print('numba' in sys.modules, 'onnxruntime' in sys.modules, 'torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False", "False"], out
+
+
+def test_same_map_digests_leave_out_only_the_wall_clock(tmp_path):
+    import json
+
+    from bench.same_map import digests
+
+    record = {"points": 5, "timings_s": {"fusion": 1.0}, "wall_s": 2.0, "realtime_factor": 3.0, "memory_mb": {}}
+    (tmp_path / "reef.run.json").write_text(json.dumps(record))
+    (tmp_path / "reef.report.html").write_text("<tr><th>wall time</th><td>2.0 s</td></tr><p>cover</p>")
+    a = digests(tmp_path)
+    (tmp_path / "reef.run.json").write_text(json.dumps({**record, "wall_s": 9.0, "timings_s": {"fusion": 7.0}}))
+    (tmp_path / "reef.report.html").write_text("<tr><th>wall time</th><td>9.1 s</td></tr><p>cover</p>")
+    assert digests(tmp_path) == a
+    (tmp_path / "reef.run.json").write_text(json.dumps({**record, "points": 6}))
+    assert digests(tmp_path)["reef.run.json"] != a["reef.run.json"]
