@@ -57,7 +57,8 @@ from reeffield.evaluate import align, apply_sim3, corridor_cover, load_truth, se
 from reeffield.io.cover_csv import read_cover
 from reeffield.ortho import ortho_grid
 from reeffield.models import resolve
-from reeffield.pipeline import Fuser, depth_stream, far_pixel_rules, fusion_pixels, inputs_for
+from reeffield.fusion import Fuser, far_pixel_rules, fusion_pixels
+from reeffield.pipeline import depth_stream, inputs_for
 from reeffield.tsdf import Points
 from reeffield.video import Dive
 

@@ -38,7 +38,8 @@ import numpy as np
 
 from reeffield.depthpose import DepthFrame, DepthPoseEstimator
 from reeffield.evaluate import align, load_truth
-from reeffield.pipeline import Fuser, depth_stream, fusion_pixels
+from reeffield.fusion import Fuser, fusion_pixels
+from reeffield.pipeline import depth_stream
 from reeffield.tsdf import Points
 from reeffield.video import Dive
 

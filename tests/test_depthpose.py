@@ -7,7 +7,7 @@ import numpy as np
 from reeffield import classes as C
 from reeffield.config import MapConfig, with_overrides
 from reeffield.depthpose import DepthFrame, in_scene_units
-from reeffield.pipeline import far_pixel_weight, fusion_pixels, incidence
+from reeffield.fusion import far_pixel_weight, fusion_pixels, incidence
 
 
 def _oblique_depth(H=40, W=30):

@@ -19,7 +19,7 @@ from reeffield.gravity import from_gravity, from_plane, heading, rotation_betwee
 from reeffield.io.cover_csv import read_cover
 from reeffield.cover import cover, group_cover
 from reeffield.ortho import enclosed_holes, ortho_grid, ortho_grid_chunked, tie_rank
-from reeffield.pipeline import Fuser
+from reeffield.fusion import Fuser
 from reeffield.scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from reeffield.synth import DiveSpec, write_dive
 from reeffield.synth.path import PathParams

@@ -10,7 +10,7 @@ import numpy as np
 from reeffield import classes as C
 from reeffield import metrics as M
 from reeffield.io.cover_csv import read_cover
-from reeffield.pipeline import Fuser
+from reeffield.fusion import Fuser
 from reeffield.tsdf import Points
 from reeffield.video import Dive
 
