@@ -113,7 +113,7 @@ _DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
 def printable(text: str) -> str:
     """``text`` without terminal control characters (corrupt telemetry or a file name can carry
     ESC sequences that would clear or recolour the terminal): each becomes a visible escape."""
-    return "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text)
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 @contextmanager
@@ -294,8 +294,6 @@ def cover_cmd(
             ignored = tuple(int(x) for x in ignore.split(",")) if ignore else ()
         except ValueError:
             raise InputError(f"cannot read --ignore '{ignore}'", "give class ids like 8,15") from None
-        if not 0.0 < top_fraction <= 1.0:
-            raise InputError(f"--top-fraction {top_fraction:g} is not a share of a cell's points", "give a number in (0, 1]")
         cloud_cell(cloud, cell, scale, units, top_fraction)  # the cloud's problems are named before the output's
         target = out or cloud.with_suffix(".cover.csv")
         check_writable(target, force)

@@ -15,7 +15,8 @@ from .errors import InputError
 CLI_FLAGS = {
     "depth.rate_fps": "--rate", "depth.sweep_baseline_s": "--sweep", "segment.zoom": "--seg-zoom",
     "fusion.voxel": "--voxel", "scale.factor": "--scale", "scale.transect_length_m": "--transect-length",
-    "scale.marker_size_m": "--markers", "ortho.cell_m": "--cell", "threads": "--threads",
+    "scale.marker_size_m": "--markers", "ortho.cell_m": "--cell", "ortho.top_fraction": "--top-fraction",
+    "threads": "--threads",
 }
 
 

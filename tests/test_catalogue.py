@@ -266,39 +266,15 @@ def test_a_second_run_into_the_same_output_is_refused(kit, tmp_path):
     assert _map(kit, kit["video"], tmp_path / "reef.ply").exit_code == 0  # free again
 
 
-@pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
-def test_a_signal_after_the_last_frame_still_stops_the_map(kit, previous, tmp_path, monkeypatch, signame, code):
-    """Sent while the outputs are being written (after the last frame), the signal is honoured
-    before anything is renamed into place: the earlier results stay, nothing new lands."""
-    from reeffield import pipeline
-
-    real = pipeline._map
-
-    def late(*a, **k):
-        record = real(*a, **k)
-        os.kill(os.getpid(), getattr(signal, signame))
-        return record
-
-    monkeypatch.setattr(pipeline, "_map", late)
-    out, before = _copy_of(previous, tmp_path)
-    sig = getattr(signal, signame)
-    started_with = signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
-    try:
-        r = _map(kit, kit["video"], out / "reef.ply", "--force")
-    finally:
-        signal.signal(sig, started_with)
-    assert r.exit_code == code, r.output
-    assert "nothing was written" in r.output and "Traceback" not in r.output
-    assert _snapshot(out) == before
-
-
-@pytest.mark.parametrize("phase", ["opening the models", "the first frame", "writing the outputs"])
+@pytest.mark.parametrize("phase", ["opening the models", "the first frame", "writing the outputs",
+                                   "after the last output"])
 @pytest.mark.parametrize("signame, code", [("SIGINT", 130), ("SIGTERM", 143)])
 def test_a_signal_at_every_phase_stops_the_map_with_nothing_written(kit, previous, tmp_path, monkeypatch, phase,
                                                                    signame, code):
-    """Before any frame (models loading), at the first frame's progress update, and while the last
-    outputs are written (the mid-map case is tests/test_errors.py's): the signal's exit code, its one
-    line, and the earlier results as they were."""
+    """Before any frame (models loading), at the first frame's progress update, while the last
+    outputs are written, and after the last one is written but before they are renamed into place
+    (the mid-map case is tests/test_errors.py's): the signal's exit code, its one line, and the
+    earlier results as they were."""
     from reeffield import pipeline
 
     sig = getattr(signal, signame)
@@ -321,7 +297,7 @@ def test_a_signal_at_every_phase_stops_the_map_with_nothing_written(kit, previou
                 yield f
 
         monkeypatch.setattr(pipeline.Dive, "frames", frames)
-    else:
+    elif phase == "writing the outputs":
         real_write = pipeline.write_text_atomic
 
         def write(path, text):
@@ -330,6 +306,15 @@ def test_a_signal_at_every_phase_stops_the_map_with_nothing_written(kit, previou
             return real_write(path, text)
 
         monkeypatch.setattr(pipeline, "write_text_atomic", write)
+    else:
+        real_map = pipeline._map
+
+        def late(*a, **k):
+            record = real_map(*a, **k)
+            send()
+            return record
+
+        monkeypatch.setattr(pipeline, "_map", late)
     out, before = _copy_of(previous, tmp_path)
     started_with = signal.signal(sig, signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL)
     try:

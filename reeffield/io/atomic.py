@@ -16,7 +16,7 @@ def check_writable(path: Path, force: bool) -> None:
     """Refuse an existing output without ``force`` and a folder we cannot write into."""
     path = Path(path)
     if path.is_dir():
-        raise OutputError(f"{path} is a folder", "give --out a file name inside it, e.g. {path}/reef.ply".format(path=path))
+        raise OutputError(f"{path} is a folder", f"give --out a file name inside it, e.g. {path}/reef.ply")
     if path.exists() and not force:
         raise OutputError(f"{path} already exists", "pass --force to overwrite it, or choose another --out")
     parent = path.parent if str(path.parent) else Path(".")
@@ -115,12 +115,11 @@ def _journal_path(first: Path) -> Path:
     return first.parent / f".{first.name}.commit"
 
 
-def recover(finals) -> list[Path]:
+def recover(finals) -> None:
     """What a run killed outright (SIGKILL, power loss) left beside ``finals``: finish the renames of
     an interrupted commit (its journal), then remove stale staged and temporary files of these
-    names. Call only while holding the OutputLock on them. Returns the outputs it completed."""
+    names. Call only while holding the OutputLock on them."""
     finals = [Path(f) for f in finals]
-    done = []
     journal = _journal_path(finals[0])
     if journal.exists():
         try:
@@ -130,14 +129,12 @@ def recover(finals) -> list[Path]:
         for tmp, final in pairs:
             if Path(tmp).exists():
                 os.replace(tmp, final)
-                done.append(Path(final))
         journal.unlink()
     for final in finals:
         for pattern in (f".{final.name}.*.staged", f".{final.name}.*.partial", f"..{final.name}.*"):
             for stale in final.parent.glob(pattern):
                 if stale.is_file():
                     stale.unlink()
-    return done
 
 
 class OutputLock:
