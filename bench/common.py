@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -12,20 +11,13 @@ import time
 from pathlib import Path
 
 from reeffield.pipeline import memory_mb
+from reeffield.timing import machine_description
 
 RESULTS = Path(__file__).parent / "results"
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {platform.system()}"
+    return machine_description()
 
 
 def rss_mb() -> float:
@@ -59,10 +51,11 @@ def median(xs) -> float:
     return statistics.median(xs)
 
 
-def write_section(name: str, title: str, command: str, body: str) -> Path:
-    """Write bench/results/<name>.md with the date, machine and exact command."""
-    RESULTS.mkdir(exist_ok=True)
-    path = RESULTS / f"{name}.md"
+def write_section(name: str, title: str, command: str, body: str, folder: Path = RESULTS) -> Path:
+    """Write ``folder``/<name>.md (bench/results by default; lab/results for the lab's) with the
+    date, machine and exact command."""
+    folder.mkdir(exist_ok=True)
+    path = folder / f"{name}.md"
     stamp = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
     text = (f"## {title}\n\n_Measured {stamp} on {machine()}._  \n_Command:_ `{command}`\n\n{body.strip()}\n")
     path.write_text(text)

@@ -21,22 +21,22 @@ SECTIONS = {
     "scale": ["-m", "bench.map_bench", "--scale"],
     "colmap": ["-m", "bench.colmap_bench"],
     "cover": ["-m", "bench.cover_bench"],
-    "cover_sources": ["-m", "bench.cover_sources"],
-    "depth_oracles": ["-m", "bench.depth_oracles"],
     "real_points": ["-m", "bench.real_points"],
     "peer_models": ["-m", "bench.peer_models"],
     "fuzz": ["-m", "bench.fuzz"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve)
-ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover", "cover_sources", "depth_oracles",
+ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover",
          "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz"]
 
 
 def assemble() -> Path:
     parts = ["# Benchmarks\n", "Every table is written by the command under its heading, with the peer (where there "
              "is one) measured side by side in the same run. Reproduce all of them with `python -m bench.run` in an "
-             "environment that has the bench extras (`pip install -e '.[test,export]' -r bench/requirements.txt`).\n"]
+             "environment that has the bench extras (`pip install -e '.[test,export]' -r bench/requirements.txt`). "
+             "The research behind the choices (oracles, the cover-error harness, experiments) lives in `lab/`, its "
+             "tables in `lab/results/`.\n"]
     for name in ORDER:
         f = HERE / "results" / f"{name}.md"
         if f.exists():

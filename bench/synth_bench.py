@@ -6,7 +6,7 @@ Goals (issue 2): >= 20 frames/s at 608x352 and >= 3 frames/s at 1920x1080 on 2 c
 renderer; memory that does not grow with the length of the dive.
 
 Absolute rates depend on the machine; to see whether a change to the kernel made it faster, time
-it against another revision in one process: ``python -m bench.render_ab --against REV``.
+it against another revision in one process: ``python -m lab.render_ab --against REV``.
 """
 
 from __future__ import annotations

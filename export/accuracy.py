@@ -18,6 +18,7 @@ from pathlib import Path
 
 from reeffield.evaluate import confusion_png, evaluate_depthpose, evaluate_segmentation
 from reeffield.models import models_dir
+from reeffield.timing import machine_description
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -66,9 +67,17 @@ def main(argv=None) -> None:
     for name, acc in seg["per_class"].items():
         if acc is not None:
             lines.append(f"| {name} | {100 * acc:.1f}% | {100 * segf['per_class'][name]:.1f}% | {seg['pixels'][name]:,} |")
-    from bench.common import write_section
+    write_results(ROOT / "bench" / "results" / "accuracy.md",
+                  "Accuracy of the shipped models (held-out synthetic dives)", cmd, "\n".join(lines))
 
-    write_section("accuracy", "Accuracy of the shipped models (held-out synthetic dives)", cmd, "\n".join(lines))
+
+def write_results(path: Path, title: str, command: str, body: str) -> None:
+    """A results section (the layout of bench/results: title, date, machine, command, table);
+    export writes its own so that it imports nothing of bench."""
+    stamp = dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    text = f"## {title}\n\n_Measured {stamp} on {machine_description()}._  \n_Command:_ `{command}`\n\n{body.strip()}\n"
+    path.write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -99,7 +99,7 @@ DEPTHPOSE_MORE_TRIED = ("python -m export.train_depthpose --init models/torch/de
 EXPORT_MORE_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_more/best.pt "
                      "--out runs/depthpose_more/cand.onnx --calib data/synth/val/dive2000")
 # the same continued from that run's best.pt at half its learning rate, 600 steps (docs/decisions.md, "Eleventh
-# session", item 5): validation scaled AbsRel 0.059 -> 0.056, flat after step 200; bench.experiments.depth_blend's
+# session", item 5): validation scaled AbsRel 0.059 -> 0.056, flat after step 200; lab.experiments.depth_blend's
 # oracle (true poses) 18 of 23 dives within 5 points, mean 3.37, against the 21 and 2.72 its rule asked
 # (python -m export.defaults tried more2)
 DEPTHPOSE_MORE2_TRIED = ("python -m export.train_depthpose --init runs/depthpose_more/best.pt --dives {train_ft} "
@@ -110,7 +110,7 @@ EXPORT_MORE2_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_mor
                       "--out runs/depthpose_more2/cand.onnx --calib data/synth/val/dive2000")
 # the shipped net normalising each image by its own statistics, trained through the real clip's colours
 # (docs/decisions.md, "Fourteenth session"): real report frames 59.8% -> 84.4% sand vs hard, synthetic dive
-# 3001 89.0% / 82.5% -> 80.7% / 73.6%; not shipped. Its AdaBN relatives: python -m bench.experiments.adabn
+# 3001 89.0% / 82.5% -> 80.7% / 73.6%; not shipped. Its AdaBN relatives: python -m lab.experiments.adabn
 SEGMENT_IMAGENORM_T5_TRIED = (
     "python -m export.train_segment --init models/torch/segment.pt --dives data/synth/train_camera/dive1100 "
     "data/synth/train_camera/dive1101 data/synth/train_camera/dive1102 data/synth/train_camera/dive1103 "

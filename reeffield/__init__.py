@@ -48,7 +48,8 @@ def map_video(videos, out, config=None, force: bool = False, progress=None):
     ``config``: a :class:`reeffield.config.MapConfig` (default: the balanced preset; start from
     ``preset("fast")`` and ``with_overrides(cfg, **{"depth.rate_fps": 10})``); ``progress``: a
     callable ``(stage, done, total)``. Returns a RunResult: ``paths`` (role -> file) and ``record``
-    (what ``reef.run.json`` holds). Raises ReeffieldError subclasses for bad input."""
+    (a :class:`reeffield.record.RunRecord`: what ``reef.run.json`` holds). Raises ReeffieldError
+    subclasses for bad input."""
     from pathlib import Path
 
     from .config import preset
@@ -59,7 +60,7 @@ def map_video(videos, out, config=None, force: bool = False, progress=None):
 
 
 _LAZY = {"MapConfig": "config", "preset": "config", "with_overrides": "config", "cover_from_cloud": "cover",
-         "RunResult": "pipeline", "ReeffieldError": "errors"}
+         "RunResult": "pipeline", "RunRecord": "record", "ReeffieldError": "errors"}
 __all__ += ["map_video", *_LAZY]
 
 

@@ -258,16 +258,16 @@ def map_(
             if issubclass(w.category, RuntimeWarning) and "CUDA" in str(w.message):
                 console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
         r = result.record
-        console.print(f"wrote {result.paths['ply']} ({r['points']:,} points, {r['units']}), "
-                      f"{r['frames']['with_pose']} poses, {r['realtime_factor']:.2f}x real time", highlight=False)
-        for kind, m in r["models"].items():
-            console.print(f"{kind} model: {Path(m['path']).stem} ({m['domain']} footage) — {_clip(m['trained_on'], 110)}",
+        console.print(f"wrote {result.paths['ply']} ({r.points:,} points, {r.units}), "
+                      f"{r.frames.with_pose} poses, {r.realtime_factor:.2f}x real time", highlight=False)
+        for kind, m in r.models.items():
+            console.print(f"{kind} model: {Path(m.path).stem} ({m.domain} footage) — {_clip(m.trained_on, 110)}",
                           highlight=False)
-        top = sorted(r["cover"], key=lambda c: -c["percent"])[:6]
+        top = sorted(r.cover, key=lambda c: -c["percent"])[:6]
         if top:
             console.print("cover: " + ", ".join(f"{c['name']} {c['percent']:.1f}%" for c in top if c["percent"] > 0),
                           highlight=False)
-        for w in r["warnings"]:
+        for w in r.warnings:
             console.print(f"[yellow]warning:[/] {escape(printable(w))}", highlight=False)
 
 

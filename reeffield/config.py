@@ -72,7 +72,7 @@ class DepthConfig:
     max_depth_factor: float = 2.5  # pixels farther than this x the frame's median depth are not fused
     # a pixel beyond the frame's median depth m is fused with weight (m / depth)^p (0: all alike),
     # so far views yield where nearer ones saw. Chosen on the validation dives by a rule written
-    # before the runs (python -m bench.cover_sources --set depth.far_weight_power=P; the figures in
+    # before the runs (python -m lab.cover_sources --set depth.far_weight_power=P; the figures in
     # docs/decisions.md, "Code comments' figures")
     far_weight_power: float = 4.0
 
@@ -115,7 +115,7 @@ class FusionConfig:
     idle_frames: int = 40  # fused frames after which a block out of view is finalised and released
     # every frame also carves the blocks it sees through (not only those around its own surface),
     # so a surface made of one frame's wrong depth goes once later frames see past it. Not adopted:
-    # it gained less on the validation dives than its rule asked (bench.cover_sources --set
+    # it gained less on the validation dives than its rule asked (lab.cover_sources --set
     # fusion.carve=true; docs/decisions.md, "Code comments' figures")
     carve: bool = False
     drop_uncertain_points: float = 0.2  # fraction of the most uncertain points dropped at the end

@@ -23,7 +23,7 @@ def far_pixel_weight(depth: np.ndarray, median: float, power: float) -> np.ndarr
     """Fusion weight (H, W) f4 of each pixel: 1 up to the frame's median depth, (median / depth)^power
     beyond (1 everywhere when power is 0). A monocular network's depth error grows with depth, so a
     far view of the seabed is worth less than a near one; a weight (not a cut) still fuses far
-    seabed that no nearer view saw (a cut at the median lost it: bench.cover_sources, docs/decisions.md)."""
+    seabed that no nearer view saw (a cut at the median lost it: lab.cover_sources, docs/decisions.md)."""
     if power <= 0:
         return np.ones(depth.shape, np.float32)
     # the ratio capped before the power: pixels without depth would overflow it
@@ -118,3 +118,60 @@ class Fuser:
             rest = self.volume.extract()
         with self.timer("writing"):
             self.sink(rest)
+
+
+class CloudSamples:
+    """What the later stages need to know of the fused cloud, kept as it streams past, in bounded
+    memory: a sample of positions (the dominant plane, where there is no gravity to level by), every
+    position of the ``keep_classes`` (the transect tape, for its length), and a sample of the
+    points' uncertainties (the threshold that drops the most uncertain fraction).
+
+    Positions are in the fusion frame (the first camera's), before levelling and scale.
+    """
+
+    UNCERTAINTY_SAMPLE = 2000  # per batch
+    POSITION_SAMPLE = 5000  # per batch
+    KEPT_PER_CLASS = 2_000_000
+
+    def __init__(self, keep_classes=(), seed: int = 0):
+        self.keep_classes = set(keep_classes)
+        self.positions = np.zeros((0, 3), np.float32)  # (n, 3) f4, n <= 400,000
+        self._uncertainty: list[np.ndarray] = []
+        self._kept: dict[int, list[np.ndarray]] = {}
+        self._rng = np.random.default_rng(seed)
+
+    def add(self, points) -> None:
+        """Take note of one batch of finalised :class:`~reeffield.tsdf.Points`."""
+        if not len(points):
+            return
+        rng = self._rng
+        u = points.uncertainty
+        if len(u) > self.UNCERTAINTY_SAMPLE:
+            u = rng.choice(u, self.UNCERTAINTY_SAMPLE, replace=False)
+        self._uncertainty.append(u.astype(np.float32))
+        if sum(len(x) for x in self._uncertainty) > 400_000:  # keep the sample bounded
+            every = np.concatenate(self._uncertainty)
+            self._uncertainty = [rng.choice(every, 200_000, replace=False)]
+        xyz = points.xyz
+        if len(xyz) > self.POSITION_SAMPLE:
+            xyz = xyz[rng.choice(len(xyz), self.POSITION_SAMPLE, replace=False)]
+        self.positions = np.concatenate([self.positions, xyz])
+        if len(self.positions) > 400_000:
+            self.positions = self.positions[rng.choice(len(self.positions), 200_000, replace=False)]
+        for cid in self.keep_classes:
+            sel = points.xyz[points.label == cid]
+            if len(sel):
+                bucket = self._kept.setdefault(cid, [])
+                if sum(len(b) for b in bucket) < self.KEPT_PER_CLASS:
+                    bucket.append(sel.copy())
+
+    def drop_threshold(self, fraction: float) -> float:
+        """The uncertainty above which the ``fraction`` most uncertain points lie (inf: keep all)."""
+        if not self._uncertainty or fraction <= 0:
+            return float("inf")
+        return float(np.quantile(np.concatenate(self._uncertainty), 1.0 - fraction))
+
+    def class_points(self, cid: int) -> np.ndarray:
+        """(n, 3) f4 positions of class ``cid`` (one of ``keep_classes``) in the fusion frame."""
+        parts = self._kept.get(cid, [])
+        return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)

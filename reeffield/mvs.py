@@ -1,7 +1,7 @@
 """Multi-view refinement of a frame's network depth with the network's own poses (a depth sweep).
 
 The depth-pose network's depth is most of the map's geometric error, its poses are not
-(bench.cover_sources: its depth on the true poses against the true depth on its poses). The
+(lab.cover_sources: its depth on the true poses against the true depth on its poses). The
 frames a baseline before and after a fused frame see the same seabed from places the poses know,
 so they can correct its depth: per pixel, scaled versions ``d * s`` of its network depth are tried
 (``s`` on a log grid around 1); the pixel's 3D point at that depth is projected into each neighbour
@@ -15,7 +15,7 @@ untextured sand between sure pixels follows them. Where no sure pixel is near, t
 as it was. The whole window is scaled alike, so each of its pixels moves with its own network
 depth and a window across a colony's edge still compares like with like.
 
-bench.depth_sweep measures it against the true depth; bench.cover_bench measures what it does to
+lab.depth_sweep measures it against the true depth; bench.cover_bench measures what it does to
 cover (docs/decisions.md, "Code comments' figures").
 
 Frames: gray float32 (H, W) in [0, 1]; depth (H, W) float32 (the map's units, 0 = none);
@@ -57,7 +57,7 @@ class SweepSettings:
     pass spreads); support: the spread's weight sum (in sure pixels at the centre) below which the
     correction fades to none.
 
-    Chosen with bench.depth_sweep (docs/decisions.md, "Code comments' figures"): a half-resolution
+    Chosen with lab.depth_sweep (docs/decisions.md, "Code comments' figures"): a half-resolution
     pass has a noise floor on true depth as large as the network's whole error on some dives
     (tests/test_mvs.py checks the floors), so the pass runs at full resolution, with as few scales
     and neighbours as matched more of both."""

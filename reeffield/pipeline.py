@@ -44,8 +44,10 @@ from .io.ply import PlyStreamWriter, ply_points
 from .io.report import ortho_panels, report_html, write_png
 from .io.trajectory import format_tum
 from .models import create_session, resolve
+from .record import (FramesRecord, LevellingRecord, MemoryRecord, ModelRecord, OrthoRecord, RunRecord, ScaleRecord,
+                     TelemetryRecord, VideoRecord)
 from .mvs import neighbour_offsets, swept
-from .fusion import Fuser, fusion_pixels
+from .fusion import CloudSamples, Fuser, fusion_pixels
 from .ortho import enclosed_holes, ortho_grid_chunked
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
 from .segment import Segmenter, zoom_patch
@@ -84,8 +86,11 @@ def load_camera(spec: str, width: int, height: int, warnings_: list[str] | None 
 
 @dataclass
 class RunResult:
+    """A finished map: ``paths`` (role -> file, :func:`output_paths`) and its ``record`` (what
+    ``reef.run.json`` holds)."""
+
     paths: dict
-    record: dict
+    record: RunRecord
 
 
 def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
@@ -107,7 +112,7 @@ def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
     return RunResult(paths, record)
 
 
-def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Progress) -> dict:
+def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Progress) -> RunRecord:
     """The map itself, stage by stage, writing each output to its staged path ``paths[role]``;
     returns the run record. The stages, in order (each a function a harness can call):
 
@@ -203,11 +208,12 @@ def inputs_for(cfg: MapConfig, dive: Dive) -> Inputs:
 @dataclass
 class Tracked:
     """What stage 2 leaves: the camera path, the cloud writer (open: stage 3 closes it in the
-    levelled frame), the TSDF, the fused frames' median depths, marker sightings, and the memory
-    timeline."""
+    levelled frame) and what was noted of the cloud as it streamed past, the TSDF, the fused
+    frames' median depths, marker sightings, and the memory timeline."""
 
     trajectory: list[tuple[float, np.ndarray]]  # (video seconds, T_world_cam) per frame with a pose
     writer: PlyStreamWriter
+    samples: CloudSamples
     volume: TsdfVolume
     fused: int
     depths_seen: list[float]
@@ -270,9 +276,14 @@ def track_and_fuse(cfg: MapConfig, inp: Inputs, ply_path: Path, progress: Progre
     units = "metres" if inp.dp_info.depth_units == "metres" else "model units"
     writer = None
     try:
-        writer = PlyStreamWriter(ply_path, units, __version__, inp.classes, cfg.fusion.drop_uncertain_points)
-        writer.keep_classes = {TRANSECT_LINE}
-        fuser = Fuser(cfg.fusion, writer.append, timer)
+        writer = PlyStreamWriter(ply_path, units, __version__, inp.classes)
+        samples = CloudSamples(keep_classes={TRANSECT_LINE})
+
+        def sink(points):
+            samples.add(points)
+            writer.append(points)
+
+        fuser = Fuser(cfg.fusion, sink, timer)
         while True:
             # the frame generator decodes inside next(): book that time to decode, not depth_pose
             before = timer.seconds["decode"] + timer.seconds["depth_sweep"]
@@ -313,7 +324,8 @@ def track_and_fuse(cfg: MapConfig, inp: Inputs, ply_path: Path, progress: Progre
         stream.close()
         frame_stream.close()
         seg_worker.shutdown(wait=True, cancel_futures=True)
-    return Tracked(trajectory, writer, fuser.volume, fuser.fused, depths_seen, observations, skipped_empty, memory)
+    return Tracked(trajectory, writer, samples, fuser.volume, fuser.fused, depths_seen, observations, skipped_empty,
+                   memory)
 
 
 @dataclass
@@ -340,11 +352,11 @@ class Placed:
 def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path) -> Placed:
     """Stage 3: level along gravity (or the dominant plane), scale (markers, transect, factor),
     then write the cloud (closing stage 2's writer) and the trajectory in that frame."""
-    timer, writer = inp.timer, tracked.writer
+    timer, writer, samples = inp.timer, tracked.writer, tracked.samples
     poses = np.stack([T for _, T in tracked.trajectory])
     times = np.array([t for t, _ in tracked.trajectory])
     with timer("levelling"):
-        level = level_map(poses, times, inp.telemetry, writer.sample_xyz)
+        level = level_map(poses, times, inp.telemetry, samples.positions)
         log.info("levelled by %s", level.source)
         R = level.R
         elevation = float(np.median(view_elevation_deg(poses, R)))
@@ -352,14 +364,17 @@ def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path) 
             inp.warnings.append(f"the camera looked {-elevation:.0f}° below the horizon (median): cover from such "
                                 f"oblique views over-counts tall colonies; film at least {cfg.ortho.oblique_deg:.0f}° "
                                 "down for cover")
-        scale, scale_source = find_scale(cfg, writer.class_points(TRANSECT_LINE) @ R.T, tracked.observations)
+        scale, scale_source = find_scale(cfg, samples.class_points(TRANSECT_LINE) @ R.T, tracked.observations)
         metric = inp.dp_info.depth_units == "metres" or scale_source is not None
         log.info("scale %.6g (%s)", scale, scale_source or "none: model units")
         units = "metres" if metric else "model units"
         writer.units = units
     with timer("writing"):
-        kept = writer.close([f"voxel {tracked.volume.voxel * scale:.6g} {units}", f"up +z ({level.source})",
-                             f"scale {scale:.6g} ({scale_source or 'none: relative units'})"],
+        drop = cfg.fusion.drop_uncertain_points
+        kept = writer.close(samples.drop_threshold(drop),
+                            [f"voxel {tracked.volume.voxel * scale:.6g} {units}", f"up +z ({level.source})",
+                             f"scale {scale:.6g} ({scale_source or 'none: relative units'})",
+                             f"dropped the {100 * drop:.0f}% most uncertain points"],
                             transform=(scale * R, np.zeros(3)))
         poses_out = poses.copy()
         poses_out[:, :3, :3] = R @ poses[:, :3, :3]
@@ -391,7 +406,7 @@ def ortho_and_cover(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Place
     return Ortho(cell, grid, holes, rows, panels)
 
 
-def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, paths) -> dict:
+def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, paths) -> RunRecord:
     """Stage 5: the markers' positions (with --markers), the run record and the report; returns the
     record."""
     if inp.markers is not None:
@@ -400,7 +415,7 @@ def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
                                                         "detections": len(tracked.observations)}, indent=2))
     inp.warnings.extend(_late_warnings(inp, tracked))
     record = run_record(cfg, inp, tracked, placed, ortho)
-    write_text_atomic(paths["run"], json.dumps(record, indent=2) + "\n")
+    write_text_atomic(paths["run"], json.dumps(record.to_dict(), indent=2) + "\n")
     area_units = "m²" if placed.metric else "model units²"
     ok, png = cv2.imencode(".png", cv2.cvtColor(ortho.panels, cv2.COLOR_RGB2BGR))
     write_text_atomic(paths["report"], report_html(png.tobytes(), ortho.rows, inp.classes,
@@ -425,39 +440,36 @@ def _late_warnings(inp: Inputs, tracked: Tracked) -> list[str]:
     return out
 
 
-def run_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho) -> dict:
-    """What ``reef.run.json`` holds: inputs, configuration, models, units, levelling, scale,
-    telemetry, ortho grid, cover, frames, timings, warnings, memory."""
+def run_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho) -> RunRecord:
+    """What ``reef.run.json`` holds (:class:`reeffield.record.RunRecord`)."""
     dive, tel, timer = inp.dive, inp.telemetry, inp.timer
     wall = sum(timer.seconds.values())
-    return {
-        "reeffield_version": __version__, "inputs": [str(c.path) for c in dive.chapters],
-        "video": {"width": dive.width, "height": dive.height, "fps": dive.fps, "window_s": dive.window_s,
-                  "start_s": dive.start_s, "end_s": dive.end_s, "decoder": dive.stats.get("decoder"),
-                  "frames_decoded": dive.stats.get("decoded"), "frames_passed": dive.stats.get("passed")},
-        "config": cfg.to_dict(), "camera": inp.camera.to_dict(), "model_camera": inp.depth_adapter.camera.to_dict(),
-        "models": {kind: {"path": str(info.path), "sha256": info.sha256, "trained_on": info.trained_on,
-                          "domain": info.domain, "license": info.metadata.get("reeffield.license")}
-                   for kind, info in (("depthpose", inp.dp_info), ("segment", inp.seg_info))},
-        "units": placed.units, "voxel": tracked.volume.voxel * placed.scale, "frame_step": inp.step,
-        "levelling": {"source": placed.level.source, "spread_deg": placed.level.spread_deg, "R": placed.R.tolist(),
-                      "view_elevation_deg": placed.elevation},
-        "scale": {"factor": placed.scale, "source": placed.scale_source},
-        "telemetry": {"camera": tel.camera, "firmware": tel.firmware, "lens": tel.lens,
-                      "stabilization": tel.stabilization, "streams": tel.summary()},
-        "ortho": {"cell": ortho.cell, "shape": list(ortho.grid.shape), "origin": list(ortho.grid.origin),
-                  "occupied_cells": int(ortho.grid.occupied.sum()), "hole_cells": int(ortho.holes.sum())},
-        "cover": [r.__dict__ for r in ortho.rows], "cover_groups": group_cover(ortho.rows),
-        "frames": {"expected": inp.n_expected, "with_pose": len(tracked.trajectory), "fused": tracked.fused,
-                   "depth_windows": inp.estimator.windows_run, "segmentation_calls": inp.segmenter.calls},
-        "points": placed.points, "timings_s": timer.seconds, "wall_s": wall,
-        "realtime_factor": dive.window_s / wall if wall > 0 else None,
-        "warnings": inp.warnings, "machine": f"{platform.machine()} {platform.system()}",
-        "memory_mb": {"timeline": tracked.memory, "peak": _peak_rss_mb()},
-    }
+    return RunRecord(
+        reeffield_version=__version__, inputs=[str(c.path) for c in dive.chapters],
+        video=VideoRecord(dive.width, dive.height, dive.fps, dive.window_s, dive.start_s, dive.end_s,
+                          dive.stats.get("decoder"), dive.stats.get("decoded"), dive.stats.get("passed")),
+        config=cfg.to_dict(), camera=inp.camera.to_dict(), model_camera=inp.depth_adapter.camera.to_dict(),
+        models={kind: ModelRecord(str(info.path), info.sha256, info.trained_on, info.domain,
+                                  info.metadata.get("reeffield.license"))
+                for kind, info in (("depthpose", inp.dp_info), ("segment", inp.seg_info))},
+        units=placed.units, voxel=tracked.volume.voxel * placed.scale, frame_step=inp.step,
+        levelling=LevellingRecord(placed.level.source, placed.level.spread_deg, placed.R.tolist(), placed.elevation),
+        scale=ScaleRecord(placed.scale, placed.scale_source),
+        telemetry=TelemetryRecord(tel.camera, tel.firmware, tel.lens, tel.stabilization, tel.summary()),
+        ortho=OrthoRecord(ortho.cell, list(ortho.grid.shape), list(ortho.grid.origin),
+                          int(ortho.grid.occupied.sum()), int(ortho.holes.sum())),
+        cover=[dict(r.__dict__) for r in ortho.rows], cover_groups=group_cover(ortho.rows),
+        frames=FramesRecord(inp.n_expected, len(tracked.trajectory), tracked.fused, inp.estimator.windows_run,
+                            inp.segmenter.calls),
+        points=placed.points, timings_s=dict(timer.seconds), wall_s=wall,
+        realtime_factor=dive.window_s / wall if wall > 0 else None,
+        warnings=list(inp.warnings), machine=f"{platform.machine()} {platform.system()}",
+        memory_mb=MemoryRecord([list(m) for m in tracked.memory], _peak_rss_mb()),
+    )
 
 
-def report_facts(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, record: dict) -> dict:
+def report_facts(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho,
+                 record: RunRecord) -> dict:
     """The report's table of run facts."""
     dive, units = inp.dive, placed.units
     return {"video": ", ".join(c.path.name for c in dive.chapters),
@@ -466,7 +478,7 @@ def report_facts(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
             "points": placed.points, "units": units, "levelled by": placed.level.source,
             "scale": f"{placed.scale:.4g} ({placed.scale_source or 'none'})", "ortho cell": f"{ortho.cell:.3g} {units}",
             "holes (cells)": int(ortho.holes.sum()),
-            "wall time": f"{record['wall_s']:.1f} s ({record['realtime_factor']:.2f}x real time)",
+            "wall time": f"{record.wall_s:.1f} s ({record.realtime_factor:.2f}x real time)",
             "segmentation model": f"{inp.seg_info.name} ({inp.seg_info.domain} footage): {inp.seg_info.trained_on}",
             "depth-pose model": f"{inp.dp_info.name} ({inp.dp_info.domain} footage): {inp.dp_info.trained_on}",
             "reeffield": __version__}

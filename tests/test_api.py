@@ -17,7 +17,11 @@ def test_map_video_and_cover_from_cloud(tmp_path):
         "segment.model": str(segment_graph(tmp_path / "seg.onnx")), "depth.rate_fps": 10.0, "depth.refine": False})
     stages = []
     result = reeffield.map_video(video, tmp_path / "out" / "reef.ply", cfg, progress=lambda s, k, n: stages.append(s))
-    assert result.paths["ply"].exists() and result.record["points"] > 0
+    assert result.paths["ply"].exists() and result.record.points > 0
+    import json
+
+    written = json.loads(result.paths["run"].read_text())
+    assert reeffield.RunRecord.from_dict(written) == result.record  # the record returned is the one written
     assert "frames" in stages and stages[-1] == "writing"
     cover = reeffield.cover_from_cloud(result.paths["ply"], cell=0.1)
     assert abs(sum(r.percent for r in cover.rows) - 100) < 1e-6 and not cover.metric

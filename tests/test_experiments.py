@@ -1,4 +1,4 @@
-"""bench/experiments: each one-off measurement docs/decisions.md quotes still imports and parses its
+"""lab/experiments: each one-off measurement docs/decisions.md quotes still imports and parses its
 arguments (they are not rerun by CI: they need rendered dives and minutes each)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-import bench.experiments as experiments
+import lab.experiments as experiments
 from reeffield.errors import InputError
 
 NAMES = sorted(m.name for m in pkgutil.iter_modules(experiments.__path__) if m.name != "common")
@@ -18,13 +18,13 @@ NAMES = sorted(m.name for m in pkgutil.iter_modules(experiments.__path__) if m.n
 def test_every_experiment_is_listed_in_the_package_docstring():
     assert NAMES, "no experiments found"
     for name in NAMES:
-        assert f"python -m bench.experiments.{name}" in experiments.__doc__, name
+        assert f"python -m lab.experiments.{name}" in experiments.__doc__, name
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_experiment_parses_help_without_torch(name, capsys):
     before = "torch" in sys.modules
-    module = importlib.import_module(f"bench.experiments.{name}")
+    module = importlib.import_module(f"lab.experiments.{name}")
     with pytest.raises(SystemExit) as done:
         module.main(["--help"])
     assert done.value.code == 0
@@ -36,7 +36,7 @@ def test_experiment_parses_help_without_torch(name, capsys):
 
 @pytest.mark.parametrize("name", ["gtpath", "fullvote", "stages", "depth_blend"])
 def test_experiment_rejects_a_missing_dive(name, tmp_path):
-    module = importlib.import_module(f"bench.experiments.{name}")
+    module = importlib.import_module(f"lab.experiments.{name}")
     with pytest.raises(InputError, match="scene.json not found"):
         module.main([str(tmp_path / "no_such_dive")])
 
@@ -46,7 +46,7 @@ def test_depth_blend_keeps_the_networks_error_to_the_power_alpha():
     pixels without a network depth keep the truth."""
     import numpy as np
 
-    from bench.experiments.depth_blend import blended
+    from lab.experiments.depth_blend import blended
 
     true = np.array([[2.0, 4.0], [3.0, 0.0]], np.float32)
     net = np.array([[2.42, 3.0], [0.0, 5.0]], np.float32)
@@ -61,7 +61,7 @@ def test_adabn_takes_the_batchnorm_statistics_of_the_frames_it_is_given():
     torch = pytest.importorskip("torch")
     import numpy as np
 
-    from bench.experiments.adabn import adapt_batchnorm
+    from lab.experiments.adabn import adapt_batchnorm
     from export.nets import SegNet, normalise
 
     net = SegNet(3, "light")

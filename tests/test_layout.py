@@ -1,5 +1,6 @@
 """The package's shape (issue 35): module-level imports inside ``reeffield`` form no circle, the
-runtime never imports ``export``, ``bench`` or torch, and ``export`` imports neither bench nor lab code."""
+runtime never imports ``export``, ``bench``, ``lab`` or torch, ``export`` imports neither bench nor lab
+code (not even inside a function), and the bench's peer tables do not depend on the lab."""
 
 from __future__ import annotations
 
@@ -62,7 +63,26 @@ def test_the_runtime_imports_no_training_bench_or_torch_code():
         assert not bad, (module, bad)
 
 
-def test_export_does_not_import_the_bench():
-    for module, deps in _module_imports("export").items():
-        bad = {d for d in deps if d.split(".")[0] in ("bench", "lab")}
-        assert not bad, (module, bad)
+def _every_import(pkg: str) -> dict[str, set[str]]:
+    """{file: top-level packages it imports anywhere, functions included}."""
+    out = {}
+    for path in (ROOT / pkg).rglob("*.py"):
+        tops = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                tops.add(node.module.split(".")[0])
+            elif isinstance(node, ast.Import):
+                tops.update(a.name.split(".")[0] for a in node.names)
+        out[str(path.relative_to(ROOT))] = tops
+    return out
+
+
+def test_export_and_the_runtime_never_import_the_bench_or_the_lab():
+    for pkg in ("export", "reeffield"):
+        for module, tops in _every_import(pkg).items():
+            assert not tops & {"bench", "lab"}, (module, tops & {"bench", "lab"})
+
+
+def test_the_bench_does_not_import_the_lab():
+    for module, tops in _every_import("bench").items():
+        assert "lab" not in tops, module

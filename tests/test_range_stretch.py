@@ -1,8 +1,8 @@
-"""bench.range_stretch: the bend of a depth range about each frame's median."""
+"""lab.range_stretch: the bend of a depth range about each frame's median."""
 
 import numpy as np
 
-from bench.range_stretch import BentSession, bend
+from lab.range_stretch import BentSession, bend
 
 
 def test_bend_scales_each_frames_log_range_about_its_median():

@@ -5,8 +5,8 @@ Vertex layout (DESIGN.md): ``x y z`` float32, ``red green blue`` uchar, ``scalar
 carry the units, the reeffield version and the class table (``class <id> <name> #rrggbb``).
 
 :class:`PlyStreamWriter` appends points to a temporary file as they are finalised (memory does not
-grow with the dive), keeps a histogram of their uncertainty, and on ``close`` writes the final file
-without the most uncertain fraction, atomically.
+grow with the dive) and on ``close`` writes the final file without the points above an uncertainty
+threshold (the caller's: :class:`reeffield.fusion.CloudSamples`), atomically.
 """
 
 from __future__ import annotations
@@ -48,13 +48,13 @@ def header(n: int, units: str, version: str, classes: ClassTable, comments=()) -
 
 
 class PlyStreamWriter:
-    """Append point batches; ``close()`` drops the ``drop_fraction`` most uncertain points and
-    renames the finished file onto ``path``. ``abort()`` leaves nothing behind."""
+    """Append point batches to a temporary file; ``close(threshold, ...)`` writes the final PLY
+    without the points more uncertain than ``threshold`` and renames it onto ``path``.
+    ``abort()`` leaves nothing behind."""
 
-    def __init__(self, path: str | Path, units: str, version: str, classes: ClassTable, drop_fraction: float = 0.2):
+    def __init__(self, path: str | Path, units: str, version: str, classes: ClassTable):
         self.path = Path(path)
         self.units, self.version, self.classes = units, version, classes
-        self.drop_fraction = drop_fraction
         try:
             fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".points", dir=self.path.parent)
         except OSError as e:
@@ -62,63 +62,30 @@ class PlyStreamWriter:
         self._tmp = Path(tmp)
         self._f = os.fdopen(fd, "wb")
         self.count = 0
-        self._unc = []  # a sample of uncertainties for the drop threshold (bounded)
-        self._rng = np.random.default_rng(0)
-        self.sample_xyz = np.zeros((0, 3), np.float32)  # a bounded sample of positions (levelling)
-        self.kept_by_class: dict[int, list] = {}  # all positions of these classes (bounded)
-        self.keep_classes: set[int] = set()
 
     def append(self, points: Points) -> None:
-        if not len(points):
-            return
-        self._f.write(_records(points).tobytes())
-        self.count += len(points)
-        u = points.uncertainty
-        if len(u) > 2000:
-            u = self._rng.choice(u, 2000, replace=False)
-        self._unc.append(u.astype(np.float32))
-        if sum(len(x) for x in self._unc) > 400_000:  # keep the sample bounded
-            allu = np.concatenate(self._unc)
-            self._unc = [self._rng.choice(allu, 200_000, replace=False)]
-        xyz = points.xyz if len(points) <= 5000 else points.xyz[self._rng.choice(len(points), 5000, replace=False)]
-        self.sample_xyz = np.concatenate([self.sample_xyz, xyz])
-        if len(self.sample_xyz) > 400_000:
-            self.sample_xyz = self.sample_xyz[self._rng.choice(len(self.sample_xyz), 200_000, replace=False)]
-        for cid in self.keep_classes:
-            sel = points.xyz[points.label == cid]
-            if len(sel):
-                bucket = self.kept_by_class.setdefault(cid, [])
-                if sum(len(b) for b in bucket) < 2_000_000:
-                    bucket.append(sel.copy())
+        if len(points):
+            self._f.write(_records(points).tobytes())
+            self.count += len(points)
 
-    def threshold(self) -> float:
-        if not self._unc or self.drop_fraction <= 0:
-            return np.inf
-        return float(np.quantile(np.concatenate(self._unc), 1.0 - self.drop_fraction))
-
-    def class_points(self, cid: int) -> np.ndarray:
-        parts = self.kept_by_class.get(cid, [])
-        return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
-
-    def close(self, comments=(), transform: tuple[np.ndarray, np.ndarray] | None = None) -> int:
-        """Write the final PLY, positions mapped by ``transform`` = (A 3x3, b) as A p + b;
-        returns the number of points kept."""
+    def close(self, threshold: float = np.inf, comments=(),
+              transform: tuple[np.ndarray, np.ndarray] | None = None) -> int:
+        """Write the final PLY of the points whose uncertainty is at most ``threshold``, positions
+        mapped by ``transform`` = (A 3x3, b) as A p + b; returns the number of points kept."""
         self._f.close()
-        thr = self.threshold()
         kept = 0
         chunk = 1 << 20
         with open(self._tmp, "rb") as src:
             for _ in range(0, self.count, chunk):
                 rec = np.frombuffer(src.read(chunk * _RECORD.itemsize), _RECORD)
-                kept += int((rec["uncertainty"] <= thr).sum())
+                kept += int((rec["uncertainty"] <= threshold).sum())
         fd, final_tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".partial", dir=self.path.parent)
         try:
             with os.fdopen(fd, "wb") as out, open(self._tmp, "rb") as src:
-                out.write(header(kept, self.units, self.version, self.classes,
-                                 [*comments, f"dropped the {100 * self.drop_fraction:.0f}% most uncertain points"]))
+                out.write(header(kept, self.units, self.version, self.classes, comments))
                 for _ in range(0, self.count, chunk):
                     rec = np.frombuffer(src.read(chunk * _RECORD.itemsize), _RECORD)
-                    keep = np.ascontiguousarray(rec[rec["uncertainty"] <= thr][list(VERTEX.names)]).astype(VERTEX)
+                    keep = np.ascontiguousarray(rec[rec["uncertainty"] <= threshold][list(VERTEX.names)]).astype(VERTEX)
                     if transform is not None:
                         A, b = transform
                         p = np.stack([keep["x"], keep["y"], keep["z"]], 1).astype(np.float64) @ np.asarray(A).T + b

@@ -1,7 +1,7 @@
 """How much nearer the truth the depth sweep (reeffield.mvs) brings the network's depth.
 
-    python -m bench.depth_sweep --dives data/synth/val_camera/dive2102 data/synth/val_camera/dive2104
-    python -m bench.depth_sweep --dives D [D ...] --settings "levels=(SweepLevel(1.0, 0.2, 21, 7),)"
+    python -m lab.depth_sweep --dives data/synth/val_camera/dive2102 data/synth/val_camera/dive2104
+    python -m lab.depth_sweep --dives D [D ...] --settings "levels=(SweepLevel(1.0, 0.2, 21, 7),)"
 
 Per dive: the balanced preset's depth frames (network depth, network poses refined as the map
 refines them) at every keyframe that has a GT frame, swept against the frames the map uses

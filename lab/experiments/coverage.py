@@ -2,7 +2,7 @@
 (docs/decisions.md, "Eighth session", item 2: 2101's perfect vote is 1.05 points off because 9% of
 its corridor, the lee of colonies seen 11 degrees down, is never filmed).
 
-    python -m bench.experiments.coverage data/synth/val_camera/dive2101
+    python -m lab.experiments.coverage data/synth/val_camera/dive2101
 
 Per dive: the share of the corridor's 5 cm cells that some pixel of some GT frame sees (any class
 that belongs in the cloud, back-projected with the true depth and pose) and the share the cloud

@@ -1,8 +1,8 @@
 """The ground-truth path's worst class per dive: GT depth, poses and labels through the map's fusion
-and ortho code (bench.cover_sources' "truth" and "truth, any class" columns without the networks,
+and ortho code (lab.cover_sources' "truth" and "truth, any class" columns without the networks,
 so a setting can be tried on it alone; docs/decisions.md, "Eighth session", item 4).
 
-    python -m bench.experiments.gtpath data/synth/val_camera/* data/synth/val_check/* \
+    python -m lab.experiments.gtpath data/synth/val_camera/* data/synth/val_check/* \
         --set fusion.voxel_per_depth=0.0025
 
 Prints per dive: the worst class with >= 5% true cover, the worst of all classes (issue 5's

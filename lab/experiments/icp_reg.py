@@ -1,7 +1,7 @@
 """Is a map's geometry error a registration offset? (docs/decisions.md, "Ninth session": no — the
 misses move by <= 8 cm across the seabed and do not get better.)
 
-    python -m bench.experiments.icp_reg data/synth/val_camera/dive2111 [--maps runs/maps]
+    python -m lab.experiments.icp_reg data/synth/val_camera/dive2111 [--maps runs/maps]
 
 Each dive is mapped with the shipped models (balanced preset, as bench.cover_bench; kept under
 --maps and reused), moved into the truth by the Sim(3) of its trajectory as `reeffield eval` does,
@@ -24,7 +24,7 @@ from reeffield.io.trajectory import read_tum
 from reeffield.synth import Dive as World
 from reeffield.synth.dive import spec_from_record
 
-from ..cover_bench import map_dive
+from bench.cover_bench import map_dive
 from ..cover_sources import CELL
 from .common import class_name, parser, true_cover, worst
 

@@ -2,7 +2,7 @@
 re-estimated over a real clip's unlabelled frames, its weights untouched, then scored on the clip's
 eye-labelled points (report and choose frames, the split of docs/decisions.md).
 
-    python -m bench.experiments.adabn --checkpoint models/torch/segment.pt --out runs/adabn
+    python -m lab.experiments.adabn --checkpoint models/torch/segment.pt --out runs/adabn
 
 Writes the adapted graph (``segment_adabn.onnx``) under ``--out`` and prints the points' scores of
 the net before and after. Needs ../shared/data/reef and the ``export`` extra (torch).
@@ -21,7 +21,7 @@ from reeffield.camera import profile
 from reeffield.evaluate import evaluate_segmentation, gt_frames, load_truth
 from reeffield.models import resolve
 
-from ..real_points import REEF, SPLIT, score_model
+from bench.real_points import REEF, SPLIT, score_model
 
 
 def adapt_batchnorm(net, frames: np.ndarray, batch: int = 8, flip: bool = True) -> int:

@@ -1,6 +1,6 @@
 """Does the depth network stretch or compress each dive's depth range, and would undoing it help?
 
-    python -m bench.range_stretch --dives data/synth/val_camera/dive2108 data/synth/val_camera/dive2100
+    python -m lab.range_stretch --dives data/synth/val_camera/dive2108 data/synth/val_camera/dive2100
 
 Per dive, three numbers for a range exponent B (log d' = B log d + (1 - B) log median(d), per frame):
 - from the truth: the median over GT frames of the fit log(true depth) = a + B log(network depth);
@@ -8,7 +8,7 @@ Per dive, three numbers for a range exponent B (log d' = B log d + (1 - B) log m
   pose to the depth frame ``GAP`` later refined photometrically (reeffield.refine), leaves the
   least photometric error, summed over every third depth frame (each frame's errors relative to
   its best);
-- the worst major-class cover error of the map column of bench.cover_sources (the balanced
+- the worst major-class cover error of the map column of lab.cover_sources (the balanced
   preset's keyframes, swept, fused and voted by the map's code, network labels) at B = 1 and at the
   B from the image motion.
 Not part of bench.run: an experiment behind docs/decisions.md ("Sixth session"), printed only.

@@ -1,6 +1,6 @@
 """The synth renderer's kernel against the one of another git revision, paired in one process.
 
-    python -m bench.render_ab --against HEAD~1 [--size 1920x1080] [--frames 10]
+    python -m lab.render_ab --against HEAD~1 [--size 1920x1080] [--frames 10]
 
 On a shared, noisy machine the same kernel's time a frame varies by +-30% between processes, so a
 speed-up of a few percent cannot be seen by timing two runs one after the other. Here both kernels
@@ -28,7 +28,7 @@ import numpy as np
 import reeffield.synth.dive as dive_module
 from reeffield.synth import Dive, DiveSpec
 
-from .common import machine
+from bench.common import machine
 
 ROOT = Path(__file__).resolve().parent.parent
 

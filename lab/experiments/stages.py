@@ -1,8 +1,8 @@
 """Where the ground-truth path's cover error enters (docs/decisions.md, "Eighth session", item 2).
 
-    python -m bench.experiments.stages data/synth/val_check/dive211[345] data/synth/val_camera/dive2101
+    python -m lab.experiments.stages data/synth/val_check/dive211[345] data/synth/val_camera/dive2101
 
-Each point of the ground-truth path's cloud (bench.experiments.gtpath) inside the corridor is
+Each point of the ground-truth path's cloud (lab.experiments.gtpath) inside the corridor is
 matched to the true seabed node under it (the world's 2 cm grid). Per class with >= 5% true cover,
 the signed error (points) against gt/cover.csv of:
 

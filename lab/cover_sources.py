@@ -1,10 +1,10 @@
 """Where a map's cover error comes from: the segmentation network or the depth-pose network.
 
-    python -m bench.cover_sources                          # writes bench/results/cover_sources.md
-    python -m bench.cover_sources --dives D [D ...] --no-write
-    python -m bench.cover_sources --depth-model runs/dp/cand.onnx --no-write   # a candidate network
-    python -m bench.cover_sources --dives D [D ...] --tops 0.3,0.5,0.7,1 --no-write  # other ortho votes
-    python -m bench.cover_sources --dives D [D ...] --set depth.max_depth_factor=1.0 --no-write  # other settings
+    python -m lab.cover_sources                          # writes lab/results/cover_sources.md
+    python -m lab.cover_sources --dives D [D ...] --no-write
+    python -m lab.cover_sources --depth-model runs/dp/cand.onnx --no-write   # a candidate network
+    python -m lab.cover_sources --dives D [D ...] --tops 0.3,0.5,0.7,1 --no-write  # other ortho votes
+    python -m lab.cover_sources --dives D [D ...] --set depth.max_depth_factor=1.0 --no-write  # other settings
 
 Dives: bench.cover_bench's validation, test and check dives, those rendered here (the others are named and
 skipped), or --dives.
@@ -62,9 +62,11 @@ from reeffield.pipeline import depth_stream, inputs_for
 from reeffield.tsdf import Points
 from reeffield.video import Dive
 
-from .colmap_bench import MAJOR_PERCENT
-from .common import write_section
-from .cover_bench import SYNTH, worst_major
+from bench.colmap_bench import MAJOR_PERCENT
+from bench.common import write_section
+
+from . import RESULTS
+from bench.cover_bench import SYNTH, worst_major
 SOURCES = ("seen", "vote", "truth", "segmentation", "geometry", "map")
 SPLIT = ("net geometry at GT frames", "net depth, GT poses", "GT depth, net poses")
 CELL = 0.05  # m, the metric ortho cell
@@ -403,7 +405,7 @@ def main() -> None:
             + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
             + "\n\n" + body)
     write_section("cover_sources", "Where the cover error comes from: segmentation or geometry",
-                  "python -m bench.cover_sources", text)
+                  "python -m lab.cover_sources", text, folder=RESULTS)
 
 
 if __name__ == "__main__":

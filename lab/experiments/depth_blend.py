@@ -1,7 +1,7 @@
 """How good a depth network has to be: the cover with the network's depth error shrunk by a factor
 (docs/decisions.md, "Eleventh session").
 
-    python -m bench.experiments.depth_blend data/synth/val_camera/dive210[0-5] --alphas 1 0.5 0.25 0
+    python -m lab.experiments.depth_blend data/synth/val_camera/dive210[0-5] --alphas 1 0.5 0.25 0
 
 Each keyframe of the balanced preset (the depth-pose network's depth, swept against its neighbours
 on its own poses, as the map makes it) is given the depth of the GT frame nearest it (at most one
@@ -13,7 +13,7 @@ so alpha 1 is the network's own depth (its per-pixel error, kept where it has on
 0.5 a network whose log-depth error is half as large everywhere (the same errors, shrunk). Every cloud
 is fused on the true poses (in the network's units), so only the depth differs. Per alpha and pixel
 selection, the worst major-class corridor cover error (classes with >= 5% true cover, as
-bench.cover_sources measures it) with the shipped segment network's labels (as the map has them) and
+lab.cover_sources measures it) with the shipped segment network's labels (as the map has them) and
 with GT labels, and the blended depth's mean absolute relative error on the keyframes.
 
 Selections: "map" = the map's own (the incidence cut on the blended depth, the network frame's

@@ -2,7 +2,7 @@
 frames estimated by EM (Saerens, Latinne & Decaestecker 2002), the net's probabilities reweighted by
 target prior / training prior, then scored on the real clip's eye-labelled points.
 
-    python -m bench.experiments.label_shift runs/seg_t1/cand.onnx --source data/synth/train_camera/dive1100
+    python -m lab.experiments.label_shift runs/seg_t1/cand.onnx --source data/synth/train_camera/dive1100
 
 The training prior is the net's mean probability over the frames of the given synthetic dives (what
 it predicts where it was trained); the target prior is EM's fixed point on every ``--every``-th

@@ -1,15 +1,15 @@
 """What perfect poses or a perfect depth would buy the cover: oracles on the rendered dives.
 
-    python -m bench.depth_oracles                # writes bench/results/depth_oracles.md
-    python -m bench.depth_oracles --dives data/synth/val_camera/dive2103 --no-write
+    python -m lab.depth_oracles                # writes lab/results/depth_oracles.md
+    python -m lab.depth_oracles --dives data/synth/val_camera/dive2103 --no-write
 
-Per dive, the worst major-class corridor cover error (as bench.cover_sources measures it: 5 cm
+Per dive, the worst major-class corridor cover error (as lab.cover_sources measures it: 5 cm
 ortho grid, the balanced preset's vote, against gt/cover.csv) of clouds fused by the map's own
 Fuser from the balanced preset's keyframes, each with GT labels (the geometry's error alone) and
 with the shipped segment network's labels (as the map has them):
 
 - map: the network's depth swept against its neighbours on its own poses and fused on them
-  (bench.cover_sources' geometry and map columns);
+  (lab.cover_sources' geometry and map columns);
 - swept on true poses: the network's depth swept against neighbours placed by the true poses and
   fused on the true poses: what perfect poses would buy, the depth left as far as the sweep gets it;
 - true depth at keyframes: each keyframe's depth and pose those of the GT frame nearest it (at most
@@ -17,7 +17,7 @@ with the shipped segment network's labels (as the map has them):
   the network frame's uncertainty drop, the far-pixel rules, the final drop of uncertain points):
   what a perfect depth network would buy;
 - true depth at keyframes, every pixel: the same with only the far-pixel rules (what the GT path
-  of bench.cover_sources fuses, here on the keyframes): the map's pixel selection's own share.
+  of lab.cover_sources fuses, here on the keyframes): the map's pixel selection's own share.
 
 The true poses are brought into the network's units by the scale of the Sim(3) of its trajectory,
 so the same sweep and fusion settings apply. Also the mean absolute relative error of the swept
@@ -43,7 +43,9 @@ from reeffield.pipeline import depth_stream
 from reeffield.tsdf import Points
 from reeffield.video import Dive
 
-from .common import write_section
+from bench.common import write_section
+
+from . import RESULTS
 from .cover_sources import (Runtime, add_set_option, chosen_dives, gt_fusion_pixels, keyframe_inputs,
                             overrides_from, worst_major_error)
 
@@ -170,7 +172,7 @@ def main() -> None:
             + (f" Not rendered on this machine, so not measured: {', '.join(missing)}." if missing else "")
             + "\n\n" + "\n".join(lines))
     write_section("depth_oracles", "What perfect poses or a perfect depth would buy the cover",
-                  "python -m bench.depth_oracles", text)
+                  "python -m lab.depth_oracles", text, folder=RESULTS)
 
 
 if __name__ == "__main__":

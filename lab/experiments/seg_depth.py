@@ -3,7 +3,7 @@ branching alive coral, by depth relative to the frame's median, and the net's pr
 misreads against that on right branching pixels (docs/decisions.md, "Eighth session", item 3: on
 2115 only 1.5% at any depth, with a median probability of 0.52 against 0.94).
 
-    python -m bench.experiments.seg_depth data/synth/val_check/dive2115
+    python -m lab.experiments.seg_depth data/synth/val_check/dive2115
 """
 
 from __future__ import annotations

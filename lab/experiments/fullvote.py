@@ -2,7 +2,7 @@
 complete cloud) against gt/cover.csv (docs/decisions.md, "Eighth session", item 2: within 0.66
 points on all 23 dives, so the cell vote itself fits in issue 5's 1-point budget).
 
-    python -m bench.experiments.fullvote data/synth/val_camera/* data/synth/val_check/*
+    python -m lab.experiments.fullvote data/synth/val_camera/* data/synth/val_check/*
 
 Prints per dive the worst class of all and its error.
 """

@@ -1,8 +1,8 @@
 """Signed cover error per major class (estimate minus truth, points) of the network geometry with GT
-labels and of the map, as bench.cover_sources' "geometry" and "map" columns fuse them
+labels and of the map, as lab.cover_sources' "geometry" and "map" columns fuse them
 (docs/decisions.md, "Ninth session": 2111 massive alive -6.2 / dead +7.8 with GT labels).
 
-    python -m bench.experiments.signed data/synth/val_camera/dive21* [--depth-model FILE.onnx] [--set K=V]
+    python -m lab.experiments.signed data/synth/val_camera/dive21* [--depth-model FILE.onnx] [--set K=V]
 
 Prints one line per dive, then each (source, class)'s mean and spread over the dives.
 """

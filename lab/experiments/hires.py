@@ -1,7 +1,7 @@
 """Is the depth network's error at colony edges its input resolution? (docs/decisions.md, "Tenth
 session", item 1: no — at 640x384 it is worse overall and at the steps.)
 
-    python -m bench.experiments.hires [CHECKPOINT] [--dives data/synth/val_camera/*] [--windows 96]
+    python -m lab.experiments.hires [CHECKPOINT] [--dives data/synth/val_camera/*] [--windows 96]
 
 The checkpoint's depth (default the shipped net's torch weights) on the same windows run at
 320x192 (the training size; upsampled in log depth) and at 640x384, and merges of the two (the low
