@@ -232,9 +232,12 @@ def map_(
     seg_zoom: Annotated[Optional[float], typer.Option(rich_help_panel="Models", help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
     device: Annotated[str, typer.Option(rich_help_panel="Performance", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
+    mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Write the orthomosaic at the video's resolution (reef.mosaic.tif; default: on).")] = None,
+    mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
     force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs.")] = False,
 ) -> None:
-    """Turn a dive video into a semantic 3D point cloud (PLY), a trajectory and a run record."""
+    """Turn a dive video into a semantic 3D point cloud (PLY, LAZ), maps (GeoTIFF, orthomosaic), cover, a
+    TagLab project, a report and a run record."""
     with user_errors():
         from .config import preset as get_preset
         from .config import with_overrides
@@ -248,7 +251,7 @@ def map_(
             "depth.refine": refine, "depth.sweep_baseline_s": sweep, "segment.flip": flip, "segment.zoom": seg_zoom,
             "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
             "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
-            "device": device, "threads": threads})
+            "ortho.mosaic": mosaic, "ortho.mosaic_px": mosaic_px, "device": device, "threads": threads})
         import warnings
 
         with warnings.catch_warnings(record=True) as caught, progress_bars() as progress:

@@ -16,6 +16,7 @@ CLI_FLAGS = {
     "depth.rate_fps": "--rate", "depth.sweep_baseline_s": "--sweep", "segment.zoom": "--seg-zoom",
     "fusion.voxel": "--voxel", "scale.factor": "--scale", "scale.transect_length_m": "--transect-length",
     "scale.marker_size_m": "--markers", "ortho.cell_m": "--cell", "ortho.top_fraction": "--top-fraction",
+    "ortho.mosaic_px": "--mosaic-px",
     "threads": "--threads",
 }
 
@@ -154,8 +155,16 @@ class OrthoConfig:
     # colonies hide what lies behind them, so tall classes gain cover (bench.cover_bench: the dives
     # filmed less steeply miss more often; docs/decisions.md, "Code comments' figures")
     oblique_deg: float = 20.0
+    # the orthomosaic (reef.mosaic.tif): the keyframes' own pixels on the height model, at the
+    # video's ground sample distance unless mosaic_px (map units per pixel) is given; a side of at
+    # most mosaic_max_side pixels (TagLab's limit), the pixel grown where the map is longer
+    mosaic: bool = True
+    mosaic_px: float | None = None
+    mosaic_max_side: int = 32767
 
     def __post_init__(self):
+        _check("ortho", self, "mosaic_px", 0, low_open=True, optional=True)
+        _check("ortho", self, "mosaic_max_side", 16, 65500, integer=True)
         _check("ortho", self, "cell_m", 0, low_open=True)
         _check("ortho", self, "cell_per_depth", 0, low_open=True)
         _check("ortho", self, "top_fraction", 0, 1, low_open=True)

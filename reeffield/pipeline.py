@@ -40,10 +40,17 @@ from .errors import InputError
 from .gravity import Levelling, from_gravity, from_plane, heading, view_elevation_deg
 from .io.atomic import StagedOutputs, check_writable, output_folder, write_text_atomic
 from .io.cover_csv import write_cover
+from .io.geotiff import (NODATA, scratch_array, write_class_tiff, write_dem_tiff, write_height_tiff, write_rgb_tiff,
+                         write_rgba_tiff)
+from .io.laz import write_laz
 from .io.ply import PlyStreamWriter, ply_points
 from .io.report import ortho_panels, report_html, write_png
+from .io.taglab import project_text, taglab_dictionary, taglab_project
 from .io.trajectory import format_tum
+from .io.viewer import cloud_sample, viewer_html, viewer_payload
 from .models import create_session, resolve
+from .mosaic import (MosaicBuilder, MosaicGrid, dem_block, filled_heights, footprint_tiles, ground_sample_distance,
+                     mosaic_grid, occupied_mask)
 from .record import (FramesRecord, LevellingRecord, MemoryRecord, ModelRecord, OrthoRecord, RunRecord, ScaleRecord,
                      TelemetryRecord, VideoRecord)
 from .mvs import neighbour_offsets, swept
@@ -54,7 +61,7 @@ from .segment import Segmenter, zoom_patch
 from .telemetry import read_telemetry
 from .timing import StageTimer
 from .tsdf import TsdfVolume
-from .video import Dive, prefetch
+from .video import Dive, prefetch, recording_date
 
 log = logging.getLogger("reeffield")
 
@@ -68,7 +75,12 @@ def output_paths(out: Path) -> dict[str, Path]:
     stem = out.with_suffix("")
     return {"ply": out, "trajectory": Path(f"{stem}.trajectory.txt"), "cover": Path(f"{stem}.cover.csv"),
             "ortho": Path(f"{stem}.ortho.png"), "report": Path(f"{stem}.report.html"),
-            "markers": Path(f"{stem}.markers.json"), "run": Path(f"{stem}.run.json")}
+            "markers": Path(f"{stem}.markers.json"), "run": Path(f"{stem}.run.json"),
+            # where reef scientists take a map next: Potree/PDAL/QGIS (LAZ), QGIS/GDAL/TagLab (GeoTIFF)
+            "laz": Path(f"{stem}.laz"), "class_tif": Path(f"{stem}.class.tif"), "dem_tif": Path(f"{stem}.dem.tif"),
+            "ortho_tif": Path(f"{stem}.ortho.tif"), "mosaic_tif": Path(f"{stem}.mosaic.tif"),
+            "mosaic_dem_tif": Path(f"{stem}.mosaic-dem.tif"), "taglab": Path(f"{stem}.taglab.json"),
+            "taglab_dictionary": Path(f"{stem}.taglab-dictionary.json")}
 
 
 def load_camera(spec: str, width: int, height: int, warnings_: list[str] | None = None) -> Camera:
@@ -127,12 +139,13 @@ def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Pro
     inputs = open_inputs(cfg, videos)
     tracked = track_and_fuse(cfg, inputs, paths["ply"], progress)
     try:
-        placed = place(cfg, inputs, tracked, paths["trajectory"])
+        placed = place(cfg, inputs, tracked, paths["trajectory"], paths["laz"])
     except BaseException:
         tracked.writer.abort()
         raise
     ortho = ortho_and_cover(cfg, inputs, tracked, placed, paths)
-    return write_record(cfg, inputs, tracked, placed, ortho, paths)
+    mosaic = make_mosaic(cfg, inputs, tracked, placed, ortho, paths, progress) if cfg.ortho.mosaic else None
+    return write_record(cfg, inputs, tracked, placed, ortho, paths, mosaic)
 
 
 @dataclass
@@ -339,6 +352,8 @@ class Placed:
     scale_source: str | None
     metric: bool
     points: int
+    times: np.ndarray  # (n,) video seconds of the frames with a pose
+    poses: np.ndarray  # (n, 4, 4) T_world_cam in the levelled, scaled map frame
 
     @property
     def R(self) -> np.ndarray:
@@ -349,9 +364,10 @@ class Placed:
         return "metres" if self.metric else "model units"
 
 
-def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path) -> Placed:
+def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path, laz_path: Path | None = None) -> Placed:
     """Stage 3: level along gravity (or the dominant plane), scale (markers, transect, factor),
-    then write the cloud (closing stage 2's writer) and the trajectory in that frame."""
+    then write the cloud (closing stage 2's writer; also as LAZ at ``laz_path``) and the trajectory
+    in that frame."""
     timer, writer, samples = inp.timer, tracked.writer, tracked.samples
     poses = np.stack([T for _, T in tracked.trajectory])
     times = np.array([t for t, _ in tracked.trajectory])
@@ -360,6 +376,11 @@ def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path) 
         log.info("levelled by %s", level.source)
         R = level.R
         elevation = float(np.median(view_elevation_deg(poses, R)))
+        if not (inp.dp_info.depth_units == "metres" or cfg.scale.marker_size_m or cfg.scale.transect_length_m
+                or cfg.scale.factor):
+            inp.warnings.append("the map has no metric scale (the depth network gives relative depth): lengths and "
+                                "areas are in model units; give --markers SIZE, --transect-length M or --scale F "
+                                "for metres (percent cover does not depend on it)")
         if elevation > -cfg.ortho.oblique_deg:
             inp.warnings.append(f"the camera looked {-elevation:.0f}° below the horizon (median): cover from such "
                                 f"oblique views over-counts tall colonies; film at least {cfg.ortho.oblique_deg:.0f}° "
@@ -380,7 +401,9 @@ def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path) 
         poses_out[:, :3, :3] = R @ poses[:, :3, :3]
         poses_out[:, :3, 3] = scale * poses[:, :3, 3] @ R.T
         write_text_atomic(trajectory_path, format_tum(times, poses_out))
-    return Placed(level, elevation, scale, scale_source, metric, kept)
+        if laz_path is not None:
+            write_laz(laz_path, writer.path, inp.classes, metric, __version__)
+    return Placed(level, elevation, scale, scale_source, metric, kept, times, poses_out)
 
 
 @dataclass
@@ -403,25 +426,101 @@ def ortho_and_cover(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Place
         write_cover(paths["cover"], rows, placed.metric)
         panels = ortho_panels(grid, inp.classes, placed.units)
         write_png(paths["ortho"], panels)
+        write_class_tiff(paths["class_tif"], grid, inp.classes, placed.metric)
+        write_dem_tiff(paths["dem_tif"], grid, placed.metric)
+        write_rgb_tiff(paths["ortho_tif"], grid, placed.metric)
     return Ortho(cell, grid, holes, rows, panels)
 
 
-def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, paths) -> RunRecord:
+def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, paths,
+                progress: Progress) -> MosaicGrid:
+    """Stage 4b: the orthomosaic (reeffield.mosaic) — a second pass over the video's keyframes,
+    each rectified at full size and projected onto the DEM; written as an RGBA GeoTIFF
+    (``mosaic_tif``) and the DEM at the same pixels (``mosaic_dem_tif``, for TagLab)."""
+    dive, grid = inp.dive, ortho.grid
+    with inp.timer("mosaic"):
+        adapter = FrameAdapter(inp.camera, (dive.width, dive.height))
+        K = adapter.camera.K
+        px = cfg.ortho.mosaic_px or ground_sample_distance(np.asarray(tracked.depths_seen) * placed.scale, K[0, 0])
+        mg = mosaic_grid(grid, px, cfg.ortho.mosaic_max_side)
+        pose_at = dict(zip(placed.times.tolist(), placed.poses))
+        dem = filled_heights(grid)
+        keys = [t for n, t in enumerate(sorted(pose_at)) if n % cfg.segment.every == 0]
+        tiles = {t: footprint_tiles(mg, dem, grid, K, pose_at[t], (dive.width, dive.height)) for t in keys}
+        last_use: dict = {}
+        for k, t in enumerate(keys):
+            for tile in tiles[t]:
+                last_use[tile] = k
+        log.info("mosaic: %dx%d pixels of %.3g %s from %d keyframes", mg.shape[1], mg.shape[0], mg.px, placed.units,
+                 len(keys))
+        wanted = set(keys)
+        with scratch_array(paths["mosaic_tif"], (*mg.shape, 4), np.uint8) as rgba:
+            builder = MosaicBuilder(mg, grid, rgba, last_use)
+            k = 0
+            for f in dive.frames(inp.step):
+                if f.t not in wanted:
+                    continue
+                builder.add(k, adapter(f.rgb), K, pose_at[f.t], tiles[f.t])
+                k += 1
+                progress("mosaic", k, len(keys))
+            builder.close()
+            write_rgba_tiff(paths["mosaic_tif"], rgba, (mg.origin, mg.px), placed.metric,
+                            "orthomosaic: the keyframes' pixels on the DEM")
+        with scratch_array(paths["mosaic_dem_tif"], mg.shape, np.float32) as height:
+            for r0 in range(0, mg.shape[0], 1024):
+                r1 = min(mg.shape[0], r0 + 1024)
+                block = dem_block(dem, grid, mg, r0, r1)
+                block[~occupied_mask(grid, mg, r0, 0, r1 - r0, mg.shape[1])] = NODATA
+                height[mg.shape[0] - r1:mg.shape[0] - r0] = block[::-1]
+            write_height_tiff(paths["mosaic_dem_tif"], height, (mg.origin, mg.px), placed.metric)
+    return mg
+
+
+def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, ortho: Ortho, paths,
+                 mosaic: MosaicGrid | None = None) -> RunRecord:
     """Stage 5: the markers' positions (with --markers), the run record and the report; returns the
     record."""
     if inp.markers is not None:
         centres = {int(i): (placed.scale * placed.R @ c).tolist() for i, c in tracked.observations.centres().items()}
         write_text_atomic(paths["markers"], json.dumps({"units": placed.units, "markers": centres,
                                                         "detections": len(tracked.observations)}, indent=2))
+    name, date, _ = dive_label(inp.dive)
+    finals = paths.finals
+    # TagLab: the mosaic and its DEM where there is one (a map's channels must have one size)
+    if mosaic is not None:
+        rgb_dem, shape, px = (finals["mosaic_tif"], finals["mosaic_dem_tif"]), mosaic.shape, mosaic.px
+    else:
+        rgb_dem, shape, px = (finals["ortho_tif"], finals["dem_tif"]), ortho.grid.shape, ortho.cell
+    write_text_atomic(paths["taglab"], project_text(taglab_project(
+        name, date, *rgb_dem, shape, px, placed.metric, inp.classes)))
+    write_text_atomic(paths["taglab_dictionary"], json.dumps(taglab_dictionary(inp.classes), indent=1) + "\n")
     inp.warnings.extend(_late_warnings(inp, tracked))
     record = run_record(cfg, inp, tracked, placed, ortho)
     write_text_atomic(paths["run"], json.dumps(record.to_dict(), indent=2) + "\n")
     area_units = "m²" if placed.metric else "model units²"
     ok, png = cv2.imencode(".png", cv2.cvtColor(ortho.panels, cv2.COLOR_RGB2BGR))
+    view = viewer_html(viewer_payload(cloud_sample(paths["ply"]), inp.classes, placed.units))
     write_text_atomic(paths["report"], report_html(png.tobytes(), ortho.rows, inp.classes,
                                                    report_facts(cfg, inp, tracked, placed, ortho, record),
-                                                   inp.warnings, area_units))
+                                                   inp.warnings, area_units, report_heading(inp, placed), view))
     return record
+
+
+def dive_label(dive: Dive) -> tuple[str, str, str]:
+    """(name, date YYYY-MM-DD, where the date came from) of a dive: its first chapter's name, and
+    the recording's date (:func:`reeffield.video.recording_date`)."""
+    first = dive.chapters[0].path
+    date, source = recording_date(first)
+    return first.stem, date, source
+
+
+def report_heading(inp: Inputs, placed: Placed) -> dict:
+    """What the top of the report says the map is: the dive, its date, the models, the units."""
+    name, date, source = dive_label(inp.dive)
+    return {"dive": name, "date": f"{date} ({source})" if date else "unknown",
+            "segmentation": f"{inp.seg_info.name} ({inp.seg_info.domain} footage)",
+            "depth-pose": f"{inp.dp_info.name} ({inp.dp_info.domain} footage)",
+            "units": placed.units + ("" if placed.metric else ": areas and lengths are relative, not m² or m")}
 
 
 def _late_warnings(inp: Inputs, tracked: Tracked) -> list[str]:

@@ -16,9 +16,11 @@ from dataclasses import dataclass, field
 @dataclass(frozen=True)
 class VideoRecord:
     """The dive's video: size, nominal frame rate, the mapped window (seconds from the start of the
-    first chapter; ``end_s`` None: to the end) and the decoder. ``frames_decoded``: frames handed to
-    the map (every ``frame_step``-th of the window, converted to RGB); ``frames_passed``: frames
-    passed over without being converted (the ones between); their sum is the frames read."""
+    first chapter; ``end_s`` None: to the end) and the decoder. ``frames_mapped``: frames handed to
+    the map (every ``frame_step``-th of the window, converted to RGB); ``frames_skipped``: frames
+    decoded (or, by OpenCV, grabbed) and passed over without conversion. Frames nothing refers to
+    are not decoded at all by PyAV and are in neither count, so the two need not add up to the
+    window's frames, and ``frames_skipped`` may well exceed ``frames_mapped``."""
 
     width: int
     height: int
@@ -27,8 +29,8 @@ class VideoRecord:
     start_s: float
     end_s: float | None
     decoder: str | None
-    frames_decoded: int | None
-    frames_passed: int | None
+    frames_mapped: int | None
+    frames_skipped: int | None
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ class StageTimer:
     seconds: dict = field(default_factory=lambda: {k: 0.0 for k in
                                                    ("decode", "depth_pose", "depth_sweep", "segmentation", "fusion",
                                                     "scale", "levelling",
-                                                    "writing", "ortho")})
+                                                    "writing", "ortho", "mosaic")})
 
     @contextmanager
     def __call__(self, stage: str):

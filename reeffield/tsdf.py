@@ -478,6 +478,14 @@ def _extract(slots, block_xyz, keys, vals, tsdf, count, aweight, rgb, label, con
                 if (f0 > 0) == (f1 > 0) or abs(f1) >= 1.0:
                     continue
                 a = f0 / (f0 - f1)
+                # attributes from the voxel nearer the surface (the other if it has none); a
+                # crossing that no frame saw near its surface has no colour and no class: it is
+                # no point of the map (it showed as black, class 0 "unlabeled")
+                src_s, src_i = (s, i) if a < 0.5 else (s2, j)
+                if aweight[src_s, src_i] == 0:
+                    src_s, src_i = (s2, j) if a < 0.5 else (s, i)
+                    if aweight[src_s, src_i] == 0:
+                        continue
                 if n == cap:
                     cap *= 2
                     xyz2 = np.empty((cap, 3), np.float32)
@@ -494,10 +502,6 @@ def _extract(slots, block_xyz, keys, vals, tsdf, count, aweight, rgb, label, con
                 xyz[n, 0] = ((bx * B + ix + 0.5) + a * (jx - ix)) * voxel
                 xyz[n, 1] = ((by * B + iy + 0.5) + a * (jy - iy)) * voxel
                 xyz[n, 2] = ((bz * B + iz + 0.5) + a * (jz - iz)) * voxel
-                # attributes from the voxel nearer the surface (the other if it has none)
-                src_s, src_i = (s, i) if a < 0.5 else (s2, j)
-                if aweight[src_s, src_i] == 0:
-                    src_s, src_i = (s2, j) if a < 0.5 else (s, i)
                 for c in range(3):
                     col[n, c] = rgb[src_s, src_i, c]
                 lab[n] = label[src_s, src_i]

@@ -126,6 +126,30 @@ def parse_time(text: str | float | None) -> float | None:
     return seconds
 
 
+def recording_date(path: str | Path) -> tuple[str, str]:
+    """(YYYY-MM-DD, where it came from) of a recording: the container's creation time (a GoPro
+    writes its clock there), else the file's modification time. Camera clocks are often unset or
+    in local time: the date is a label for the map, not a measurement."""
+    import datetime as dt
+
+    stamp = None
+    if av is not None:
+        try:
+            with av.open(str(path)) as c:
+                stamp = c.metadata.get("creation_time")
+        except (av.FFmpegError, OSError, ValueError):
+            stamp = None
+    m = re.match(r"(\d{4})-(\d{2})-(\d{2})", stamp or "")
+    # 1904/1970: MP4's and Unix's epochs, what an unset clock writes
+    if m and m.group(1) not in ("1904", "1970"):
+        return m.group(0), "the video's creation time"
+    try:
+        mtime = os.stat(path).st_mtime
+    except OSError:
+        return "", "unknown"
+    return dt.datetime.fromtimestamp(mtime).date().isoformat(), "the file's modification time"
+
+
 @dataclass(frozen=True)
 class Frame:
     """One decoded frame: index in the whole dive, time in seconds from the dive's start, RGB."""

@@ -29,7 +29,9 @@ from reeffield.cli import app
 from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
 
 runner = CliRunner()
-OUTPUTS = ("reef.ply", "reef.trajectory.txt", "reef.cover.csv", "reef.ortho.png", "reef.report.html", "reef.run.json")
+OUTPUTS = ("reef.ply", "reef.trajectory.txt", "reef.cover.csv", "reef.ortho.png", "reef.report.html", "reef.run.json",
+           "reef.laz", "reef.class.tif", "reef.dem.tif", "reef.ortho.tif", "reef.mosaic.tif", "reef.mosaic-dem.tif",
+           "reef.taglab.json", "reef.taglab-dictionary.json")
 
 
 @pytest.fixture(scope="module")
@@ -388,7 +390,7 @@ def test_a_killed_map_leaves_the_previous_or_the_new_result(kit, previous, tmp_p
         proc.kill()
         proc.wait()
         interrupted += any(p.name.startswith(".") for p in out.iterdir())  # it died mid-run
-        with StagedOutputs({r: out / n for r, n in zip(range(6), OUTPUTS)}):
+        with StagedOutputs({r: out / n for r, n in enumerate(OUTPUTS)}):
             pass
         names = _left(out)
         assert names == set(OUTPUTS), names

@@ -68,6 +68,6 @@ def test_a_run_record_reads_back_from_its_json():
     text = json.dumps(record.to_dict(), indent=2)
     back = RunRecord.from_dict(json.loads(text))
     assert json.dumps(back.to_dict(), indent=2) == text
-    assert back.video.frames_decoded == 60 and back.models["segment"].domain == "synthetic"
+    assert back.video.frames_mapped == 60 and back.models["segment"].domain == "synthetic"
     # a field this version does not know (a newer writer's) is ignored, not an error
     assert RunRecord.from_dict({**json.loads(text), "new_field": 1}).points == 1234

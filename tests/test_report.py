@@ -65,10 +65,47 @@ def test_report_renders_in_headless_chromium(mapped, tmp_path):
     shot = tmp_path / "shot.png"
     subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                     "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                    f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}", "--window-size=1300,1600",
+                    f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}", "--window-size=1300,2600",
                     (mapped / "reef.report.html").as_uri()], check=True, capture_output=True, timeout=120)
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[0] >= 1000
-    # not a blank page: the charts and maps put colour on it
+    # not a blank page: the charts and maps (below the 3D view) put colour on it
     colourful = (img.max(axis=2).astype(int) - img.min(axis=2)) > 40
     assert colourful.mean() > 0.01
+
+
+def _chromium(args: list[str], tmp_path, timeout=120) -> subprocess.CompletedProcess:
+    return subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                           f"--user-data-dir={tmp_path / 'profile'}", *args], check=True, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")
+def test_the_3d_view_draws_the_cloud_in_headless_chromium(mapped, tmp_path):
+    """The report's WebGL view draws its points (the page says how many it drew) and the canvas
+    is not blank: inside the dark canvas, points of other colours."""
+    import cv2
+
+    report = (mapped / "reef.report.html").as_uri()
+    dom = _chromium(["--virtual-time-budget=5000", "--dump-dom", report], tmp_path).stdout
+    drawn = re.search(r'id="view3d" data-drawn="(\d+)"', dom)
+    assert drawn and int(drawn.group(1)) > 100, dom[:500]
+    shot = tmp_path / "view.png"
+    _chromium([f"--screenshot={shot}", "--window-size=1300,1000", report], tmp_path)
+    img = cv2.imread(str(shot))[:, :, ::-1].astype(int)
+    canvas = np.abs(img - np.array([16, 32, 42])).sum(2) < 12  # the view's background colour
+    ys, xs = np.nonzero(canvas)
+    assert len(ys) > 10_000, "no 3D view on the first screen"
+    box = img[ys.min():ys.max(), xs.min():xs.max()]
+    points = np.abs(box - np.array([16, 32, 42])).sum(2) > 60
+    assert points.mean() > 0.02, points.mean()
+
+
+def test_the_report_names_the_dive_its_date_models_and_units(mapped):
+    html = (mapped / "reef.report.html").read_text()
+    assert "<title>reeffield report: clip" in html
+    assert re.search(r"<th>date</th><td>\d{4}-\d{2}-\d{2} \(", html)
+    assert "<th>segmentation</th>" in html and "<th>depth-pose</th>" in html
+    # a map in model units says so in its warnings, not "none"
+    assert "no metric scale" in html and "<li>none</li>" not in html

@@ -38,6 +38,19 @@ def test_every_frame_contributes(mapped):
     assert not [w for w in run["warnings"] if "frames got a pose" in w]
 
 
+def test_every_point_has_a_class_the_header_names(mapped):
+    """A TSDF crossing that no frame saw near its surface has no colour or class: it is not a point
+    (it used to be written as black class 0, named nowhere; issue 38)."""
+    import numpy as np
+
+    from reeffield.io.ply import read_ply
+
+    v, info = read_ply(mapped / "reef.ply")
+    named = {c["id"] for c in info["classes"]}
+    assert len(v) and set(np.unique(v["scalar_class"]).tolist()) <= named and 0 not in named
+    assert v["scalar_confidence"].min() > 0
+
+
 def test_cloud_on_the_true_seabed(mapped):
     r = runner.invoke(app, ["eval", "--gt", str(mapped / "dive"), "--map", str(mapped / "reef.ply"), "--json",
                             str(mapped / "eval.json")])

@@ -1,8 +1,9 @@
 """What a scientist looks at on the boat: the ortho map picture and a one-file HTML report.
 
 reef.ortho.png — three panels of the gravity-aligned map: colour, class (with a legend), height.
-reef.report.html — self-contained (images inlined as base64, chart as inline SVG): maps, the cover
-chart by class and by group, run facts and warnings. No scripts, no network.
+reef.report.html — self-contained (images inlined as base64, charts as inline SVG, the 3D view's
+points and script inline): what the map is (dive, date, models, units), a 3D view, the cover chart
+by class and by group, the maps, run facts and warnings. Nothing is fetched from the network.
 """
 
 from __future__ import annotations
@@ -47,6 +48,22 @@ def _legend(ids, table: ClassTable, width: int) -> np.ndarray:
     return img
 
 
+def _colour_bar(lo: float, hi: float, units: str, width: int) -> np.ndarray:
+    """The height panel's scale: the colour ramp from ``lo`` to ``hi`` with five labelled ticks."""
+    bar_w, left = min(600, width - 40), 20
+    img = np.full((44, width, 3), 255, np.uint8)
+    ramp = cv2.applyColorMap(np.linspace(0, 255, bar_w).astype(np.uint8)[None], cv2.COLORMAP_VIRIDIS)[0, :, ::-1]
+    img[6:20, left:left + bar_w] = ramp[None]
+    cv2.rectangle(img, (left, 6), (left + bar_w - 1, 19), (0, 0, 0), 1)
+    for k in range(5):
+        x = left + int(round(k * (bar_w - 1) / 4))
+        cv2.line(img, (x, 20), (x, 24), (0, 0, 0), 1)
+        text = f"{lo + (hi - lo) * k / 4:.2f}"
+        cv2.putText(img, text, (max(0, x - 14), 37), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, units, (left + bar_w + 10, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
 def ortho_panels(grid: OrthoGrid, table: ClassTable, units: str) -> np.ndarray:
     """RGB, class and height panels stacked vertically, north (+y) up, as an RGB image."""
     occ = grid.occupied
@@ -71,7 +88,7 @@ def ortho_panels(grid: OrthoGrid, table: ClassTable, units: str) -> np.ndarray:
     span = f"{grid.shape[1] * grid.cell:.2f} x {grid.shape[0] * grid.cell:.2f} {units}, cell {grid.cell:.3g}"
     out = [_label(panels[0], f"ortho colour ({span}); +y up"), _label(panels[1], "benthic class"),
            _legend(sorted(set(np.unique(grid.label[occ]).tolist())), table, W),
-           _label(panels[2], f"height: {lo:.2f} (dark) to {hi:.2f} (yellow) {units}")]
+           _label(panels[2], f"height (+z up, {units}; 2nd-98th percentile)"), _colour_bar(lo, hi, units, W)]
     return np.concatenate(out, 0)
 
 
@@ -110,7 +127,9 @@ GROUP_COLORS = {"hard coral alive": "#ec9615", "bleached coral": "#f5ecd9", "dea
 
 
 def report_html(ortho_png: bytes, rows: list[CoverRow], table: ClassTable, facts: dict, warnings: list[str],
-                area_units: str) -> str:
+                area_units: str, heading: dict | None = None, view3d: str = "") -> str:
+    """The one-file report. ``heading``: what the top of the page says the map is (dive, date, models,
+    units: a name -> text dict); ``view3d``: the 3D view's HTML (:func:`reeffield.io.viewer.viewer_html`)."""
     img = base64.b64encode(ortho_png).decode("ascii")
     by_class = sorted(rows, key=lambda r: -r.percent)
     chart = _bar_svg([(r.name, r.percent, table.by_id(r.id).hex) for r in by_class])
@@ -120,22 +139,35 @@ def report_html(ortho_png: bytes, rows: list[CoverRow], table: ClassTable, facts
                          f"<td>{r.cells}</td><td>{r.area:.3f}</td><td>{r.percent:.2f}</td></tr>" for r in by_class)
     fact_rows = "".join(f"<tr><th>{_text(k)}</th><td>{_text(v)}</td></tr>" for k, v in facts.items())
     warn = "".join(f"<li>{_text(w)}</li>" for w in warnings) or "<li>none</li>"
+    heading = heading or {}
+    title = " — ".join(_text(heading[k]) for k in ("dive", "date") if heading.get(k))
+    sub = "".join(f"<tr><th>{_text(k)}</th><td>{_text(v)}</td></tr>" for k, v in heading.items())
+    view = f"<h2>3D view</h2>{view3d}" if view3d else ""
+    n_warn = f' <a href="#warnings">({len(warnings)} warning{"s" if len(warnings) != 1 else ""})</a>' if warnings else ""
     return f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>reeffield report</title>
+<html lang="en"><head><meta charset="utf-8"><title>reeffield report{": " + title if title else ""}</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 1300px; }}
 h1 {{ font-size: 1.5em; }} h2 {{ font-size: 1.15em; margin-top: 1.6em; }}
 table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 3px 8px; text-align: left; }}
 .warn li {{ color: #8a5a00; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 .cols {{ display: flex; gap: 2em; flex-wrap: wrap; }}
+table.head th {{ background: #f3f6f8; }} .v3bar, .v3classes {{ margin: .4em 0; font-size: .9em; }}
+.v3c {{ display: inline-block; margin-right: 1em; }} .v3c span {{ display: inline-block; width: .9em; height: .9em;
+  border: 1px solid #333; margin: 0 .3em; vertical-align: middle; }} .v3help {{ font-size: .85em; color: #555; }}
 </style></head><body>
-<h1>Benthic map and cover</h1>
+<h1>Benthic map and cover{": " + title if title else ""}</h1>
+<table class="head">{sub}</table>{n_warn}
+{view}
 <div class="cols"><div><h2>Cover by class</h2>{chart}</div><div><h2>Cover by group</h2>{gchart}</div></div>
 <h2>Ortho map</h2><img alt="ortho map: colour, class, height" src="data:image/png;base64,{img}">
 <h2>Cover table</h2>
+<p class="v3help">Cover of the whole mapped area: every occupied ortho cell, each cell's class by its points' vote
+(reef.cover.csv). A fixed corridor's cover, such as a synthetic dive's gt/cover.csv, covers another area:
+compare the two with <code>reeffield eval</code>, which crops the map to the corridor first.</p>
 <table><tr><th>id</th><th>class</th><th>group</th><th>cells</th><th>area ({html.escape(area_units)})</th><th>%</th></tr>
 {table_rows}</table>
 <h2>Run</h2><table>{fact_rows}</table>
-<h2>Warnings</h2><ul class="warn">{warn}</ul>
+<h2 id="warnings">Warnings</h2><ul class="warn">{warn}</ul>
 </body></html>
 """
