@@ -106,7 +106,7 @@ def main(argv=None) -> None:
         name = "synthetic 1280x720, 12 s" if video.parent == synth else video.name
         out_with, out_without = args.work / (video.stem + "_with"), args.work / (video.stem + "_without")
         wall_without, _ = _map(video, out_without, ["--no-mosaic"])
-        wall_with, run = _map(video, out_with, [])
+        wall_with, run = _map(video, out_with, ["--mosaic"])
         s = single_view_sharpness(out_with, video)
         size = (out_with / "reef.mosaic.tif").stat().st_size / 1e6
         lines.append(f"| {name} | {s['shape'][1]}x{s['shape'][0]} | {s['px']:.4g} {run['units']} | "

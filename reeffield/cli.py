@@ -232,7 +232,7 @@ def map_(
     seg_zoom: Annotated[Optional[float], typer.Option(rich_help_panel="Models", help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
     device: Annotated[str, typer.Option(rich_help_panel="Performance", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
-    mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Write the orthomosaic at the video's resolution (reef.mosaic.tif; default: on).")] = None,
+    mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Also write the orthomosaic at the video's resolution (reef.mosaic.tif, for TagLab; a second pass over the video).")] = None,
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
     force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs.")] = False,
 ) -> None:
@@ -266,12 +266,32 @@ def map_(
         for kind, m in r.models.items():
             console.print(f"{kind} model: {Path(m.path).stem} ({m.domain} footage) — {_clip(m.trained_on, 110)}",
                           highlight=False)
-        top = sorted(r.cover, key=lambda c: -c["percent"])[:6]
-        if top:
-            console.print("cover: " + ", ".join(f"{c['name']} {c['percent']:.1f}%" for c in top if c["percent"] > 0),
-                          highlight=False)
+        _print_cover(r)
         for w in r.warnings:
             console.print(f"[yellow]warning:[/] {escape(printable(w))}", highlight=False)
+
+
+def _print_cover(record) -> None:
+    """The cover of a finished map as a table on the terminal: each class over 0.5%, by group."""
+    from rich.table import Table
+
+    rows = sorted((c for c in record.cover if c["percent"] > 0), key=lambda c: -c["percent"])
+    if not rows:
+        return
+    area = "area m²" if record.units == "metres" else "area (model units²)"
+    table = Table(title="cover of the mapped area", title_justify="left", show_edge=False, pad_edge=False)
+    for name, justify in (("class", "left"), ("group", "left"), ("%", "right"), (area, "right")):
+        table.add_column(name, justify=justify)
+    shown = [c for c in rows if c["percent"] >= 0.5]
+    for c in shown:
+        table.add_row(escape(c["name"]), escape(c["group"]), f"{c['percent']:.1f}", f"{c['area']:.3g}")
+    rest = len(rows) - len(shown)
+    if rest:
+        table.add_row(f"{rest} more under 0.5%", "", f"{sum(c['percent'] for c in rows[len(shown):]):.1f}", "")
+    console.print(table)
+    groups = ", ".join(f"{g} {p:.1f}%" for g, p in sorted(record.cover_groups.items(), key=lambda kv: -kv[1]) if p > 0)
+    if groups:
+        console.print(f"by group: {groups}", highlight=False)
 
 
 @app.command("cover")

@@ -157,14 +157,20 @@ class OrthoConfig:
     oblique_deg: float = 20.0
     # the orthomosaic (reef.mosaic.tif): the keyframes' own pixels on the height model, at the
     # video's ground sample distance unless mosaic_px (map units per pixel) is given; a side of at
-    # most mosaic_max_side pixels (TagLab's limit), the pixel grown where the map is longer
-    mosaic: bool = True
+    # most mosaic_max_side pixels (TagLab's limit), the pixel grown where the map is longer. Off by
+    # default: its second pass over the video costs a third or more of the map's time
+    # (bench.mosaic_bench), and the presets keep the map within the dive's own length
+    # one keyframe every mosaic_every_s seconds of video: at survey speed the views then still
+    # overlap several times, and the steep view weighting makes the nearest few decide each pixel
+    mosaic: bool = False
     mosaic_px: float | None = None
     mosaic_max_side: int = 32767
+    mosaic_every_s: float = 0.5
 
     def __post_init__(self):
         _check("ortho", self, "mosaic_px", 0, low_open=True, optional=True)
         _check("ortho", self, "mosaic_max_side", 16, 65500, integer=True)
+        _check("ortho", self, "mosaic_every_s", 0, 60, low_open=True)
         _check("ortho", self, "cell_m", 0, low_open=True)
         _check("ortho", self, "cell_per_depth", 0, low_open=True)
         _check("ortho", self, "top_fraction", 0, 1, low_open=True)

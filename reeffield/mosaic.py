@@ -130,33 +130,34 @@ def _splat(acc, wsum, r0, c0, mx0, my0, px, dem, dx0, dy0, cell, image, K, R_cw,
 
 def footprint_tiles(mg: MosaicGrid, dem: np.ndarray, grid, K: np.ndarray, T_world_cam: np.ndarray,
                     size: tuple[int, int]) -> list[tuple[int, int]]:
-    """The tiles (tile row, tile col) a keyframe may see: its image corners cast onto the DEM's
-    height range, their bounding box in tiles."""
+    """The tiles (tile row, tile col) a keyframe may see: each tile's box (its extent, from the
+    DEM's lowest to highest height) projected into the image must meet it. Conservative: a box
+    partly behind the camera counts as seen."""
     W, H = size
-    R, C = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    zlo, zhi = float(dem.min()), float(dem.max())
-    Kinv = np.linalg.inv(K)
-    xs, ys = [], []
-    for u, v in ((0, 0), (W - 1, 0), (0, H - 1), (W - 1, H - 1), (W / 2, H / 2)):
-        ray = R @ (Kinv @ np.array([u, v, 1.0]))
-        for z in (zlo, zhi):
-            if ray[2] < -1e-6 and C[2] > z:
-                s = (z - C[2]) / ray[2]
-                xs.append(C[0] + s * ray[0])
-                ys.append(C[1] + s * ray[1])
-            else:  # a corner ray above the horizon: the view reaches the mosaic's edge that way
-                xs.append(C[0] + np.sign(ray[0]) * 1e9)
-                ys.append(C[1] + np.sign(ray[1]) * 1e9)
-    x0, y0 = mg.origin
     rows, cols = mg.shape
     nty, ntx = (rows + TILE - 1) // TILE, (cols + TILE - 1) // TILE
-    c_lo = int(np.clip(np.floor((min(xs) - x0) / mg.px / TILE), 0, ntx - 1))
-    c_hi = int(np.clip(np.floor((max(xs) - x0) / mg.px / TILE), 0, ntx - 1))
-    r_lo = int(np.clip(np.floor((min(ys) - y0) / mg.px / TILE), 0, nty - 1))
-    r_hi = int(np.clip(np.floor((max(ys) - y0) / mg.px / TILE), 0, nty - 1))
-    if max(xs) < x0 or min(xs) > x0 + cols * mg.px or max(ys) < y0 or min(ys) > y0 + rows * mg.px:
-        return []
-    return [(r, c) for r in range(r_lo, r_hi + 1) for c in range(c_lo, c_hi + 1)]
+    r, c = np.meshgrid(np.arange(nty), np.arange(ntx), indexing="ij")
+    r, c = r.ravel(), c.ravel()
+    span = TILE * mg.px
+    corners = []
+    for dy in (0.0, 1.0):
+        for dx in (0.0, 1.0):
+            for z in (float(np.min(dem)), float(np.max(dem))):
+                x = mg.origin[0] + (c + dx) * span
+                y = mg.origin[1] + (r + dy) * span
+                corners.append(np.stack([x, y, np.full_like(x, z)], -1))
+    pts = np.stack(corners, 1)  # (tiles, 8, 3)
+    R_cw = T_world_cam[:3, :3].T
+    pc = (pts - T_world_cam[:3, 3]) @ R_cw.T
+    behind = (pc[..., 2] <= 1e-6).any(1)
+    z = np.maximum(pc[..., 2], 1e-6)
+    u = K[0, 0] * pc[..., 0] / z + K[0, 2]
+    v = K[1, 1] * pc[..., 1] / z + K[1, 2]
+    inside = (u.max(1) >= 0) & (u.min(1) <= W - 1) & (v.max(1) >= 0) & (v.min(1) <= H - 1)
+    # a box wholly behind the camera is not seen; one across the image plane may be
+    in_front = (pc[..., 2] > 1e-6).any(1)
+    keep = np.where(behind, in_front, inside)
+    return [(int(a), int(b)) for a, b in zip(r[keep], c[keep])]
 
 
 class MosaicBuilder:

@@ -445,7 +445,11 @@ def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, o
         mg = mosaic_grid(grid, px, cfg.ortho.mosaic_max_side)
         pose_at = dict(zip(placed.times.tolist(), placed.poses))
         dem = filled_heights(grid)
-        keys = [t for n, t in enumerate(sorted(pose_at)) if n % cfg.segment.every == 0]
+        # every k-th depth-pose frame: a subset of the frames with a pose, decoded again on their grid
+        every = max(1, int(round(cfg.ortho.mosaic_every_s * dive.fps / inp.step)))
+        decoded = dive.frames(inp.step * every)
+        first = min(pose_at) if pose_at else 0.0
+        keys = [t for t in sorted(pose_at) if int(round((t - first) * dive.fps / inp.step)) % every == 0]
         tiles = {t: footprint_tiles(mg, dem, grid, K, pose_at[t], (dive.width, dive.height)) for t in keys}
         last_use: dict = {}
         for k, t in enumerate(keys):
@@ -457,7 +461,7 @@ def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, o
         with scratch_array(paths["mosaic_tif"], (*mg.shape, 4), np.uint8) as rgba:
             builder = MosaicBuilder(mg, grid, rgba, last_use)
             k = 0
-            for f in dive.frames(inp.step):
+            for f in decoded:
                 if f.t not in wanted:
                     continue
                 builder.add(k, adapter(f.rgb), K, pose_at[f.t], tiles[f.t])

@@ -132,7 +132,7 @@ class RunRecord:
     telemetry: TelemetryRecord
     ortho: OrthoRecord
     cover: list  # one dict per class (reeffield.cover.CoverRow's fields)
-    cover_groups: list
+    cover_groups: dict  # group -> percent
     frames: FramesRecord
     points: int
     timings_s: dict

@@ -30,7 +30,7 @@ from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
 
 runner = CliRunner()
 OUTPUTS = ("reef.ply", "reef.trajectory.txt", "reef.cover.csv", "reef.ortho.png", "reef.report.html", "reef.run.json",
-           "reef.laz", "reef.class.tif", "reef.dem.tif", "reef.ortho.tif", "reef.mosaic.tif", "reef.mosaic-dem.tif",
+           "reef.laz", "reef.class.tif", "reef.dem.tif", "reef.ortho.tif",
            "reef.taglab.json", "reef.taglab-dictionary.json")
 
 

@@ -36,7 +36,8 @@ def mapped(tmp_path_factory):
     video = write_clip(d / "clip.mp4", frames=45)
     cfg = reeffield.with_overrides(reeffield.preset("balanced"), **{
         "video.camera": str(pinhole_json(d / "cam.json")), "depth.model": str(depthpose_graph(d / "dp.onnx")),
-        "segment.model": str(segment_graph(d / "seg.onnx")), "depth.rate_fps": 10.0, "depth.refine": False})
+        "segment.model": str(segment_graph(d / "seg.onnx")), "depth.rate_fps": 10.0, "depth.refine": False,
+        "ortho.mosaic": True})
     return reeffield.map_video(video, d / "out" / "reef.ply", cfg)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -80,6 +81,9 @@ def test_plane_and_straight_line(setup):
     assert run["levelling"]["source"] == "dominant plane of the cloud"
     # the ortho map and cover: all sand
     assert run["cover"][0]["name"] == "sand" and abs(run["cover"][0]["percent"] - 100) < 1e-6
+    # ... and on the terminal, as a table of the mapped area's cover with its group roll-up
+    assert "cover of the mapped area" in r.output and re.search(r"sand\s+.\s*abiotic\s+.\s*100\.0", r.output)
+    assert "by group: abiotic 100.0%" in r.output
     for key in ("cover.csv", "ortho.png", "report.html"):
         assert out.with_suffix("." + key).exists()
 

@@ -109,3 +109,12 @@ def test_the_report_names_the_dive_its_date_models_and_units(mapped):
     assert "<th>segmentation</th>" in html and "<th>depth-pose</th>" in html
     # a map in model units says so in its warnings, not "none"
     assert "no metric scale" in html and "<li>none</li>" not in html
+
+
+def test_without_a_mosaic_taglab_gets_the_grid_maps(mapped):
+    import json
+
+    project = json.loads((mapped / "reef.taglab.json").read_text())
+    kinds = {c["type"]: c["filename"] for c in project["images"][0]["channels"]}
+    assert kinds == {"RGB": str((mapped / "reef.ortho.tif").resolve()), "DEM": str((mapped / "reef.dem.tif").resolve())}
+    assert not (mapped / "reef.mosaic.tif").exists()  # the mosaic is asked for (--mosaic), not made by default

@@ -61,8 +61,9 @@ def _write(path: Path, data: np.ndarray, tags, description: str, **kw) -> None:
     import tifffile
 
     with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, data, tile=TILE, compression="zlib", extratags=tags, description=description,
-                         metadata=None, **kw)
+        # deflate at level 1: most of level 6's compression of these rasters at a fraction of its time
+        tifffile.imwrite(tmp, data, tile=TILE, compression="zlib", compressionargs={"level": 1}, extratags=tags,
+                         description=description, metadata=None, **kw)
 
 
 def write_class_tiff(path: Path, grid, table: ClassTable, metric: bool) -> None:
