@@ -24,11 +24,13 @@ SECTIONS = {
     "real_points": ["-m", "bench.real_points"],
     "peer_models": ["-m", "bench.peer_models"],
     "fuzz": ["-m", "bench.fuzz"],
+    "mosaic": ["-m", "bench.mosaic_bench"],
+    "quickstart": ["-m", "bench.quickstart"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve)
 ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover",
-         "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz"]
+         "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz", "mosaic", "quickstart"]
 
 
 def assemble() -> Path:

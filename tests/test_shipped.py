@@ -56,11 +56,11 @@ def test_cloud_on_the_true_seabed(mapped):
                             str(mapped / "eval.json")])
     assert r.exit_code == 0, r.output
     ev = json.loads((mapped / "eval.json").read_text())["map"]
-    # median distance to the true surface after Sim(3) alignment of the trajectory: 0.24 m measured
-    # (2026-12-12) — the shipped model's depth is ~6% out of scale with its refined poses; a wrong
-    # frame, axis or scale in the pipeline puts the cloud metres away
+    # median distance to the true surface after Sim(3) alignment of the trajectory: the bound leaves
+    # room for the shipped model's depth being a few percent out of scale with its refined poses; a
+    # wrong frame, axis or scale in the pipeline puts the cloud metres away
     assert ev["cloud"]["median_m"] < 0.40
-    assert ev["trajectory"]["ate_percent"] < 3.0  # 0.83% measured
+    assert ev["trajectory"]["ate_percent"] < 3.0  # the accuracy goal is 2% of the path on test dives
     # the cloud's registration weighted the views at the dive's median true depth (default dive:
     # 2.5 m up, 30 degrees down)
     assert 2.0 < ev["alignment"]["viewing_distance_m"] < 8.0
