@@ -114,7 +114,8 @@ class RunRecord:
 
     ``timings_s`` is the wall time the main thread spent per stage. The decoder and the
     segmentation run in threads of their own, beside depth-pose: their entries are what the main
-    thread *waited* for them (near zero when they keep up), not their own compute time.
+    thread *waited* for them (near zero when they keep up), not their own compute time; that is
+    ``worker_s`` (the segmentation worker's seconds).
     ``realtime_factor`` is video seconds per wall second (>= 1: faster than the dive)."""
 
     reeffield_version: str
@@ -136,6 +137,7 @@ class RunRecord:
     frames: FramesRecord
     points: int
     timings_s: dict
+    worker_s: dict  # seconds the worker threads computed beside the main thread (not in wall_s)
     wall_s: float
     realtime_factor: float | None
     warnings: list = field(default_factory=list)

@@ -11,6 +11,7 @@ processed at full resolution.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -87,6 +88,7 @@ class Segmenter:
         self.ids = info.classes.ids
         self.batch = batch
         self.calls = 0
+        self.seconds = 0.0  # spent in __call__, in whichever thread calls it
 
     def tiles(self) -> list[tuple[int, int]]:
         cw, ch = self.canvas_size
@@ -134,6 +136,13 @@ class Segmenter:
 
     def __call__(self, canvas: np.ndarray, out_size: tuple[int, int]) -> Segmentation:
         """Labels and probabilities at ``out_size`` (W, H), e.g. the depth map's size."""
+        start = time.perf_counter()
+        try:
+            return self._segment(canvas, out_size)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+    def _segment(self, canvas: np.ndarray, out_size: tuple[int, int]) -> Segmentation:
         W, H = out_size
         if len(self.tiles()) == 1:
             # one tile (the fast and balanced presets): straight from the network's output to

@@ -75,6 +75,8 @@ def test_plane_and_straight_line(setup):
     assert xyz[:, 0].min() > x_left_masked - 2 * voxel and xyz[:, 0].min() < x_left_masked + 3 * voxel
     assert xyz[:, 0].max() < x_right + 2 * voxel and xyz[:, 0].max() > x_right - 4 * voxel
     assert run["frames"]["with_pose"] == 20 and run["frames"]["fused"] == 10
+    # the segmentation worker's own seconds, beside the main thread's wait for it
+    assert run["worker_s"]["segmentation"] > 0 and run["timings_s"]["segmentation"] >= 0
     assert run["video"]["decoder"] in ("pyav", "opencv") and run["video"]["frames_mapped"] == 20
     assert run["config"]["segment"]["flip"] is False
     assert info["units"] == "model units"
