@@ -65,7 +65,10 @@ def single_view_sharpness(out: Path, video: Path, keyframes: int = 5) -> dict:
     pick = set(np.linspace(0, len(times) - 1, keyframes + 2).round().astype(int)[1:-1].tolist())
     wanted = {float(times[i]): poses[i] for i in pick}
     grid_up = cv2.resize(ortho, (cols, rows), interpolation=cv2.INTER_NEAREST)
-    grey = lambda a: cv2.cvtColor(np.ascontiguousarray(a[..., :3]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+    def grey(a):
+        return cv2.cvtColor(np.ascontiguousarray(a[..., :3]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+
     g_mosaic, g_grid = _grad(grey(mosaic)), _grad(grey(grid_up))
     ratios, grid_ratios = [], []
     for f in dive.frames(run["frame_step"]):

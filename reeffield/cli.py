@@ -271,6 +271,58 @@ def map_(
             console.print(f"[yellow]warning:[/] {escape(printable(w))}", highlight=False)
 
 
+@app.command("batch")
+def batch(
+    out: Annotated[Path, typer.Option("--out", "-o", help="The survey folder: each dive maps into OUT/<dive>/, the survey's tables beside them.")],
+    inputs: Annotated[Optional[list[Path]], typer.Argument(help="Video files or folders of them; GoPro chapters (GX01NNNN, GX02NNNN, ...) are grouped into recordings.")] = None,
+    dives: Annotated[Optional[Path], typer.Option(help="A dives.csv (dive,files[,site,transect,date,scale]; files separated by ;) instead of grouping by name; INPUTS are then not needed.")] = None,
+    preset: Annotated[str, typer.Option(help="fast, balanced or paper.")] = "balanced",
+    camera: Annotated[Optional[str], typer.Option(help="Camera profile name or FILE.json.")] = None,
+    markers: Annotated[Optional[float], typer.Option(help="Side (m) of the ArUco markers on the reef: scales each map.")] = None,
+    transect_length: Annotated[Optional[float], typer.Option(help="Metres of transect tape in view: scales each map.")] = None,
+    depth_model: Annotated[Optional[str], typer.Option(help="Depth/pose model: manifest name or .onnx path.")] = None,
+    segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
+    mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", help="Also write each dive's orthomosaic.")] = None,
+    threads: Annotated[Optional[int], typer.Option(help="CPU threads for the networks (default: all cores).")] = None,
+    force: Annotated[bool, typer.Option(help="Map again dives whose folder holds a map made otherwise.")] = False,
+) -> None:
+    """Map a survey: every recording among INPUTS into OUT/<dive>/, one failure never stopping the
+    others; dives already mapped with the same inputs, models and settings are skipped; writes
+    survey.cover.csv (long format), survey.dives.csv and survey.report.html."""
+    with user_errors():
+        from .config import preset as get_preset
+        from .config import with_overrides
+        from .errors import InputError
+        from .survey import find_videos, group_recordings, read_dives_table, run_batch
+
+        if dives is not None:
+            specs = read_dives_table(dives)
+        elif inputs:
+            specs = group_recordings(find_videos(inputs))
+        else:
+            raise InputError("nothing to map", "give video files or folders, or --dives dives.csv")
+        cfg = with_overrides(get_preset(preset), **{
+            "video.camera": camera, "scale.marker_size_m": markers, "scale.transect_length_m": transect_length,
+            "depth.model": depth_model, "segment.model": segment_model, "ortho.mosaic": mosaic, "threads": threads})
+        console.print(f"{len(specs)} dive(s): " + ", ".join(f"{s.name} ({len(s.files)} file{'s' * (len(s.files) > 1)})"
+                                                          for s in specs), highlight=False)
+
+        def on_dive(k, n, spec):
+            console.print(f"[bold]dive {k + 1}/{n}[/]: {escape(spec.name)}", highlight=False)
+
+        with progress_bars() as progress:
+            results = run_batch(specs, out, cfg, force=force, on_dive=on_dive, progress=progress)
+        for r in results:
+            colour = {"done": "green", "skipped": "cyan", "failed": "red"}[r.status]
+            console.print(f"[{colour}]{r.status:8}[/] {escape(r.spec.name)}" + (f": {escape(printable(r.error))}" if r.error else ""),
+                          highlight=False)
+        failed = sum(r.status == "failed" for r in results)
+        console.print(f"wrote {out / 'survey.cover.csv'}, survey.dives.csv, survey.report.html "
+                      f"({len(results) - failed} of {len(results)} dives mapped)", highlight=False)
+        if failed:
+            raise typer.Exit(1)
+
+
 def _print_cover(record) -> None:
     """The cover of a finished map as a table on the terminal: each class over 0.5%, by group."""
     from rich.table import Table

@@ -1,0 +1,117 @@
+"""A survey (issue 36, local engine): chapters grouped into recordings, every dive mapped into its
+folder, the survey's tables; a re-run redoes nothing; a failed dive does not stop the others; a
+dives table names the dives."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from reeffield.cli import app
+from reeffield.errors import InputError
+from reeffield.survey import group_recordings, read_dives_table
+
+from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
+
+runner = CliRunner()
+
+
+def test_gopro_chapters_group_into_recordings(tmp_path):
+    names = ["GX010042.MP4", "GX020042.MP4", "GX010043.MP4", "GOPR0007.MP4", "GP010007.MP4", "reef_a.mp4"]
+    for n in names:
+        (tmp_path / n).write_bytes(b"")
+    dives = {d.name: [f.name for f in d.files] for d in group_recordings(sorted(tmp_path.iterdir()))}
+    assert dives == {"GX0042": ["GX010042.MP4", "GX020042.MP4"], "GX0043": ["GX010043.MP4"],
+                     "GOPR0007": ["GOPR0007.MP4", "GP010007.MP4"], "reef_a": ["reef_a.mp4"]}
+
+
+def test_a_dives_table_is_checked(tmp_path):
+    (tmp_path / "d.csv").write_text("dive,files,site,scale\nT1,a.mp4;b.mp4,North,0.9\nT2,c.mp4,South,\n")
+    t1, t2 = read_dives_table(tmp_path / "d.csv")
+    assert [f.name for f in t1.files] == ["a.mp4", "b.mp4"] and t1.site == "North" and t1.scale == 0.9
+    assert t2.scale is None
+    (tmp_path / "bad.csv").write_text("dive,files\nT1,a.mp4\nT1,b.mp4\n")
+    with pytest.raises(InputError, match="repeated"):
+        read_dives_table(tmp_path / "bad.csv")
+
+
+@pytest.fixture(scope="module")
+def kit(tmp_path_factory):
+    d = tmp_path_factory.mktemp("batch")
+    videos = d / "videos"
+    videos.mkdir()
+    write_clip(videos / "GX010042.MP4", frames=30, seed=1)
+    write_clip(videos / "GX020042.MP4", frames=30, seed=2)  # chapter 2 of the same recording
+    write_clip(videos / "GX010043.MP4", frames=45, seed=3)
+    (videos / "GX010044.MP4").write_bytes(b"not a video")  # a broken recording
+    args = ["--camera", str(pinhole_json(d / "cam.json")), "--depth-model", str(depthpose_graph(d / "dp.onnx")),
+            "--segment-model", str(segment_graph(d / "seg.onnx"))]
+    return d, videos, args
+
+
+def _rows(path: Path) -> list[dict]:
+    return list(csv.DictReader(path.open()))
+
+
+def test_a_batch_maps_every_dive_and_writes_the_survey_tables(kit, tmp_path):
+    d, videos, args = kit
+    survey = tmp_path / "survey"
+    r = runner.invoke(app, ["batch", str(videos), "--out", str(survey), "--preset", "fast", *args])
+    assert r.exit_code == 1, r.output  # one dive failed: the batch says so in its exit status
+    status = {row["dive"]: row["status"] for row in _rows(survey / "survey.dives.csv")}
+    assert status == {"GX0042": "done", "GX0043": "done", "GX0044": "failed"}
+    dives = {row["dive"]: row for row in _rows(survey / "survey.dives.csv")}
+    assert dives["GX0042"]["files"] == "GX010042.MP4;GX020042.MP4" and dives["GX0044"]["error"]
+    assert float(dives["GX0042"]["video_s"]) == pytest.approx(2.0, abs=0.05)  # both chapters, back to back
+    cover = _rows(survey / "survey.cover.csv")
+    for dive in ("GX0042", "GX0043"):
+        pct = [float(row["percent"]) for row in cover if row["dive"] == dive]
+        assert pct and abs(sum(pct) - 100) < 0.01
+        assert (survey / dive / "reef.ply").exists() and (survey / dive / "reef.report.html").exists()
+    html = (survey / "survey.report.html").read_text()
+    assert 'href="GX0042/reef.report.html"' in html and "failed" in html
+
+    # a re-run redoes nothing that is done; the broken dive fails again
+    before = (survey / "GX0042" / "reef.ply").stat().st_mtime_ns
+    r = runner.invoke(app, ["batch", str(videos), "--out", str(survey), "--preset", "fast", *args])
+    assert r.exit_code == 1
+    status = {row["dive"]: row["status"] for row in _rows(survey / "survey.dives.csv")}
+    assert status == {"GX0042": "skipped", "GX0043": "skipped", "GX0044": "failed"}
+    assert (survey / "GX0042" / "reef.ply").stat().st_mtime_ns == before
+    assert len(_rows(survey / "survey.cover.csv")) == len(cover)  # the skipped dives' cover is still there
+
+    # other settings: the existing maps are not replaced without --force
+    r = runner.invoke(app, ["batch", str(videos / "GX010043.MP4"), "--out", str(survey), "--preset", "balanced", *args])
+    assert r.exit_code == 1 and "--force" in r.output
+
+
+def test_a_dive_started_and_not_finished_is_mapped_again(kit, tmp_path):
+    """A batch killed mid-dive leaves its marker at 'started': the next run maps that dive again
+    (without --force: it is the batch's own unfinished work) and every dive ends mapped once."""
+    d, videos, args = kit
+    survey = tmp_path / "survey"
+    r = runner.invoke(app, ["batch", str(videos / "GX010043.MP4"), "--out", str(survey), "--preset", "fast", *args])
+    assert r.exit_code == 0, r.output
+    marker = survey / "GX0043" / "reef.batch.json"
+    m = json.loads(marker.read_text())
+    marker.write_text(json.dumps({**m, "status": "started"}))  # as if killed after the map, before the marker
+    r = runner.invoke(app, ["batch", str(videos / "GX010043.MP4"), "--out", str(survey), "--preset", "fast", *args])
+    assert r.exit_code == 0, r.output
+    assert [row["status"] for row in _rows(survey / "survey.dives.csv")] == ["done"]
+    assert json.loads(marker.read_text())["status"] == "done"
+
+
+def test_a_dives_table_names_and_labels_the_dives(kit, tmp_path):
+    d, videos, args = kit
+    table = tmp_path / "dives.csv"
+    table.write_text(f"dive,files,site,date\nnorth-1,{videos / 'GX010043.MP4'},North reef,2026-03-01\n")
+    survey = tmp_path / "survey"
+    r = runner.invoke(app, ["batch", "--dives", str(table), "--out", str(survey), "--preset", "fast", *args])
+    assert r.exit_code == 0, r.output
+    rows = _rows(survey / "survey.cover.csv")
+    assert rows and {row["dive"] for row in rows} == {"north-1"} and rows[0]["site"] == "North reef"
+    assert rows[0]["date"] == "2026-03-01" and (survey / "north-1" / "reef.ply").exists()
