@@ -26,11 +26,12 @@ SECTIONS = {
     "fuzz": ["-m", "bench.fuzz"],
     "mosaic": ["-m", "bench.mosaic_bench"],
     "quickstart": ["-m", "bench.quickstart"],
+    "batch": ["-m", "bench.batch_bench"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve)
 ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover",
-         "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz", "mosaic", "quickstart"]
+         "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz", "mosaic", "quickstart", "batch"]
 
 
 def assemble() -> Path:

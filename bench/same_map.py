@@ -18,7 +18,7 @@ import re
 import sys
 from pathlib import Path
 
-CLOCK_KEYS = ("timings_s", "wall_s", "realtime_factor", "memory_mb")
+CLOCK_KEYS = ("timings_s", "worker_s", "wall_s", "cpu_s", "realtime_factor", "memory_mb")
 
 
 def digests(folder: Path) -> dict[str, str]:

@@ -284,6 +284,9 @@ def batch(
     segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", help="Also write each dive's orthomosaic.")] = None,
     threads: Annotated[Optional[int], typer.Option(help="CPU threads for the networks (default: all cores).")] = None,
+    engine: Annotated[str, typer.Option(help="local (one dive after another here) or ray (each dive a Ray task; pip install 'reeffield[ray]').")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="With --engine ray: the cluster's address (default: start a local one).")] = None,
+    cpus_per_dive: Annotated[int, typer.Option(help="With --engine ray: CPUs each dive's task asks for.")] = 2,
     force: Annotated[bool, typer.Option(help="Map again dives whose folder holds a map made otherwise.")] = False,
 ) -> None:
     """Map a survey: every recording among INPUTS into OUT/<dive>/, one failure never stopping the
@@ -307,11 +310,17 @@ def batch(
         console.print(f"{len(specs)} dive(s): " + ", ".join(f"{s.name} ({len(s.files)} file{'s' * (len(s.files) > 1)})"
                                                           for s in specs), highlight=False)
 
+        if cpus_per_dive < 1:
+            raise InputError(f"--cpus-per-dive {cpus_per_dive} is not a CPU count", "give 1 or more")
+        verb = "finished" if engine == "ray" else "mapping"
+
         def on_dive(k, n, spec):
-            console.print(f"[bold]dive {k + 1}/{n}[/]: {escape(spec.name)}", highlight=False)
+            console.print(f"[bold]dive {k + 1}/{n}[/] {verb}: {escape(spec.name)}", highlight=False)
 
         with progress_bars() as progress:
-            results = run_batch(specs, out, cfg, force=force, on_dive=on_dive, progress=progress)
+            results = run_batch(specs, out, cfg, force=force, on_dive=on_dive,
+                                progress=progress if engine == "local" else None, engine=engine, address=address,
+                                cpus_per_dive=cpus_per_dive)
         for r in results:
             colour = {"done": "green", "skipped": "cyan", "failed": "red"}[r.status]
             console.print(f"[{colour}]{r.status:8}[/] {escape(r.spec.name)}" + (f": {escape(printable(r.error))}" if r.error else ""),

@@ -566,6 +566,7 @@ def run_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, or
                             inp.segmenter.calls),
         points=placed.points, timings_s=dict(timer.seconds),
         worker_s={"segmentation": round(inp.segmenter.seconds, 4)}, wall_s=wall,
+        cpu_s=round(time.process_time() - timer.cpu_start, 3),
         realtime_factor=dive.window_s / wall if wall > 0 else None,
         warnings=list(inp.warnings), machine=f"{platform.machine()} {platform.system()}",
         memory_mb=MemoryRecord([list(m) for m in tracked.memory], _peak_rss_mb()),

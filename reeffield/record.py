@@ -139,6 +139,7 @@ class RunRecord:
     timings_s: dict
     worker_s: dict  # seconds the worker threads computed beside the main thread (not in wall_s)
     wall_s: float
+    cpu_s: float  # CPU seconds of the whole process (every thread) during the map
     realtime_factor: float | None
     warnings: list = field(default_factory=list)
     machine: str = ""

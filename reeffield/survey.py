@@ -258,7 +258,9 @@ def map_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, 
     missing = [str(f) for f in spec.files if not f.is_file()]
     if missing:
         raise InputError(f"{spec.name}: not found: {', '.join(missing)}", "check the paths in the dives table")
-    key = content_key(spec.files, models, cfg.to_dict())
+    # threads and device change how fast, not what: a dive mapped on a laptop is done on the cluster too
+    settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device")}
+    key = content_key(spec.files, models, settings)
     mark = _marker(folder)
     if mark.get("key") == key and mark.get("status") == "done" and (folder / "reef.run.json").is_file():
         return DiveResult(spec, "skipped", record=json.loads((folder / "reef.run.json").read_text()))
@@ -284,37 +286,88 @@ def write_tables(out: Path, results: list[DiveResult]) -> None:
     write_text_atomic(out / "survey.report.html", survey_html(results, GROUP_COLORS))
 
 
-def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_dive=None, progress=None
-              ) -> list[DiveResult]:
-    """Map every dive into ``out/<dive>/`` in turn, one failure never stopping the others, and
-    write the survey's tables after each dive (a killed batch keeps those of the dives before).
-    ``on_dive(k, n, spec)`` is called before each dive; ``progress`` is the map's."""
+def attempt_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, progress=None) -> DiveResult:
+    """:func:`map_dive`, its failure returned as a result instead of raised (one dive never stops
+    the others; a Ray task returns it the same way)."""
     from dataclasses import replace
 
     from .errors import ReeffieldError
+
+    dive_cfg = replace(cfg, scale=replace(cfg.scale, factor=spec.scale)) if spec.scale else cfg
+    try:
+        return map_dive(spec, folder, dive_cfg, models, force, progress)
+    except ReeffieldError as e:
+        return DiveResult(spec, "failed", error=str(e))
+    except (KeyboardInterrupt, SystemExit, MemoryError):
+        raise
+    except Exception as e:  # noqa: BLE001 - a bug met on one dive must not lose the survey
+        return DiveResult(spec, "failed", error=f"{type(e).__name__}: {e}")
+
+
+def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_dive=None, progress=None,
+              engine: str = "local", address: str | None = None, cpus_per_dive: int = 1) -> list[DiveResult]:
+    """Map every dive into ``out/<dive>/``, one failure never stopping the others, and write the
+    survey's tables after each dive (a killed batch keeps those of the dives before).
+
+    ``engine`` local: one dive after another in this process (``on_dive(k, n, spec)`` before each,
+    ``progress`` the map's bars). ``engine`` ray: each dive a Ray task (``address``: a running
+    cluster; None starts a local one) asking ``cpus_per_dive`` CPUs (and a GPU when the config's
+    device is cuda), retried once if its worker dies; ``out`` must be a path every worker sees.
+    ``on_dive`` is then called as each dive finishes. The outputs and tables are the same."""
     from .io.atomic import OutputLock
     from .models import resolve
 
+    if engine not in ("local", "ray"):
+        raise InputError(f"unknown engine '{engine}'", "use --engine local or --engine ray")
     out.mkdir(parents=True, exist_ok=True)
     models = [resolve(cfg.depth.model, "depthpose").sha256, resolve(cfg.segment.model, "segment").sha256]
     lock = OutputLock(out / "survey.cover.csv")
     lock.acquire()  # a second batch into the same survey is refused
-    results: list[DiveResult] = []
     try:
-        for k, spec in enumerate(dives):
-            if on_dive:
-                on_dive(k, len(dives), spec)
-            dive_cfg = replace(cfg, scale=replace(cfg.scale, factor=spec.scale)) if spec.scale else cfg
-            try:
-                results.append(map_dive(spec, out / spec.name, dive_cfg, models, force, progress))
-            except ReeffieldError as e:
-                results.append(DiveResult(spec, "failed", error=str(e)))
-            except (KeyboardInterrupt, SystemExit, MemoryError):
-                raise
-            except Exception as e:  # noqa: BLE001 - a bug met on one dive must not lose the survey
-                results.append(DiveResult(spec, "failed", error=f"{type(e).__name__}: {e}"))
-            write_tables(out, results)
+        if engine == "ray":
+            results = _run_on_ray(dives, out, cfg, models, force, on_dive, address, cpus_per_dive)
+        else:
+            results = []
+            for k, spec in enumerate(dives):
+                if on_dive:
+                    on_dive(k, len(dives), spec)
+                results.append(attempt_dive(spec, out / spec.name, cfg, models, force, progress))
+                write_tables(out, results)
         write_tables(out, results)
     finally:
         lock.release()
     return results
+
+
+def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per_dive) -> list[DiveResult]:
+    """The dives as Ray tasks; results in the dives' order, tables rewritten as each one lands."""
+    from dataclasses import replace
+
+    try:
+        import ray
+    except ImportError:
+        raise InputError("the Ray engine needs Ray", "pip install 'reeffield[ray]' (or pip install ray)") from None
+    if not ray.is_initialized():
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise InputError(f"cannot reach the Ray cluster at {address or 'a new local cluster'} ({e})",
+                             "start one with `ray start --head`, or give its --address") from None
+    # each map uses the CPUs its task asked for: its networks split them, its fusion too
+    task_cfg = replace(cfg, threads=cpus_per_dive)
+    gpus = 1 if cfg.device == "cuda" else 0
+    remote = ray.remote(num_cpus=cpus_per_dive, num_gpus=gpus, max_retries=1)(attempt_dive)
+    pending = {remote.remote(spec, out / spec.name, task_cfg, models, force): k for k, spec in enumerate(dives)}
+    done: dict[int, DiveResult] = {}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            k = pending.pop(ref)
+            try:
+                done[k] = ray.get(ref)
+            except Exception as e:  # noqa: BLE001 - a worker lost twice: that dive failed, the others go on
+                done[k] = DiveResult(dives[k], "failed", error=f"Ray task failed: {type(e).__name__}: {e}")
+            if on_dive:
+                on_dive(len(done) - 1, len(dives), dives[k])
+            write_tables(out, [done[i] for i in sorted(done)])
+    return [done[k] for k in range(len(dives))]

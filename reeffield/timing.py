@@ -30,6 +30,9 @@ class StageTimer:
                                                     "scale", "levelling",
                                                     "writing", "ortho", "mosaic")})
 
+    # the process's CPU seconds when the run began (all its threads): what a map costs a machine
+    cpu_start: float = field(default_factory=time.process_time)
+
     @contextmanager
     def __call__(self, stage: str):
         t = time.perf_counter()

@@ -115,3 +115,24 @@ def test_a_dives_table_names_and_labels_the_dives(kit, tmp_path):
     rows = _rows(survey / "survey.cover.csv")
     assert rows and {row["dive"] for row in rows} == {"north-1"} and rows[0]["site"] == "North reef"
     assert rows[0]["date"] == "2026-03-01" and (survey / "north-1" / "reef.ply").exists()
+
+
+def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_path):
+    """Each dive a Ray task on a local cluster of two worker processes (one CPU each): the same
+    dives mapped, the same survey tables as the local engine."""
+    ray = pytest.importorskip("ray")
+    d, videos, args = kit
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    r = runner.invoke(app, ["batch", str(videos), "--out", str(local), "--preset", "fast", "--threads", "1", *args])
+    assert r.exit_code == 1, r.output
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        r = runner.invoke(app, ["batch", str(videos), "--out", str(on_ray), "--preset", "fast", "--engine", "ray",
+                                "--cpus-per-dive", "1", *args])
+    finally:
+        ray.shutdown()
+    assert r.exit_code == 1, r.output  # the broken recording fails there too
+    assert (on_ray / "survey.cover.csv").read_text() == (local / "survey.cover.csv").read_text()
+    keep = ("dive", "files", "status", "frames_with_pose", "video_s", "units", "scale_source", "levelling")
+    rows = lambda p: [{k: row[k] for k in keep} for row in _rows(p / "survey.dives.csv")]  # noqa: E731
+    assert rows(on_ray) == rows(local)

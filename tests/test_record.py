@@ -60,7 +60,7 @@ def _record() -> RunRecord:
         telemetry=TelemetryRecord("HERO10 Black", "H21.01", "wide", "off", "ACCL 200 Hz"),
         ortho=OrthoRecord(0.05, [10, 20], [0.0, -0.5], 150, 3), cover=[{"id": 1, "name": "sand", "percent": 100.0}],
         cover_groups={"abiotic": 100.0}, frames=FramesRecord(60, 60, 12, 55, 24), points=1234, timings_s={"fusion": 1.0},
-        worker_s={"segmentation": 0.5}, wall_s=3.0,
+        worker_s={"segmentation": 0.5}, wall_s=3.0, cpu_s=5.5,
         realtime_factor=4.0, warnings=["w"], machine="x86_64 Linux", memory_mb=MemoryRecord([[0.0, 300.0]], 310.0))
 
 
