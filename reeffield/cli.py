@@ -606,5 +606,42 @@ def info(video: Annotated[Path, typer.Argument(help="A video file.")]) -> None:
             console.print(f"[yellow]warning:[/] {escape(printable(w))}", highlight=False)
 
 
+
+@app.command()
+def view(
+    cloud: Annotated[Path, typer.Argument(help="A point cloud written by reeffield map (reef.ply), or any PLY with x, y, z and a class field.")],
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="The page to write (default: next to the cloud, .view.html).")] = None,
+    points: Annotated[int, typer.Option(help="At most this many points (a uniform sample of the cloud).")] = 300_000,
+    force: Annotated[bool, typer.Option(help="Overwrite an existing page.")] = False,
+) -> None:
+    """Write the cloud's 3D view (the report's WebGL viewer) as one offline HTML page to open in a browser."""
+    with user_errors():
+        import html
+
+        from .classes import CORALSCAPES, BenthicClass, ClassTable
+        from .errors import InputError
+        from .io.atomic import check_writable, write_text_atomic
+        from .io.ply import read_header
+        from .io.viewer import cloud_sample, viewer_html, viewer_payload
+
+        if points < 1:
+            raise InputError(f"--points {points} is not a point count", "give 1 or more")
+        _, _, info = read_header(cloud)
+        target = out or cloud.with_suffix(".view.html")
+        check_writable(target, force)
+        table = CORALSCAPES
+        if info["classes"]:  # the cloud's own class table (names and colours) wins
+            table = ClassTable(tuple(BenthicClass(c["id"], c["name"], tuple(c["color"]), (), None)
+                                     for c in info["classes"]))
+        page = viewer_html(viewer_payload(cloud_sample(cloud, points), table, info["units"]))
+        write_text_atomic(target, f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>reeffield view: {html.escape(cloud.name)}</title>
+<style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} .v3c {{ display: inline-block; margin-right: 1em; }}
+.v3c span {{ display: inline-block; width: .9em; height: .9em; border: 1px solid #333; margin: 0 .3em; }}</style>
+</head><body><h1>{html.escape(cloud.name)}</h1>{page}</body></html>
+""")
+        console.print(f"wrote {target}: open it in a browser (no network needed)", highlight=False)
+
+
 if __name__ == "__main__":
     app()

@@ -118,3 +118,19 @@ def test_without_a_mosaic_taglab_gets_the_grid_maps(mapped):
     kinds = {c["type"]: c["filename"] for c in project["images"][0]["channels"]}
     assert kinds == {"RGB": str((mapped / "reef.ortho.tif").resolve()), "DEM": str((mapped / "reef.dem.tif").resolve())}
     assert not (mapped / "reef.mosaic.tif").exists()  # the mosaic is asked for (--mosaic), not made by default
+
+
+def test_reeffield_view_writes_the_clouds_3d_page(mapped, tmp_path):
+    page = tmp_path / "v.html"
+    r = runner.invoke(app, ["view", str(mapped / "reef.ply"), "--out", str(page), "--points", "500"])
+    assert r.exit_code == 0, r.output
+    text = page.read_text()
+    assert 'id="view3d"' in text and "massive/meandering alive" in text
+    shown = re.search(r"([\d,]+) points\s+\(a uniform sample", text)
+    assert shown and 0 < int(shown.group(1).replace(",", "")) <= 500
+    assert not re.search(r"(src|href)=\"(https?:)?//", text)  # offline
+    r = runner.invoke(app, ["view", str(mapped / "reef.ply"), "--out", str(page)])
+    assert r.exit_code == 1 and "--force" in r.output  # nothing overwritten unasked
+    if CHROMIUM:
+        dom = _chromium(["--virtual-time-budget=5000", "--dump-dom", page.as_uri()], tmp_path).stdout
+        assert re.search(r'data-drawn="([1-9]\d*)"', dom)
