@@ -46,7 +46,7 @@ def single_view_sharpness(out: Path, video: Path, keyframes: int = 5) -> dict:
     from reeffield.io.geotiff import read_geotiff
     from reeffield.io.ply import ply_points
     from reeffield.io.trajectory import read_tum
-    from reeffield.mosaic import MosaicBuilder, MosaicGrid, footprint_tiles
+    from reeffield.mosaic import MosaicBuilder, MosaicGrid, filled_heights, footprint_tiles
     from reeffield.ortho import ortho_grid_chunked
     from reeffield.pipeline import load_camera
     from reeffield.video import Dive
@@ -55,6 +55,7 @@ def single_view_sharpness(out: Path, video: Path, keyframes: int = 5) -> dict:
     mosaic, mi = read_geotiff(out / "reef.mosaic.tif")
     ortho, _ = read_geotiff(out / "reef.ortho.tif")
     grid = ortho_grid_chunked(ply_points(out / "reef.ply"), run["ortho"]["cell"], run["config"]["ortho"]["top_fraction"])
+    dem = filled_heights(grid)
     rows, cols = mosaic.shape[:2]
     mg = MosaicGrid((mi["origin"][0], mi["origin"][1] - rows * mi["cell"]), mi["cell"], (rows, cols))
     dive = Dive.open([video])
@@ -76,8 +77,8 @@ def single_view_sharpness(out: Path, video: Path, keyframes: int = 5) -> dict:
         if T is None:
             continue
         one = np.zeros((rows, cols, 4), np.uint8)
-        tiles = footprint_tiles(mg, grid.height[np.isfinite(grid.height)], grid, K, T, (dive.width, dive.height))
-        b = MosaicBuilder(mg, grid, one, {t: 0 for t in tiles})
+        tiles = footprint_tiles(mg, dem, K, T, (dive.width, dive.height))
+        b = MosaicBuilder(mg, grid, dem, one, {t: 0 for t in tiles})
         b.add(0, adapter(f.rgb), K, T, tiles)
         b.close()
         both = (one[..., 3] > 0) & (mosaic[..., 3] > 0) & (grid_up[..., 3] > 0)

@@ -307,11 +307,10 @@ def batch(
         cfg = with_overrides(get_preset(preset), **{
             "video.camera": camera, "scale.marker_size_m": markers, "scale.transect_length_m": transect_length,
             "depth.model": depth_model, "segment.model": segment_model, "ortho.mosaic": mosaic, "threads": threads})
-        console.print(f"{len(specs)} dive(s): " + ", ".join(f"{s.name} ({len(s.files)} file{'s' * (len(s.files) > 1)})"
-                                                          for s in specs), highlight=False)
-
         if cpus_per_dive < 1:
             raise InputError(f"--cpus-per-dive {cpus_per_dive} is not a CPU count", "give 1 or more")
+        console.print(f"{len(specs)} dive(s): " + ", ".join(f"{s.name} ({len(s.files)} file{'s' * (len(s.files) > 1)})"
+                                                          for s in specs), highlight=False)
         verb = "finished" if engine == "ray" else "mapping"
 
         def on_dive(k, n, spec):
@@ -616,30 +615,21 @@ def view(
 ) -> None:
     """Write the cloud's 3D view (the report's WebGL viewer) as one offline HTML page to open in a browser."""
     with user_errors():
-        import html
-
-        from .classes import CORALSCAPES, BenthicClass, ClassTable
+        from .classes import CORALSCAPES, ClassTable
         from .errors import InputError
         from .io.atomic import check_writable, write_text_atomic
         from .io.ply import read_header
-        from .io.viewer import cloud_sample, viewer_html, viewer_payload
+        from .io.viewer import cloud_sample, viewer_page, viewer_payload
 
         if points < 1:
             raise InputError(f"--points {points} is not a point count", "give 1 or more")
         _, _, info = read_header(cloud)
         target = out or cloud.with_suffix(".view.html")
         check_writable(target, force)
-        table = CORALSCAPES
-        if info["classes"]:  # the cloud's own class table (names and colours) wins
-            table = ClassTable(tuple(BenthicClass(c["id"], c["name"], tuple(c["color"]), (), None)
-                                     for c in info["classes"]))
-        page = viewer_html(viewer_payload(cloud_sample(cloud, points), table, info["units"]))
-        write_text_atomic(target, f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>reeffield view: {html.escape(cloud.name)}</title>
-<style>body {{ font-family: system-ui, sans-serif; margin: 1.5em; }} .v3c {{ display: inline-block; margin-right: 1em; }}
-.v3c span {{ display: inline-block; width: .9em; height: .9em; border: 1px solid #333; margin: 0 .3em; }}</style>
-</head><body><h1>{html.escape(cloud.name)}</h1>{page}</body></html>
-""")
+        # the cloud's own class table (names and colours) wins
+        table = ClassTable.from_metadata(info["classes"]) if info["classes"] else CORALSCAPES
+        write_text_atomic(target, viewer_page(viewer_payload(cloud_sample(cloud, points), table, info["units"]),
+                                              cloud.name))
         console.print(f"wrote {target}: open it in a browser (no network needed)", highlight=False)
 
 

@@ -87,9 +87,10 @@ def _dem_at(dem, x0, y0, cell, x, y):
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def _splat(acc, wsum, r0, c0, mx0, my0, px, dem, dx0, dy0, cell, image, K, R_cw, t_cw, power):
+def _splat(acc, wsum, r0, c0, mx0, my0, px, dem, dx0, dy0, cell, image, K, R_cw, t_cw, cam_z, power):
     """Add one keyframe's view of the tile at mosaic rows/cols (r0, c0): every tile pixel projected
-    into ``image`` (H, W, 3) u1 by K [R_cw | t_cw], weighted (cos θ / d)^power."""
+    into ``image`` (H, W, 3) u1 by K [R_cw | t_cw], weighted (cos θ / d)^power; ``cam_z`` is the
+    camera centre's height (the ray's vertical share is (cam_z - z) / d)."""
     th, tw = wsum.shape
     H, W = image.shape[0], image.shape[1]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -108,9 +109,7 @@ def _splat(acc, wsum, r0, c0, mx0, my0, px, dem, dx0, dy0, cell, image, K, R_cw,
             if u < 0.0 or v < 0.0 or u > W - 1.0 or v > H - 1.0:
                 continue
             d = math.sqrt(pc0 * pc0 + pc1 * pc1 + pc2 * pc2)
-            # the camera centre in the map: the ray's vertical share is cos θ
-            cz = -(R_cw[0, 2] * t_cw[0] + R_cw[1, 2] * t_cw[1] + R_cw[2, 2] * t_cw[2])
-            cos_t = max(cz - z, 0.0) / d
+            cos_t = max(cam_z - z, 0.0) / d
             if cos_t <= 0.05:
                 continue
             w = (cos_t / d) ** power
@@ -128,7 +127,7 @@ def _splat(acc, wsum, r0, c0, mx0, my0, px, dem, dx0, dy0, cell, image, K, R_cw,
             wsum[a, b] += w
 
 
-def footprint_tiles(mg: MosaicGrid, dem: np.ndarray, grid, K: np.ndarray, T_world_cam: np.ndarray,
+def footprint_tiles(mg: MosaicGrid, dem: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
                     size: tuple[int, int]) -> list[tuple[int, int]]:
     """The tiles (tile row, tile col) a keyframe may see: each tile's box (its extent, from the
     DEM's lowest to highest height) projected into the image must meet it. Conservative: a box
@@ -161,19 +160,18 @@ def footprint_tiles(mg: MosaicGrid, dem: np.ndarray, grid, K: np.ndarray, T_worl
 
 
 class MosaicBuilder:
-    """Accumulate keyframes into the mosaic tile by tile; ``out`` is an (rows, cols, 4) u1 RGBA
-    array (a file-backed one for a long dive), north up (row 0 the highest y), written as tiles
+    """Accumulate keyframes into the mosaic tile by tile; ``out`` is a zeroed (rows, cols, 4) u1
+    RGBA array (a file-backed one for a long dive), north up (row 0 the highest y), written as tiles
     finish; alpha 0 where no keyframe saw the pixel or the map has no points.
 
-    ``last_use`` maps each tile to the index of the last keyframe that sees it: after that
-    keyframe the tile is final and leaves memory."""
+    ``dem`` is the grid's heights with holes filled (:func:`filled_heights`); ``last_use`` maps
+    each tile to the index of the last keyframe that sees it: after that keyframe the tile is
+    final and leaves memory."""
 
-    def __init__(self, mg: MosaicGrid, grid, out: np.ndarray, last_use: dict):
-        self.mg, self.grid, self.out, self.last_use = mg, grid, out, last_use
-        self.tiles_done = 0
-        self.dem = filled_heights(grid)
+    def __init__(self, mg: MosaicGrid, grid, dem: np.ndarray, out: np.ndarray, last_use: dict):
+        self.mg, self.grid, self.dem, self.out, self.last_use = mg, grid, dem, out, last_use
+        self.footprint = map_footprint(grid)
         self.live: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-        out[:] = 0
 
     def _tile(self, key):
         if key not in self.live:
@@ -192,7 +190,7 @@ class MosaicBuilder:
             acc, wsum = self._tile(key)
             _splat(acc, wsum, key[0] * TILE, key[1] * TILE, self.mg.origin[0], self.mg.origin[1], self.mg.px,
                    self.dem, g.origin[0], g.origin[1], g.cell, image, K.astype(np.float64), R_cw, t_cw,
-                   WEIGHT_POWER)
+                   float(T_world_cam[2, 3]), WEIGHT_POWER)
         for key in [k for k in self.live if self.last_use.get(k, -1) <= index]:
             self._finish(key)
 
@@ -201,29 +199,33 @@ class MosaicBuilder:
         r, c = key[0] * TILE, key[1] * TILE
         th, tw = wsum.shape
         tile = np.zeros((th, tw, 4), np.uint8)
-        seen = (wsum > 0) & occupied_mask(self.grid, self.mg, r, c, th, tw)
+        seen = (wsum > 0) & occupied_mask(self.footprint, self.grid, self.mg, r, c, th, tw)
         tile[..., :3][seen] = np.clip(acc[seen] / wsum[seen, None] + 0.5, 0, 255).astype(np.uint8)
         tile[..., 3] = np.where(seen, 255, 0)
         rows = self.mg.shape[0]
         self.out[rows - r - th:rows - r, c:c + tw] = tile[::-1]  # north up: the highest y in row 0
-        self.tiles_done += 1
 
     def close(self) -> None:
         for key in list(self.live):
             self._finish(key)
 
 
-def occupied_mask(grid, mg: MosaicGrid, r0: int, c0: int, th: int, tw: int) -> np.ndarray:
-    """(th, tw) bool: the mosaic pixels of a tile whose ortho cell, or a neighbour of it, has points
-    (the mosaic shows the map, not the DEM's filled holes beyond it)."""
+def map_footprint(grid) -> np.ndarray:
+    """(H, W) bool: the ortho cells with points or next to one — where the mosaic shows the map,
+    not the DEM's filled holes beyond it."""
     import cv2
 
-    occ = cv2.dilate(grid.occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    return cv2.dilate(grid.occupied.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+
+
+def occupied_mask(footprint: np.ndarray, grid, mg: MosaicGrid, r0: int, c0: int, th: int, tw: int) -> np.ndarray:
+    """(th, tw) bool: the mosaic pixels of a tile (rows from r0, columns from c0) whose ortho cell
+    is in ``footprint`` (:func:`map_footprint`)."""
     ys = mg.origin[1] + (r0 + np.arange(th) + 0.5) * mg.px
     xs = mg.origin[0] + (c0 + np.arange(tw) + 0.5) * mg.px
     i = np.clip(((ys - grid.origin[1]) / grid.cell).astype(int), 0, grid.shape[0] - 1)
     j = np.clip(((xs - grid.origin[0]) / grid.cell).astype(int), 0, grid.shape[1] - 1)
-    return occ[i[:, None], j[None, :]]
+    return footprint[i[:, None], j[None, :]]
 
 
 def dem_block(dem: np.ndarray, grid, mg: MosaicGrid, r0: int, r1: int) -> np.ndarray:

@@ -376,17 +376,16 @@ def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path, 
         log.info("levelled by %s", level.source)
         R = level.R
         elevation = float(np.median(view_elevation_deg(poses, R)))
-        if not (inp.dp_info.depth_units == "metres" or cfg.scale.marker_size_m or cfg.scale.transect_length_m
-                or cfg.scale.factor):
-            inp.warnings.append("the map has no metric scale (the depth network gives relative depth): lengths and "
-                                "areas are in model units; give --markers SIZE, --transect-length M or --scale F "
-                                "for metres (percent cover does not depend on it)")
         if elevation > -cfg.ortho.oblique_deg:
             inp.warnings.append(f"the camera looked {-elevation:.0f}° below the horizon (median): cover from such "
                                 f"oblique views over-counts tall colonies; film at least {cfg.ortho.oblique_deg:.0f}° "
                                 "down for cover")
         scale, scale_source = find_scale(cfg, samples.class_points(TRANSECT_LINE) @ R.T, tracked.observations)
         metric = inp.dp_info.depth_units == "metres" or scale_source is not None
+        if not metric:
+            inp.warnings.append("the map has no metric scale (the depth network gives relative depth): lengths and "
+                                "areas are in model units; give --markers SIZE, --transect-length M or --scale F "
+                                "for metres (percent cover does not depend on it)")
         log.info("scale %.6g (%s)", scale, scale_source or "none: model units")
         units = "metres" if metric else "model units"
         writer.units = units
@@ -402,7 +401,7 @@ def place(cfg: MapConfig, inp: Inputs, tracked: Tracked, trajectory_path: Path, 
         poses_out[:, :3, 3] = scale * poses[:, :3, 3] @ R.T
         write_text_atomic(trajectory_path, format_tum(times, poses_out))
         if laz_path is not None:
-            write_laz(laz_path, writer.path, inp.classes, metric, __version__)
+            write_laz(laz_path, writer.path, inp.classes, metric, __version__, lower=writer.lower)
     return Placed(level, elevation, scale, scale_source, metric, kept, times, poses_out)
 
 
@@ -450,7 +449,7 @@ def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, o
         decoded = dive.frames(inp.step * every)
         first = min(pose_at) if pose_at else 0.0
         keys = [t for t in sorted(pose_at) if int(round((t - first) * dive.fps / inp.step)) % every == 0]
-        tiles = {t: footprint_tiles(mg, dem, grid, K, pose_at[t], (dive.width, dive.height)) for t in keys}
+        tiles = {t: footprint_tiles(mg, dem, K, pose_at[t], (dive.width, dive.height)) for t in keys}
         last_use: dict = {}
         for k, t in enumerate(keys):
             for tile in tiles[t]:
@@ -459,7 +458,7 @@ def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, o
                  len(keys))
         wanted = set(keys)
         with scratch_array(paths["mosaic_tif"], (*mg.shape, 4), np.uint8) as rgba:
-            builder = MosaicBuilder(mg, grid, rgba, last_use)
+            builder = MosaicBuilder(mg, grid, dem, rgba, last_use)
             k = 0
             for f in decoded:
                 if f.t not in wanted:
@@ -474,7 +473,7 @@ def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, o
             for r0 in range(0, mg.shape[0], 1024):
                 r1 = min(mg.shape[0], r0 + 1024)
                 block = dem_block(dem, grid, mg, r0, r1)
-                block[~occupied_mask(grid, mg, r0, 0, r1 - r0, mg.shape[1])] = NODATA
+                block[~occupied_mask(builder.footprint, grid, mg, r0, 0, r1 - r0, mg.shape[1])] = NODATA
                 height[mg.shape[0] - r1:mg.shape[0] - r0] = block[::-1]
             write_height_tiff(paths["mosaic_dem_tif"], height, (mg.origin, mg.px), placed.metric)
     return mg
@@ -488,7 +487,7 @@ def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
         centres = {int(i): (placed.scale * placed.R @ c).tolist() for i, c in tracked.observations.centres().items()}
         write_text_atomic(paths["markers"], json.dumps({"units": placed.units, "markers": centres,
                                                         "detections": len(tracked.observations)}, indent=2))
-    name, date, _ = dive_label(inp.dive)
+    label = dive_label(inp.dive)
     finals = paths.finals
     # TagLab: the mosaic and its DEM where there is one (a map's channels must have one size)
     if mosaic is not None:
@@ -496,7 +495,7 @@ def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
     else:
         rgb_dem, shape, px = (finals["ortho_tif"], finals["dem_tif"]), ortho.grid.shape, ortho.cell
     write_text_atomic(paths["taglab"], project_text(taglab_project(
-        name, date, *rgb_dem, shape, px, placed.metric, inp.classes)))
+        label[0], label[1], *rgb_dem, shape, px, placed.metric, inp.classes)))
     write_text_atomic(paths["taglab_dictionary"], json.dumps(taglab_dictionary(inp.classes), indent=1) + "\n")
     inp.warnings.extend(_late_warnings(inp, tracked))
     record = run_record(cfg, inp, tracked, placed, ortho)
@@ -506,7 +505,7 @@ def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
     view = viewer_html(viewer_payload(cloud_sample(paths["ply"]), inp.classes, placed.units))
     write_text_atomic(paths["report"], report_html(png.tobytes(), ortho.rows, inp.classes,
                                                    report_facts(cfg, inp, tracked, placed, ortho, record),
-                                                   inp.warnings, area_units, report_heading(inp, placed), view))
+                                                   inp.warnings, area_units, report_heading(inp, placed, label), view))
     return record
 
 
@@ -518,9 +517,10 @@ def dive_label(dive: Dive) -> tuple[str, str, str]:
     return first.stem, date, source
 
 
-def report_heading(inp: Inputs, placed: Placed) -> dict:
-    """What the top of the report says the map is: the dive, its date, the models, the units."""
-    name, date, source = dive_label(inp.dive)
+def report_heading(inp: Inputs, placed: Placed, label: tuple[str, str, str]) -> dict:
+    """What the top of the report says the map is: the dive and its date (``label``, from
+    :func:`dive_label`), the models, the units."""
+    name, date, source = label
     return {"dive": name, "date": f"{date} ({source})" if date else "unknown",
             "segmentation": f"{inp.seg_info.name} ({inp.seg_info.domain} footage)",
             "depth-pose": f"{inp.dp_info.name} ({inp.dp_info.domain} footage)",

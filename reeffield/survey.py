@@ -319,6 +319,8 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
 
     if engine not in ("local", "ray"):
         raise InputError(f"unknown engine '{engine}'", "use --engine local or --engine ray")
+    if not dives:
+        raise InputError("no dives to map", "give video files or folders, or a dives table with rows")
     out.mkdir(parents=True, exist_ok=True)
     models = [resolve(cfg.depth.model, "depthpose").sha256, resolve(cfg.segment.model, "segment").sha256]
     lock = OutputLock(out / "survey.cover.csv")
@@ -333,7 +335,6 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
                     on_dive(k, len(dives), spec)
                 results.append(attempt_dive(spec, out / spec.name, cfg, models, force, progress))
                 write_tables(out, results)
-        write_tables(out, results)
     finally:
         lock.release()
     return results

@@ -136,3 +136,13 @@ def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_pa
     keep = ("dive", "files", "status", "frames_with_pose", "video_s", "units", "scale_source", "levelling")
     rows = lambda p: [{k: row[k] for k in keep} for row in _rows(p / "survey.dives.csv")]  # noqa: E731
     assert rows(on_ray) == rows(local)
+
+
+@pytest.mark.parametrize("extra, needle", [(["--cpus-per-dive", "0"], "--cpus-per-dive"),
+                                           (["--engine", "spark"], "unknown engine")])
+def test_bad_batch_options_get_one_error_line_and_write_nothing(kit, tmp_path, extra, needle):
+    d, videos, args = kit
+    survey = tmp_path / "survey"
+    r = runner.invoke(app, ["batch", str(videos / "GX010043.MP4"), "--out", str(survey), *extra, *args])
+    assert r.exit_code == 1 and "error:" in r.output and needle in r.output, r.output
+    assert not survey.exists()

@@ -44,13 +44,13 @@ def test_views_of_a_known_seabed_give_back_its_texture_north_up():
     K = np.array([[200.0, 0, W / 2], [0, 200.0, H / 2], [0, 0, 1]])
     mg = mosaic_grid(grid, 0.004, 32767)
     poses = [looking_down(x, 1.0, 1.2) for x in np.linspace(0.4, 2.6, 8)]
-    tiles = [footprint_tiles(mg, grid.height, grid, K, T, (W, H)) for T in poses]
+    tiles = [footprint_tiles(mg, grid.height, K, T, (W, H)) for T in poses]
     last = {}
     for k, ts in enumerate(tiles):
         for t in ts:
             last[t] = k
     out = np.zeros((*mg.shape, 4), np.uint8)
-    builder = MosaicBuilder(mg, grid, out, last)
+    builder = MosaicBuilder(mg, grid, grid.height, out, last)
     for k, T in enumerate(poses):
         builder.add(k, render(K, T, (W, H)), K, T, tiles[k])
     builder.close()
@@ -74,5 +74,5 @@ def test_a_view_of_elsewhere_touches_no_tile():
                      count=np.ones((20, 20), np.int32))
     K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
     mg = mosaic_grid(grid, 0.002, 32767)
-    assert footprint_tiles(mg, grid.height, grid, K, looking_down(50.0, 50.0, 1.0), (320, 240)) == []
-    assert footprint_tiles(mg, grid.height, grid, K, looking_down(0.5, 0.5, 1.0), (320, 240))
+    assert footprint_tiles(mg, grid.height, K, looking_down(50.0, 50.0, 1.0), (320, 240)) == []
+    assert footprint_tiles(mg, grid.height, K, looking_down(0.5, 0.5, 1.0), (320, 240))

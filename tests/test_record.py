@@ -47,6 +47,8 @@ def test_the_writer_keeps_exactly_the_points_at_or_under_the_threshold(tmp_path)
     keep = batch.uncertainty <= 0.5
     assert kept == len(v) == keep.sum() and info["units"] == "metres"
     np.testing.assert_allclose(v["x"], 2 * batch.xyz[keep, 0] + 1, rtol=1e-6)
+    # the lowest corner of what was written (the LAZ's offsets come from it)
+    np.testing.assert_allclose(writer.lower, [v["x"].min(), v["y"].min(), v["z"].min()])
     assert not list(tmp_path.glob(".reef.ply.*"))  # no temporary file left
 
 

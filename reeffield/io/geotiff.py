@@ -81,8 +81,7 @@ def write_class_tiff(path: Path, grid, table: ClassTable, metric: bool) -> None:
 def write_dem_tiff(path: Path, grid, metric: bool) -> None:
     """Height (float32, +z up, the map's units) of each cell; empty cells hold :data:`NODATA`."""
     h = np.where(grid.occupied, grid.height, NODATA).astype(np.float32)[::-1]
-    _write(path, np.ascontiguousarray(h), geo_tags(grid.origin, grid.cell, grid.shape[0], metric, NODATA),
-           "height per cell (+z up)", photometric="minisblack")
+    write_height_tiff(path, np.ascontiguousarray(h), (grid.origin, grid.cell), metric)
 
 
 def write_rgb_tiff(path: Path, grid, metric: bool) -> None:
@@ -90,8 +89,7 @@ def write_rgb_tiff(path: Path, grid, metric: bool) -> None:
     rgba = np.zeros((*grid.shape, 4), np.uint8)
     rgba[..., :3] = grid.rgb
     rgba[..., 3] = np.where(grid.occupied, 255, 0)
-    _write(path, np.ascontiguousarray(rgba[::-1]), geo_tags(grid.origin, grid.cell, grid.shape[0], metric),
-           "mean colour per cell", photometric="rgb", extrasamples=[2])
+    write_rgba_tiff(path, np.ascontiguousarray(rgba[::-1]), (grid.origin, grid.cell), metric, "mean colour per cell")
 
 
 def write_rgba_tiff(path: Path, rgba: np.ndarray, placement: tuple[tuple[float, float], float], metric: bool,
@@ -107,7 +105,7 @@ def write_height_tiff(path: Path, height: np.ndarray, placement: tuple[tuple[flo
                       metric: bool) -> None:
     """An (rows, cols) f4 height raster, north up, empty pixels :data:`NODATA` (as write_rgba_tiff)."""
     origin, px = placement
-    _write(path, height, geo_tags(origin, px, height.shape[0], metric, NODATA), "height per pixel (+z up)",
+    _write(path, height, geo_tags(origin, px, height.shape[0], metric, NODATA), "height (+z up)",
            photometric="minisblack")
 
 

@@ -40,16 +40,20 @@ def classification_lookup(table: ClassTable):
     return lookup
 
 
-def write_laz(path: Path, ply_path: Path, table: ClassTable, metric: bool, version: str) -> int:
-    """Write the PLY cloud at ``ply_path`` as LAZ at ``path``; returns the number of points."""
+def write_laz(path: Path, ply_path: Path, table: ClassTable, metric: bool, version: str, lower=None) -> int:
+    """Write the PLY cloud at ``ply_path`` as LAZ at ``path``; returns the number of points.
+    ``lower``: the cloud's lowest x, y, z where the caller knows them (the header's offsets);
+    otherwise one more pass over the cloud finds them."""
     import laspy
 
-    lo = np.full(3, np.inf)
-    for v in ply_chunks(ply_path):
-        if len(v):
-            lo = np.minimum(lo, [v["x"].min(), v["y"].min(), v["z"].min()])
+    if lower is None:
+        lower = np.full(3, np.inf)
+        for v in ply_chunks(ply_path):
+            if len(v):
+                lower = np.minimum(lower, [v["x"].min(), v["y"].min(), v["z"].min()])
+    lower = np.asarray(lower, np.float64)
     header = laspy.LasHeader(point_format=7, version="1.4")
-    header.offsets = np.floor(np.where(np.isfinite(lo), lo, 0.0))
+    header.offsets = np.floor(np.where(np.isfinite(lower), lower, 0.0))
     header.scales = np.full(3, QUANTUM)
     header.add_extra_dim(laspy.ExtraBytesParams(name="confidence", type=np.float32,
                                                 description="mean softmax probability"))

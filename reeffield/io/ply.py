@@ -62,6 +62,7 @@ class PlyStreamWriter:
         self._tmp = Path(tmp)
         self._f = os.fdopen(fd, "wb")
         self.count = 0
+        self.lower = None  # after close: (3,) f8 lowest x, y, z of the points written (None: none)
 
     def append(self, points: Points) -> None:
         if len(points):
@@ -71,7 +72,8 @@ class PlyStreamWriter:
     def close(self, threshold: float = np.inf, comments=(),
               transform: tuple[np.ndarray, np.ndarray] | None = None) -> int:
         """Write the final PLY of the points whose uncertainty is at most ``threshold``, positions
-        mapped by ``transform`` = (A 3x3, b) as A p + b; returns the number of points kept."""
+        mapped by ``transform`` = (A 3x3, b) as A p + b; returns the number of points kept and
+        leaves their lowest corner in ``lower``."""
         self._f.close()
         kept = 0
         chunk = 1 << 20
@@ -91,6 +93,9 @@ class PlyStreamWriter:
                         p = np.stack([keep["x"], keep["y"], keep["z"]], 1).astype(np.float64) @ np.asarray(A).T + b
                         keep["x"], keep["y"], keep["z"] = p[:, 0], p[:, 1], p[:, 2]
                     out.write(keep.tobytes())
+                    if len(keep):
+                        lo = np.array([keep["x"].min(), keep["y"].min(), keep["z"].min()], np.float64)
+                        self.lower = lo if self.lower is None else np.minimum(self.lower, lo)
             os.chmod(final_tmp, 0o644)
             os.replace(final_tmp, self.path)
         finally:

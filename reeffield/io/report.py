@@ -152,9 +152,7 @@ h1 {{ font-size: 1.5em; }} h2 {{ font-size: 1.15em; margin-top: 1.6em; }}
 table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 3px 8px; text-align: left; }}
 .warn li {{ color: #8a5a00; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 .cols {{ display: flex; gap: 2em; flex-wrap: wrap; }}
-table.head th {{ background: #f3f6f8; }} .v3bar, .v3classes {{ margin: .4em 0; font-size: .9em; }}
-.v3c {{ display: inline-block; margin-right: 1em; }} .v3c span {{ display: inline-block; width: .9em; height: .9em;
-  border: 1px solid #333; margin: 0 .3em; vertical-align: middle; }} .v3help {{ font-size: .85em; color: #555; }}
+table.head th {{ background: #f3f6f8; }} .note {{ font-size: .85em; color: #555; }}
 </style></head><body>
 <h1>Benthic map and cover{": " + title if title else ""}</h1>
 <table class="head">{sub}</table>{n_warn}
@@ -162,7 +160,7 @@ table.head th {{ background: #f3f6f8; }} .v3bar, .v3classes {{ margin: .4em 0; f
 <div class="cols"><div><h2>Cover by class</h2>{chart}</div><div><h2>Cover by group</h2>{gchart}</div></div>
 <h2>Ortho map</h2><img alt="ortho map: colour, class, height" src="data:image/png;base64,{img}">
 <h2>Cover table</h2>
-<p class="v3help">Cover of the whole mapped area: every occupied ortho cell, each cell's class by its points' vote
+<p class="note">Cover of the whole mapped area: every occupied ortho cell, each cell's class by its points' vote
 (reef.cover.csv). A fixed corridor's cover, such as a synthetic dive's gt/cover.csv, covers another area:
 compare the two with <code>reeffield eval</code>, which crops the map to the corridor first.</p>
 <table><tr><th>id</th><th>class</th><th>group</th><th>cells</th><th>area ({html.escape(area_units)})</th><th>%</th></tr>

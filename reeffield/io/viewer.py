@@ -33,7 +33,8 @@ def cloud_sample(ply_path: Path, max_points: int = MAX_POINTS, seed: int = 0) ->
         v = v[rng.random(len(v)) < keep] if keep < 1.0 else v
         parts.append(v)
     v = np.concatenate(parts) if parts else np.zeros(0, VERTEX)
-    v = v[:max_points]
+    if len(v) > max_points:  # the draw overshot: drop the excess at random, not the dive's end
+        v = v[np.sort(rng.choice(len(v), max_points, replace=False))]
     xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
     ok = np.isfinite(xyz).all(1)
     return {"xyz": xyz[ok], "rgb": np.stack([v["red"], v["green"], v["blue"]], 1)[ok],
@@ -64,7 +65,8 @@ def viewer_html(payload: dict) -> str:
         f'<span style="background:rgb({c["color"][0]},{c["color"][1]},{c["color"][2]})"></span>'
         f'{html.escape(c["name"])}</label>' for c in payload["classes"])
     data = json.dumps(payload, separators=(",", ":"))
-    return f"""<div id="view3d" data-drawn="0">
+    return f"""<style>{_CSS}</style>
+<div id="view3d" data-drawn="0">
 <canvas id="v3canvas" width="1200" height="640" style="width:100%;max-width:1200px;background:#10202a;cursor:grab"></canvas>
 <div class="v3bar">colour: <select id="v3mode"><option value="rgb">RGB</option><option value="cls">class</option>
 <option value="height">height</option><option value="conf">confidence</option></select>
@@ -78,6 +80,17 @@ point size <input id="v3size" type="range" min="1" max="8" value="2">
 <script id="v3data" type="application/json">{data}</script>
 <script>{_SCRIPT}</script>"""
 
+
+def viewer_page(payload: dict, title: str) -> str:
+    """The 3D view alone, as one offline page (``reeffield view``)."""
+    return (f'<!doctype html>\n<html lang="en"><head><meta charset="utf-8"><title>reeffield view: {html.escape(title)}'
+            '</title>\n<style>body { font-family: system-ui, sans-serif; margin: 1.5em; }</style></head><body>'
+            f"<h1>{html.escape(title)}</h1>\n{viewer_html(payload)}\n</body></html>\n")
+
+
+_CSS = (".v3bar, .v3classes { margin: .4em 0; font-size: .9em; } .v3c { display: inline-block; margin-right: 1em; } "
+        ".v3c span { display: inline-block; width: .9em; height: .9em; border: 1px solid #333; margin: 0 .3em; "
+        "vertical-align: middle; } .v3help { font-size: .85em; color: #555; }")
 
 # the viewer: WebGL 1, one draw call; colours recomputed on the CPU when the mode or a toggle changes
 _SCRIPT = r"""
