@@ -6,8 +6,9 @@ sizes, against the shipped networks: ms per call in torch eager and in onnxrunti
 
 Peers, randomly initialised (their speed does not depend on the weights; no checkpoint is
 downloaded): the Coralscapes SegFormer (MiT-B2, 768-wide decoder, 40 classes, 1024x1024;
-export.convert.coralscapes_segformer_config) and SC-SfMLearner's ResNet-18 DispResNet + PoseResNet
-at 832x256 as a 2-frame depthpose graph (export.convert). "map cost" is ms of network time per second
+export.convert.coralscapes_segformer_config), SC-SfMLearner's ResNet-18 DispResNet + PoseResNet
+at 832x256 as a 2-frame depthpose graph, and DeepReefMap v2's SfMModel (DeepLabV3+ on a ResNeXt-50,
+its pose heads) at its 640x384 over its 2-frame buffer (export.convert). "map cost" is ms of network time per second
 of video under the balanced preset's rates: 3.75 segmented keyframes a second, flip-averaged (two
 calls each; a 1024x1024 patch over a 16:9 frame is one tile at the shipped patch rule) and 7.5 depth
 frames a second (windows sharing a frame: 7.5 / (N - 1) calls).
@@ -32,8 +33,9 @@ def main(argv=None) -> None:
     import torch
     import transformers
 
-    from export.convert import (ScDispResNet, ScPoseResNet, ScSfmWrapper, SegformerWrapper, convert_scsfm,
-                                convert_segformer, coralscapes_segformer_config)
+    from export.convert import (DeepReefMapSfM, DeepReefMapWrapper, ScDispResNet, ScPoseResNet, ScSfmWrapper,
+                                SegformerWrapper, convert_deepreefmap, convert_scsfm, convert_segformer,
+                                coralscapes_segformer_config)
     from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint, ort_session, time_ms
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -64,6 +66,17 @@ def main(argv=None) -> None:
         s = ort_session(tmp / "scsfm.onnx")
         o_ms = time_ms(lambda: s.run(None, {"frames": frames}), args.repeat)
         rows.append(("SC-SfMLearner ResNet-18 (disp + pose), depthpose N=2", "2 x 832x256", t_ms, o_ms,
+                     DEPTH_FPS / (2 - 1) * o_ms))
+
+        v2 = DeepReefMapSfM()
+        convert_deepreefmap(None, tmp / "deepreefmap.onnx", window=2, size=(640, 384), net=v2)
+        frames = rng.integers(0, 255, (1, 2, 384, 640, 3), dtype=np.uint8)
+        w = DeepReefMapWrapper(v2.eval()).eval()
+        with torch.no_grad():
+            t_ms = time_ms(lambda: w(torch.from_numpy(frames)), args.repeat)
+        s = ort_session(tmp / "deepreefmap.onnx")
+        o_ms = time_ms(lambda: s.run(None, {"frames": frames}), args.repeat)
+        rows.append(("DeepReefMap v2 SfMModel (DeepLabV3+ ResNeXt-50), depthpose N=2", "2 x 640x384", t_ms, o_ms,
                      DEPTH_FPS / (2 - 1) * o_ms))
 
     for name, kind in (("segment", "segment"), ("depthpose", "depthpose")):

@@ -140,6 +140,9 @@ def adapt(net: SegNet, images: np.ndarray, coords, masks, steps: int = 150, lr: 
         p.requires_grad_(False)
     opt = torch.optim.Adam(net.decoder.parameters(), lr=lr)
     net.decoder.train()
+    for m in net.decoder.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
     t0 = time.time()
     for step in range(1, steps + 1):
         logits = decode(feats)

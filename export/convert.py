@@ -4,6 +4,8 @@
     python -m export.convert segformer path/to/checkpoint_dir --out models/coralscapes-segformer.onnx
     # SC-SfMLearner DispResNet + PoseResNet checkpoints
     python -m export.convert scsfm dispnet_checkpoint.pth.tar exp_pose_checkpoint.pth.tar --out models/scsfm.onnx
+    # DeepReefMap v2's depth-pose network (mee-deepreefmap's sfm_net.pth)
+    python -m export.convert deepreefmap sfm_net.pth --out models/deepreefmap-v2.onnx
 
 The SC-SfMLearner networks are re-declared here with the same module layout as their release, so
 their ``state_dict`` loads as is; their pose net maps target-frame points into the source frame
@@ -222,6 +224,173 @@ def convert_scsfm(disp_ckpt: Path | None, pose_ckpt: Path | None, out: Path, win
     return parity(wrapper, out, [x], "frames")
 
 
+# --- DeepReefMap v2 (mee-deepreefmap's SfMModel) -------------------------------------------------
+#
+# Its ``SfMModel``: segmentation_models_pytorch's DeepLabV3Plus on a ResNeXt-50 32x4d (output stride
+# 16: layer4 undilated strides, dilation 2) as ``depth_net``, and three heads on the encoder's last
+# features: ``squeeze_unsqueeze`` mixes each frame's features with the window's first frame's,
+# ``pose_reduction`` narrows them, ``pose_decoder`` turns every ordered pair of frames into 6 numbers.
+# Re-declared here module for module, so its state_dict loads by its own keys.
+
+class _SeparableConv2d(nn.Sequential):
+    """smp's SeparableConv2d: a depthwise conv (no bias) then a 1x1 pointwise one."""
+
+    def __init__(self, cin, cout, kernel_size, padding=0, dilation=1, bias=True):
+        super().__init__(nn.Conv2d(cin, cin, kernel_size, padding=padding, dilation=dilation, groups=cin, bias=False),
+                         nn.Conv2d(cin, cout, 1, bias=bias))
+
+
+def _bn_relu(conv: nn.Module, c: int) -> nn.Sequential:
+    return nn.Sequential(conv, nn.BatchNorm2d(c), nn.ReLU())
+
+
+class _AsppPooling(nn.Sequential):
+    def __init__(self, cin, cout):
+        super().__init__(nn.AdaptiveAvgPool2d(1), nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU())
+
+    def forward(self, x):
+        size = x.shape[-2:]
+        for m in self:
+            x = m(x)
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class _Aspp(nn.Module):
+    """smp's ASPP with separable atrous branches (DeepLabV3Plus's default) at rates 12, 24, 36."""
+
+    def __init__(self, cin, cout, rates=(12, 24, 36)):
+        super().__init__()
+        self.convs = nn.ModuleList(
+            [_bn_relu(nn.Conv2d(cin, cout, 1, bias=False), cout)]
+            + [_bn_relu(_SeparableConv2d(cin, cout, 3, padding=r, dilation=r, bias=False), cout) for r in rates]
+            + [_AsppPooling(cin, cout)])
+        self.project = nn.Sequential(nn.Conv2d(5 * cout, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(),
+                                     nn.Dropout(0.5))
+
+    def forward(self, x):
+        return self.project(torch.cat([c(x) for c in self.convs], 1))
+
+
+class _DeepLabV3PlusDecoder(nn.Module):
+    def __init__(self, encoder_channels, out=256):
+        super().__init__()
+        self.aspp = nn.Sequential(_Aspp(encoder_channels[-1], out),
+                                  _SeparableConv2d(out, out, 3, padding=1, bias=False), nn.BatchNorm2d(out), nn.ReLU())
+        self.up = nn.UpsamplingBilinear2d(scale_factor=4)
+        self.block1 = _bn_relu(nn.Conv2d(encoder_channels[2], 48, 1, bias=False), 48)
+        self.block2 = _bn_relu(_SeparableConv2d(48 + out, out, 3, padding=1, bias=False), out)
+
+    def forward(self, features):
+        """features: smp's encoder list [input, stride 2, 4, 8, 16, 16 (dilated)]."""
+        high = self.block1(features[2])
+        return self.block2(torch.cat([self.up(self.aspp(features[-1])), high], 1))
+
+
+class _DeepLabV3Plus(nn.Module):
+    """smp.DeepLabV3Plus(encoder_name="resnext50_32x4d", classes=1, activation=None)."""
+
+    def __init__(self):
+        super().__init__()
+        self.encoder = Encoder("resnext50_32x4d", 3)
+        for m in self.encoder.layer4.modules():  # smp's make_dilated(16): every conv of layer4
+            if isinstance(m, nn.Conv2d):
+                m.stride, m.dilation = (1, 1), (2, 2)
+                m.padding = ((m.kernel_size[0] // 2) * 2, (m.kernel_size[1] // 2) * 2)
+        self.decoder = _DeepLabV3PlusDecoder([3] + self.encoder.channels)
+        self.segmentation_head = nn.Sequential(nn.Conv2d(256, 1, 1), nn.UpsamplingBilinear2d(scale_factor=4),
+                                               nn.Identity())
+
+    def features(self, x):
+        return [x] + self.encoder(x)
+
+
+class DeepReefMapSfM(nn.Module):
+    """DeepReefMap v2's SfMModel (``reduction``: pose_reduction's width, 512 in the release)."""
+
+    def __init__(self, reduction: int = 512):
+        super().__init__()
+        self.depth_net = _DeepLabV3Plus()
+        r = reduction
+        self.pose_reduction = nn.Sequential(nn.Conv2d(2048, r, 1), nn.ReLU(), nn.BatchNorm2d(r))
+        self.squeeze_unsqueeze = nn.Sequential(
+            nn.Conv2d(4096, 512, 1), nn.ReLU(), nn.BatchNorm2d(512), nn.Conv2d(512, 512, 1), nn.ReLU(),
+            nn.BatchNorm2d(512), nn.Conv2d(512, 2048, 1), nn.ReLU(), nn.BatchNorm2d(2048))
+        self.pose_decoder = nn.Sequential(
+            nn.Conv2d(2 * r, 256, 1), nn.ReLU(), nn.BatchNorm2d(256), nn.Conv2d(256, 256, 3), nn.ReLU(),
+            nn.BatchNorm2d(256), nn.Conv2d(256, 256, 3), nn.ReLU(), nn.BatchNorm2d(256),
+            nn.Conv2d(256, 6, 3, bias=False))
+
+    def forward(self, x):
+        """x [N, 3, H, W] normalised frames of one window -> depth [N, H, W], pose vectors [N, N, 6]
+        (its get_depths_and_poses with batch 1; frame 0 is the reference)."""
+        feats = self.depth_net.features(x)
+        last = feats[-1]
+        ref = last[:1].expand_as(last)
+        feats = feats[:-1] + [last + self.squeeze_unsqueeze(torch.cat([last, ref], 1))]
+        raw = self.depth_net.segmentation_head(self.depth_net.decoder(feats))[:, 0]
+        depth = 1.0 / (25.0 * torch.sigmoid(raw) + 0.1)
+        red = self.pose_reduction(feats[-1])
+        N, C, h, w = red.shape
+        a = red[:, None].expand(N, N, C, h, w)  # [i, j] = frame i
+        pairs = torch.cat([a, a.transpose(0, 1)], 2).reshape(N * N, 2 * C, h, w)  # [i, j] = (frame i, frame j)
+        return depth, self.pose_decoder(pairs).mean(dim=(2, 3)).reshape(N, N, 6) * 0.01
+
+
+class DeepReefMapWrapper(nn.Module):
+    """frames uint8 [1, N, H, W, 3] -> depth [1, N, H, W], pose [1, N-1, 4, 4] (contract). The pose
+    between frames k and k+1 is DeepReefMap's own: (P[k+1, k] - P[k, k+1]) / 2 as translation and
+    Euler angles, which its reconstruction chains as T_world_cam[k+1] = T_world_cam[k] @ T — the
+    contract's T_cam_k <- cam_k+1 already."""
+
+    def __init__(self, net: DeepReefMapSfM, mean: float = 0.45, std: float = 0.225):
+        super().__init__()
+        self.net, self.mean, self.std = net, mean, std
+
+    def forward(self, frames):
+        _, N, H, W, _ = frames.shape
+        x = ((frames[0].float() / 255.0 - self.mean) / self.std).permute(0, 3, 1, 2)
+        depth, P = self.net(x)
+        k = torch.arange(N - 1)
+        vec = (P[k + 1, k] - P[k, k + 1]) / 2
+        return depth[None], euler_pose_to_matrix(vec)[None]
+
+
+def deepreefmap_reduction(state: dict) -> int:
+    """The release's head widths differ between versions: pose_reduction's from its weights."""
+    if "squeeze_unsqueeze.0.weight" not in state:
+        raise SystemExit("this checkpoint has no squeeze_unsqueeze head: an earlier DeepReefMap SfMModel, whose "
+                         "forward differs; convert the release with src/sfm/model.py's current SfMModel")
+    return int(state["pose_reduction.0.weight"].shape[0])
+
+
+def convert_deepreefmap(ckpt: Path | None, out: Path, window: int = 2, size=(640, 384),
+                        net: DeepReefMapSfM | None = None,
+                        trained_on: str = "real reef video (DeepReefMap v2 release, sfm_net.pth)") -> float:
+    """Export DeepReefMap v2's SfMModel (from its checkpoint, or a given module) as a depthpose model;
+    returns the ORT-vs-torch parity error. Its inference sets every BatchNorm's eps to 1e-4 after
+    loading (reconstruct.py), and so does this."""
+    if ckpt:
+        state = _load_state(ckpt)
+        net = DeepReefMapSfM(deepreefmap_reduction(state))
+        net.load_state_dict(state)
+    net = net or DeepReefMapSfM()
+    for m in net.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.eps = 1e-4
+    wrapper = DeepReefMapWrapper(net.eval()).eval()
+    W, H = size
+    x = np.random.default_rng(0).integers(0, 255, (1, window, H, W, 3), dtype=np.uint8)
+    export_graph(wrapper, torch.from_numpy(x), out, "frames", ["depth", "pose"], {})
+    # the release's pinhole intrinsics at 640x384 (example_inputs/intrinsics.json), scaled to size
+    sx, sy = W / 640, H / 384
+    set_metadata(out, {"reeffield.kind": "depthpose", "reeffield.schema": SCHEMA, "reeffield.input_size": [W, H],
+                       "reeffield.license": "Apache-2.0 (DeepReefMap)", "reeffield.trained_on": trained_on,
+                       "reeffield.window": window,
+                       "reeffield.intrinsics": {"fx": 317.0 * sx, "fy": 327.0 * sy, "cx": 304.0 * sx, "cy": 176.0 * sy},
+                       "reeffield.depth_units": "relative"})
+    return parity(wrapper, out, [x], "frames")
+
+
 # --- SegFormer (Coralscapes) -------------------------------------------------------------------------
 
 class SegformerWrapper(nn.Module):
@@ -297,6 +466,11 @@ def main(argv=None) -> None:
     b.add_argument("--layers", type=int, default=18)
     b.add_argument("--window", type=int, default=2)
     b.add_argument("--size", default="832x256")
+    c = sub.add_parser("deepreefmap")
+    c.add_argument("checkpoint", type=Path, help="the release's sfm_net.pth")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--window", type=int, default=2)
+    c.add_argument("--size", default="640x384")
     args = ap.parse_args(argv)
     w, h = (int(v) for v in args.size.lower().split("x"))
     if args.what == "segformer":
@@ -304,6 +478,8 @@ def main(argv=None) -> None:
 
         model = SegformerForSemanticSegmentation.from_pretrained(str(args.checkpoint), local_files_only=True)
         err = convert_segformer(model, args.out, (w, h))
+    elif args.what == "deepreefmap":
+        err = convert_deepreefmap(args.checkpoint, args.out, args.window, (w, h))
     else:
         err = convert_scsfm(args.disp, args.pose, args.out, args.window, (w, h), args.layers)
     print(f"wrote {args.out}; parity onnxruntime vs torch: max relative error {err:.2e}")

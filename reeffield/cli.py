@@ -234,7 +234,9 @@ def map_(
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Also write the orthomosaic at the video's resolution (reef.mosaic.tif, for TagLab; a second pass over the video).")] = None,
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
-    force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs.")] = False,
+    resume: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Checkpoint the map as it goes (in OUT's .resume/ folder) and continue from the checkpoint a killed run of the same map left; the map is the one an uninterrupted run makes.")] = False,
+    checkpoint_every: Annotated[float, typer.Option(rich_help_panel="Outputs", help="With --resume: seconds of video between checkpoints (a kill costs at most this much mapping).")] = 120.0,
+    force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs (with --resume: start over from a checkpoint of other inputs or settings).")] = False,
 ) -> None:
     """Turn a dive video into a semantic 3D point cloud (PLY, LAZ), maps (GeoTIFF, orthomosaic), cover, a
     TagLab project, a report and a run record."""
@@ -246,6 +248,8 @@ def map_(
 
         if sweep is not None and sweep < 0:
             raise InputError(f"--sweep {sweep:g} is not a time", "give seconds >= 0 (0 turns the depth sweep off)")
+        if resume and not checkpoint_every > 0:
+            raise InputError(f"--checkpoint-every {checkpoint_every:g} is not a period", "give seconds of video > 0")
         cfg = with_overrides(get_preset(preset), **{
             "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
             "depth.refine": refine, "depth.sweep_baseline_s": sweep, "segment.flip": flip, "segment.zoom": seg_zoom,
@@ -256,7 +260,8 @@ def map_(
 
         with warnings.catch_warnings(record=True) as caught, progress_bars() as progress:
             warnings.simplefilter("always", RuntimeWarning)
-            result = run(cfg, videos, out, force=force, progress=progress)
+            result = run(cfg, videos, out, force=force, progress=progress,
+                         checkpoint_every_s=checkpoint_every if resume else None)
         for w in caught:
             if issubclass(w.category, RuntimeWarning) and "CUDA" in str(w.message):
                 console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
@@ -287,6 +292,8 @@ def batch(
     engine: Annotated[str, typer.Option(help="local (one dive after another here) or ray (each dive a Ray task; pip install 'reeffield[ray]').")] = "local",
     address: Annotated[Optional[str], typer.Option(help="With --engine ray: the cluster's address (default: start a local one).")] = None,
     cpus_per_dive: Annotated[int, typer.Option(help="With --engine ray: CPUs each dive's task asks for.")] = 2,
+    resume: Annotated[bool, typer.Option(help="Checkpoint each map as it goes: a killed batch continues the dive it was mapping from its last checkpoint (see map --resume).")] = False,
+    checkpoint_every: Annotated[float, typer.Option(help="With --resume: seconds of video between checkpoints.")] = 120.0,
     force: Annotated[bool, typer.Option(help="Map again dives whose folder holds a map made otherwise.")] = False,
 ) -> None:
     """Map a survey: every recording among INPUTS into OUT/<dive>/, one failure never stopping the
@@ -309,17 +316,22 @@ def batch(
             "depth.model": depth_model, "segment.model": segment_model, "ortho.mosaic": mosaic, "threads": threads})
         if cpus_per_dive < 1:
             raise InputError(f"--cpus-per-dive {cpus_per_dive} is not a CPU count", "give 1 or more")
+        if resume and not checkpoint_every > 0:
+            raise InputError(f"--checkpoint-every {checkpoint_every:g} is not a period", "give seconds of video > 0")
         console.print(f"{len(specs)} dive(s): " + ", ".join(f"{s.name} ({len(s.files)} file{'s' * (len(s.files) > 1)})"
                                                           for s in specs), highlight=False)
         verb = "finished" if engine == "ray" else "mapping"
 
-        def on_dive(k, n, spec):
-            console.print(f"[bold]dive {k + 1}/{n}[/] {verb}: {escape(spec.name)}", highlight=False)
-
         with progress_bars() as progress:
+            def on_dive(k, n, spec):
+                console.print(f"[bold]dive {k + 1}/{n}[/] {verb}: {escape(spec.name)}", highlight=False)
+                # the survey's own bar: dives done (locally, the current dive's bars below it)
+                progress("survey: dives done", k + 1 if engine == "ray" else k, n)
+
             results = run_batch(specs, out, cfg, force=force, on_dive=on_dive,
                                 progress=progress if engine == "local" else None, engine=engine, address=address,
-                                cpus_per_dive=cpus_per_dive)
+                                cpus_per_dive=cpus_per_dive, checkpoint_every_s=checkpoint_every if resume else None)
+            progress("survey: dives done", len(specs), len(specs))
         for r in results:
             colour = {"done": "green", "skipped": "cyan", "failed": "red"}[r.status]
             console.print(f"[{colour}]{r.status:8}[/] {escape(r.spec.name)}" + (f": {escape(printable(r.error))}" if r.error else ""),

@@ -64,7 +64,9 @@ def _spread(depths: list[np.ndarray]) -> np.ndarray:
 
 
 class DepthPoseEstimator:
-    """Feed frames (index, t, rgb at the model's input size, payload); get DepthFrames in order."""
+    """Feed frames (index, t, rgb at the model's input size, payload); get DepthFrames in order:
+    :meth:`run` over an iterable, or :meth:`push` one frame at a time and :meth:`finish`; between
+    two pushes its whole state is :meth:`state` (a long map's checkpoint)."""
 
     def __init__(self, info: ModelInfo, session, stride: int | None = None, align_scale: bool | None = None,
                  K: np.ndarray | None = None, refine: bool = False):
@@ -83,6 +85,8 @@ class DepthPoseEstimator:
         self.align_scale = (info.depth_units == "relative") if align_scale is None else align_scale
         self.windows_run = 0
         self.scales: list[float] = []
+        self._buf: list[_Pending] = []  # frames not yet emitted (plus the shared ones), in order
+        self._history: deque[_Pending] = deque(maxlen=self.N)  # the last N frames, emitted or not
 
     def _infer(self, rgbs: list[np.ndarray]):
         x = np.stack(rgbs)[None]
@@ -94,30 +98,63 @@ class DepthPoseEstimator:
         return depth, pose, unc
 
     def run(self, frames: Iterable[tuple[int, float, np.ndarray, Any]]) -> Iterator[DepthFrame]:
+        """DepthFrames of ``frames`` (index, t, rgb, payload), in order: :meth:`push` each, then
+        :meth:`finish`."""
+        self._buf, self._history = [], deque(maxlen=self.N)
+        for index, t, rgb, payload in frames:
+            yield from self.push(index, t, rgb, payload)
+        yield from self.finish()
+
+    def push(self, index: int, t: float, rgb: np.ndarray, payload: Any = None) -> list[DepthFrame]:
+        """Take the next frame; returns the frames it completes (none until a window is full)."""
         N, S = self.N, self.stride
         keep = N - S  # frames a window shares with the next
-        buf: list[_Pending] = []  # frames not yet emitted (plus the shared ones), in order
-        history: deque[_Pending] = deque(maxlen=N)  # the last N frames, emitted or not
-        for index, t, rgb, payload in frames:
-            p = _Pending(index, t, rgb, payload, [], [])
-            buf.append(p)
-            history.append(p)
-            if len(buf) == N:
-                self._window(buf, n_real=N)
-                for i in range(N - keep):
-                    yield self._emit(buf[i], buf[i + 1])
-                buf = buf[N - keep:]
+        p = _Pending(index, t, rgb, payload, [], [])
+        self._buf.append(p)
+        self._history.append(p)
+        if len(self._buf) < N:
+            return []
+        buf = self._buf
+        self._window(buf, n_real=N)
+        out = [self._emit(buf[i], buf[i + 1]) for i in range(N - keep)]
+        self._buf = buf[N - keep:]
+        return out
+
+    def finish(self) -> list[DepthFrame]:
+        """After the last frame: the frames still held back."""
+        buf, history, N = self._buf, self._history, self.N
+        self._buf = []
         if not buf:
-            return
+            return []
         if self.windows_run == 0:
             if len(buf) < 2:
-                return  # a clip too short to estimate motion
+                return []  # a clip too short to estimate motion
             self._window(buf + [buf[-1]] * (N - len(buf)), n_real=len(buf))
         elif any(not p.depths for p in buf):
             # a last window that ends at the final frame, reaching back over emitted frames
             self._window(list(history), n_real=len(history))
-        for i, p in enumerate(buf):
-            yield self._emit(p, buf[i + 1] if i + 1 < len(buf) else None)
+        return [self._emit(p, buf[i + 1] if i + 1 < len(buf) else None) for i, p in enumerate(buf)]
+
+    def state(self, payload_state=lambda payload: payload) -> dict:
+        """What the estimator holds between two pushes, as a checkpoint tree (reeffield.checkpoint);
+        ``payload_state`` turns a frame's payload into one."""
+        history = list(self._history)
+        n_buf = len(self._buf)
+        if any(a is not b for a, b in zip(history[len(history) - n_buf:], self._buf)) or n_buf > len(history):
+            raise AssertionError("the frames held back are not the last ones taken")
+        return {"windows_run": self.windows_run, "scales": list(self.scales), "n_buf": n_buf,
+                "history": [{"index": p.index, "t": p.t, "rgb": p.rgb, "payload": payload_state(p.payload),
+                             "depths": list(p.depths), "uncs": list(p.uncs), "T": p.T} for p in history]}
+
+    def restore(self, state: dict, payload_from_state=lambda tree: tree) -> None:
+        """Continue from a :meth:`state` (on an estimator made with the same model and settings)."""
+        self.windows_run = int(state["windows_run"])
+        self.scales = [float(x) for x in state["scales"]]
+        history = [_Pending(int(p["index"]), float(p["t"]), p["rgb"], payload_from_state(p["payload"]),
+                            list(p["depths"]), list(p["uncs"]), p["T"]) for p in state["history"]]
+        self._history = deque(history, maxlen=self.N)
+        n_buf = int(state["n_buf"])
+        self._buf = history[len(history) - n_buf:] if n_buf else []
 
     def _window(self, win: list[_Pending], n_real: int) -> None:
         """Run one window; give its frames depth estimates and (where missing) poses."""

@@ -111,6 +111,14 @@ class Fuser:
             with self.timer("writing"):
                 self.sink(pts)
 
+    def state(self) -> dict:
+        """The fuser between two frames, as a checkpoint tree: its volume and frame count."""
+        return {"fused": self.fused, "volume": self.volume.state() if self.volume is not None else None}
+
+    def restore(self, state: dict) -> None:
+        self.fused = int(state["fused"])
+        self.volume = TsdfVolume.from_state(state["volume"]) if state["volume"] is not None else None
+
     def close(self) -> None:
         if self.volume is None:
             return
@@ -164,6 +172,18 @@ class CloudSamples:
                 bucket = self._kept.setdefault(cid, [])
                 if sum(len(b) for b in bucket) < self.KEPT_PER_CLASS:
                     bucket.append(sel.copy())
+
+    def state(self) -> dict:
+        """What was noted so far, with the sampler's random state, as a checkpoint tree."""
+        return {"positions": self.positions, "uncertainty": list(self._uncertainty),
+                "kept": [[cid, list(parts)] for cid, parts in sorted(self._kept.items())],
+                "rng": self._rng.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        self.positions = np.asarray(state["positions"], np.float32)
+        self._uncertainty = list(state["uncertainty"])
+        self._kept = {int(cid): list(parts) for cid, parts in state["kept"]}
+        self._rng.bit_generator.state = state["rng"]
 
     def drop_threshold(self, fraction: float) -> float:
         """The uncertainty above which the ``fraction`` most uncertain points lie (inf: keep all)."""

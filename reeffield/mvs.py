@@ -266,33 +266,57 @@ def neighbour_offsets(rate_fps: float, baseline_s: float) -> tuple[int, ...]:
     return (-far, far)
 
 
-def swept(frames: Iterable, K: np.ndarray, offsets: tuple[int, ...], wanted: Callable[[object], bool],
-          settings: SweepSettings = SweepSettings(), timer=None) -> Iterator:
-    """DepthFrames in order, the ``wanted`` ones with their depth refined by :func:`refine_depth`
-    against the frames at ``offsets`` (those that exist: the first and last frames have neighbours
-    on one side only). Holds back max(offsets) frames, so memory stays bounded; ``timer(stage)``
-    (a context manager, e.g. the pipeline's StageTimer) books the sweep's time as "depth_sweep"."""
-    ahead = max(o for o in offsets if o > 0) if any(o > 0 for o in offsets) else 0
-    behind = -min(o for o in offsets if o < 0) if any(o < 0 for o in offsets) else 0
-    window: deque = deque(maxlen=behind + 1 + ahead)  # frames i - behind .. i + ahead
-    clock = timer or (lambda stage: nullcontext())
+class DepthSweep:
+    """:func:`refine_depth` over a stream of DepthFrames, one at a time: :meth:`push` a frame, get
+    the frames that now have every neighbour they will get; :meth:`finish` after the last. The
+    ``wanted`` ones have their depth refined against the frames at ``offsets`` (those that exist:
+    the first and last frames have neighbours on one side only). Holds back max(offsets) frames,
+    so memory stays bounded; ``timer(stage)`` (a context manager, e.g. the pipeline's StageTimer)
+    books the sweep's time as "depth_sweep". Between two pushes its state is the frames held
+    (:attr:`window`) and how many came in (:attr:`n_in`)."""
 
-    def emit(pos: int):
+    def __init__(self, K: np.ndarray, offsets: tuple[int, ...], wanted: Callable[[object], bool],
+                 settings: SweepSettings = SweepSettings(), timer=None):
+        self.K, self.offsets, self.wanted, self.settings = K, offsets, wanted, settings
+        self.ahead = max(o for o in offsets if o > 0) if any(o > 0 for o in offsets) else 0
+        behind = -min(o for o in offsets if o < 0) if any(o < 0 for o in offsets) else 0
+        self.window: deque = deque(maxlen=behind + 1 + self.ahead)  # frames i - behind .. i + ahead
+        self.n_in = 0
+        self._clock = timer or (lambda stage: nullcontext())
+
+    def _emit(self, pos: int):
+        window = self.window
         df = window[pos]
-        if wanted(df):
-            nb = [(window[pos + o].rgb, window[pos + o].T_world_cam) for o in offsets
+        if self.wanted(df):
+            nb = [(window[pos + o].rgb, window[pos + o].T_world_cam) for o in self.offsets
                   if 0 <= pos + o < len(window)]
             if nb:
-                with clock("depth_sweep"):
-                    df.depth, _ = refine_depth(df.rgb, df.depth, K, df.T_world_cam, nb, settings)
+                with self._clock("depth_sweep"):
+                    df.depth, _ = refine_depth(df.rgb, df.depth, self.K, df.T_world_cam, nb, self.settings)
         return df
 
-    n_in = 0
-    for df in frames:
-        window.append(df)
-        n_in += 1
-        if n_in > ahead:
+    def push(self, df) -> list:
+        self.window.append(df)
+        self.n_in += 1
+        if self.n_in > self.ahead:
             # the frame ``ahead`` frames back now has every neighbour it will get
-            yield emit(len(window) - 1 - ahead)
-    for pos in range(max(0, len(window) - min(ahead, n_in)), len(window)):
-        yield emit(pos)
+            return [self._emit(len(self.window) - 1 - self.ahead)]
+        return []
+
+    def finish(self) -> list:
+        n = len(self.window)
+        return [self._emit(pos) for pos in range(max(0, n - min(self.ahead, self.n_in)), n)]
+
+    def restore(self, window: list, n_in: int) -> None:
+        self.window.clear()
+        self.window.extend(window)
+        self.n_in = int(n_in)
+
+
+def swept(frames: Iterable, K: np.ndarray, offsets: tuple[int, ...], wanted: Callable[[object], bool],
+          settings: SweepSettings = SweepSettings(), timer=None) -> Iterator:
+    """:class:`DepthSweep` over an iterable of DepthFrames, in order."""
+    sweep = DepthSweep(K, offsets, wanted, settings, timer)
+    for df in frames:
+        yield from sweep.push(df)
+    yield from sweep.finish()

@@ -22,7 +22,7 @@ import logging
 import os
 import platform
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -35,7 +35,8 @@ from .camera import Camera, FrameAdapter, profile
 from .classes import TRANSECT_LINE, ClassTable
 from .config import MapConfig
 from .cover import cover, group_cover
-from .depthpose import DepthPoseEstimator
+from .checkpoint import Checkpoints, content_key
+from .depthpose import DepthFrame, DepthPoseEstimator
 from .errors import InputError
 from .gravity import Levelling, from_gravity, from_plane, heading, view_elevation_deg
 from .io.atomic import StagedOutputs, check_writable, output_folder, write_text_atomic
@@ -53,11 +54,11 @@ from .mosaic import (MosaicBuilder, MosaicGrid, dem_block, filled_heights, footp
                      mosaic_grid, occupied_mask)
 from .record import (FramesRecord, LevellingRecord, MemoryRecord, ModelRecord, OrthoRecord, RunRecord, ScaleRecord,
                      TelemetryRecord, VideoRecord)
-from .mvs import neighbour_offsets, swept
+from .mvs import DepthSweep, neighbour_offsets, swept
 from .fusion import CloudSamples, Fuser, fusion_pixels
 from .ortho import enclosed_holes, ortho_grid_chunked
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
-from .segment import Segmenter, zoom_patch
+from .segment import Segmentation, Segmenter, zoom_patch
 from .telemetry import read_telemetry
 from .timing import StageTimer
 from .tsdf import TsdfVolume
@@ -105,39 +106,73 @@ class RunResult:
     record: RunRecord
 
 
+def resume_folder(out: Path) -> Path:
+    """Where ``reeffield map --resume`` keeps the checkpoints of the map into ``out`` (reef.resume/)."""
+    return Path(f"{Path(out).with_suffix('')}.resume")
+
+
+def map_key(cfg: MapConfig, videos: list[Path]) -> str:
+    """The key a map is known by (reeffield.checkpoint.content_key): its videos' content, its models'
+    sha256, its settings; threads and device change how fast, not what."""
+    models = [resolve(cfg.depth.model, "depthpose").sha256, resolve(cfg.segment.model, "segment").sha256]
+    settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device")}
+    return content_key([Path(v) for v in videos], models, settings)
+
+
 def run(cfg: MapConfig, videos: list[Path], out: Path, force: bool = False,
-        progress: Progress | None = None) -> RunResult:
+        progress: Progress | None = None, checkpoint_every_s: float | None = None) -> RunResult:
     """Map ``videos`` into the outputs next to ``out`` (:func:`output_paths`). Every output is
     staged and renamed into place together at the end: a run that fails or is stopped before that
     leaves the earlier results as they were, and a second run into the same ``out`` is refused
-    while this one holds it. A missing output folder is created (and removed again on failure)."""
+    while this one holds it. A missing output folder is created (and removed again on failure).
+
+    ``checkpoint_every_s``: a resumable map — its state is saved every that many seconds of video
+    in :func:`resume_folder`, a checkpoint left there by an earlier run of the same map (inputs,
+    models, settings) is continued from, and the map is the one an uninterrupted run makes. A
+    checkpoint of another map is refused unless ``force`` (which starts over)."""
     progress = progress or (lambda *a: None)
     paths = output_paths(out)
     with output_folder(paths["ply"].parent), StagedOutputs(paths, force) as staged:
         for p in paths.values():
             check_writable(p, force)
-        record = _map(cfg, videos, staged, progress)
+        resume = None
+        if checkpoint_every_s is not None:
+            if not checkpoint_every_s > 0:
+                raise InputError(f"a checkpoint every {checkpoint_every_s:g} s of video is not a period",
+                                 "give a positive interval")
+            checkpoints = Checkpoints(resume_folder(out), map_key(cfg, videos))
+            if force and checkpoints.exists() and checkpoints.saved_key() != checkpoints.key:
+                checkpoints.remove()  # --force: a checkpoint of another map is started over
+            resume = Resume(checkpoints, float(checkpoint_every_s), checkpoints.load())
+            checkpoints.folder.mkdir(exist_ok=True)
+        elif resume_folder(out).is_dir():
+            log.warning("%s holds a checkpoint of an interrupted map; this run starts over (pass --resume to "
+                        "continue it)", resume_folder(out))
+        record = _map(cfg, videos, staged, progress, resume)
         # the last safe point: a signal that arrived after the last frame stops the run here,
         # before anything is renamed into place
         progress("writing", 1, 1)
         staged.commit()
+    if resume is not None:
+        resume.checkpoints.remove()
     return RunResult(paths, record)
 
 
-def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Progress) -> RunRecord:
+def _map(cfg: MapConfig, videos: list[Path], paths: StagedOutputs, progress: Progress,
+         resume: Resume | None = None) -> RunRecord:
     """The map itself, stage by stage, writing each output to its staged path ``paths[role]``;
     returns the run record. The stages, in order (each a function a harness can call):
 
     1. :func:`open_inputs` — the video, camera, models and their sessions, telemetry;
     2. :func:`track_and_fuse` — every frame through depth-pose; keyframes segmented, masked and
-       fused; finished blocks streamed to the cloud on disk;
+       fused; finished blocks streamed to the cloud on disk (with ``resume``, checkpointed);
     3. :func:`place` — levelled along gravity (or the dominant plane), scaled; the cloud and
        trajectory written in that frame;
     4. :func:`ortho_and_cover` — the ortho grid from the written cloud, cover, the ortho picture;
     5. :func:`write_record` — markers, the run record and the report.
     """
     inputs = open_inputs(cfg, videos)
-    tracked = track_and_fuse(cfg, inputs, paths["ply"], progress)
+    tracked = track_and_fuse(cfg, inputs, paths["ply"], progress, resume)
     try:
         placed = place(cfg, inputs, tracked, paths["trajectory"], paths["laz"])
     except BaseException:
@@ -235,110 +270,232 @@ class Tracked:
     memory: list[tuple[float, float]]  # (video seconds, resident MiB) every 10 s of video
 
 
+@dataclass
+class StreamPosition:
+    """How far stage 2 has read the dive: frames taken (``n``), the index of the last one (-1: none),
+    its video seconds, and when the next memory sample is due (video seconds from the start)."""
+
+    n: int = 0
+    last_index: int = -1
+    t: float = 0.0
+    next_memory_sample: float = 0.0
+    stats: dict | None = None  # the decoder's counts as the last frame taken left the decoder
+
+
 def _frames(cfg: MapConfig, inp: Inputs, seg_worker: ThreadPoolExecutor, progress: Progress,
-            memory: list[tuple[float, float]]):
-    """(index, seconds, network image, keyframe payload) of the dive's depth-pose frames, decoded
-    ahead in a thread (prefetch); a keyframe's payload is (its segmentation as a Future of
-    ``seg_worker``, the full frame for the marker detector or None)."""
+            memory: list[tuple[float, float]], pos: StreamPosition):
+    """(index, seconds, network image, keyframe payload) of the dive's depth-pose frames after
+    ``pos`` (advanced as they are taken), decoded ahead in a thread (prefetch); a keyframe's
+    payload is (its segmentation as a Future of ``seg_worker``, the full frame for the marker
+    detector or None)."""
     dive, timer = inp.dive, inp.timer
 
     def decoded():
-        for n, f in enumerate(dive.frames(inp.step)):
+        after = pos.last_index if pos.n else None
+        for n, f in enumerate(dive.frames(inp.step, after=after), start=pos.n):
             payload = None
             if n % cfg.segment.every == 0:
                 mask = seg_worker.submit(inp.segmenter, inp.seg_adapter(f.rgb), inp.dp_info.input_size)
                 payload = (mask, f.rgb if inp.markers is not None else None)
-            yield f, inp.depth_adapter(f.rgb), payload
+            # the decoder's counts as this frame leaves it (it reads ahead of the map)
+            counts = dict(dive.stats, chapter_frames=list(dive.stats["chapter_frames"]))
+            yield f, inp.depth_adapter(f.rgb), payload, counts
 
     it = prefetch(decoded())
-    n = 0
-    next_sample = 0.0
     try:
         while True:
             with timer("decode"):  # what the pipeline waits for the decoder thread
                 item = next(it, None)
             if item is None:
                 return
-            f, rgb, payload = item
-            n += 1
-            progress("frames", n, inp.n_expected)
-            if f.t - dive.start_s >= next_sample:
+            f, rgb, payload, pos.stats = item
+            pos.n += 1
+            pos.last_index, pos.t = f.index, f.t
+            progress("frames", pos.n, inp.n_expected)
+            if f.t - dive.start_s >= pos.next_memory_sample:
                 memory.append((round(f.t - dive.start_s, 2), _rss_mb()))
-                next_sample += 10.0
+                pos.next_memory_sample += 10.0
             yield f.index, f.t, rgb, payload
     finally:
         it.close()  # stops the decoder thread when the map ends early (error, Ctrl-C)
 
 
-def track_and_fuse(cfg: MapConfig, inp: Inputs, ply_path: Path, progress: Progress) -> Tracked:
+@dataclass
+class Resume:
+    """A resumable map (``reeffield map --resume``): its checkpoints, how often one is written
+    (seconds of video) and the state an earlier run left (None: start from the beginning)."""
+
+    checkpoints: Checkpoints
+    every_s: float
+    state: dict | None = None
+    saved: int = 0  # checkpoints this run wrote
+
+
+class _Stage2:
+    """Stage 2's state between two frames, and what it does with each frame the depth stage gives."""
+
+    def __init__(self, cfg: MapConfig, inp: Inputs, writer: PlyStreamWriter):
+        self.cfg, self.inp, self.writer = cfg, inp, writer
+        self.pos = StreamPosition()
+        self.memory: list[tuple[float, float]] = []
+        self.observations = MarkerObservations()
+        self.depths_seen: list[float] = []
+        # only (time, pose) per frame: the images and depth maps are released as soon as they are
+        # fused, so memory does not grow with the length of the dive
+        self.trajectory: list[tuple[float, np.ndarray]] = []
+        self.skipped_empty = 0
+        self.samples = CloudSamples(keep_classes={TRANSECT_LINE})
+        self.fuser = Fuser(cfg.fusion, self._sink, inp.timer)
+        self.in_cloud = inp.classes.lut("in_point_cloud")
+        self.sweep = depth_sweeper(inp.K, cfg, lambda df: df.payload is not None, inp.timer)
+
+    def _sink(self, points) -> None:
+        self.samples.add(points)
+        self.writer.append(points)
+
+    def depth_frames(self, index, t, rgb, payload) -> list:
+        """The frames the depth-pose window (and the sweep after it) completes with this one."""
+        with self.inp.timer("depth_pose"):
+            done = self.inp.estimator.push(index, t, rgb, payload)
+        return done if self.sweep is None else [d for df in done for d in self.sweep.push(df)]
+
+    def last_frames(self) -> list:
+        with self.inp.timer("depth_pose"):
+            done = self.inp.estimator.finish()
+        if self.sweep is None:
+            return done
+        return [d for df in done for d in self.sweep.push(df)] + self.sweep.finish()
+
+    def fuse(self, df) -> None:
+        """One frame out of the depth stage: its pose kept; a keyframe's pixels fused."""
+        inp, timer = self.inp, self.inp.timer
+        self.trajectory.append((df.t, df.T_world_cam))
+        if df.payload is None:
+            return
+        mask, full = df.payload
+        with timer("segmentation"):  # what this thread waits for the worker
+            seg = mask.result()
+        if inp.markers is not None:
+            with timer("scale"):
+                inp.markers(full, df.depth, df.T_world_cam, self.observations)
+        valid, weight = fusion_pixels(df, seg.labels, self.in_cloud, self.cfg, inp.K)
+        if not valid.any():
+            self.skipped_empty += 1
+            return
+        self.fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, inp.K, df.T_world_cam, valid, weight)
+        self.depths_seen.append(float(np.median(df.depth[valid])))
+
+    def state(self) -> dict:
+        """Everything above as a checkpoint tree (reeffield.checkpoint), the cloud's points made
+        durable first; the keyframes still in the windows wait for their segmentation."""
+        inp, pos = self.inp, self.pos
+        keyframes = (pos.n + self.cfg.segment.every - 1) // self.cfg.segment.every
+        return {"position": {k: v for k, v in pos.__dict__.items() if k != "stats"}, "dive_stats": pos.stats,
+                "estimator": inp.estimator.state(_payload_state),
+                "sweep": None if self.sweep is None else {
+                    "window": [_depth_frame_state(df) for df in self.sweep.window], "n_in": self.sweep.n_in},
+                "fuser": self.fuser.state(), "points": self.writer.sync(), "samples": self.samples.state(),
+                "times": np.array([t for t, _ in self.trajectory], np.float64),
+                "poses": np.array([T for _, T in self.trajectory], np.float64).reshape(-1, 4, 4),
+                "depths_seen": np.array(self.depths_seen, np.float64), "skipped_empty": self.skipped_empty,
+                "memory": [list(m) for m in self.memory], "observations": self.observations.state(),
+                "timer": dict(inp.timer.seconds), "cpu_s": time.process_time() - inp.timer.cpu_start,
+                "segmenter": {"calls": keyframes * inp.segmenter.calls_per_frame, "seconds": inp.segmenter.seconds}}
+
+    def restore(self, st: dict) -> None:
+        """Continue from :meth:`state` (the writer already holds its points)."""
+        inp = self.inp
+        self.pos = StreamPosition(**st["position"], stats=st["dive_stats"])
+        inp.dive.stats.update(st["dive_stats"])
+        inp.estimator.restore(st["estimator"], _payload_from_state)
+        if self.sweep is not None:
+            self.sweep.restore([_depth_frame_from_state(d) for d in st["sweep"]["window"]], st["sweep"]["n_in"])
+        self.fuser.restore(st["fuser"])
+        self.samples.restore(st["samples"])
+        self.trajectory = list(zip(st["times"].tolist(), list(st["poses"])))
+        self.depths_seen = st["depths_seen"].tolist()
+        self.skipped_empty = int(st["skipped_empty"])
+        self.memory = [tuple(m) for m in st["memory"]]
+        self.observations = MarkerObservations.from_state(st["observations"])
+        inp.timer.seconds.update(st["timer"])
+        inp.timer.cpu_start -= float(st["cpu_s"])  # the record's CPU time counts the earlier run's too
+        inp.segmenter.calls, inp.segmenter.seconds = int(st["segmenter"]["calls"]), float(st["segmenter"]["seconds"])
+
+
+def _payload_state(payload):
+    """A keyframe's payload (segmentation Future, full frame) as a checkpoint tree."""
+    if payload is None:
+        return None
+    mask, full = payload
+    seg = mask.result()
+    return {"labels": seg.labels, "prob": seg.prob, "full": full}
+
+
+def _payload_from_state(tree):
+    if tree is None:
+        return None
+    done: Future = Future()
+    done.set_result(Segmentation(tree["labels"], tree["prob"]))
+    return done, tree["full"]
+
+
+def _depth_frame_state(df: DepthFrame) -> dict:
+    return {"index": df.index, "t": df.t, "rgb": df.rgb, "depth": df.depth, "uncertainty": df.uncertainty,
+            "T": df.T_world_cam, "payload": _payload_state(df.payload)}
+
+
+def _depth_frame_from_state(d: dict) -> DepthFrame:
+    return DepthFrame(int(d["index"]), float(d["t"]), d["rgb"], d["depth"], d["uncertainty"], d["T"],
+                      _payload_from_state(d["payload"]))
+
+
+def track_and_fuse(cfg: MapConfig, inp: Inputs, ply_path: Path, progress: Progress,
+                   resume: Resume | None = None) -> Tracked:
     """Stage 2: every frame through depth-pose (keyframes segmented in a worker thread meanwhile);
     each keyframe's fusable pixels into the TSDF, whose finished blocks stream to ``ply_path``.
-    On failure the cloud's temporary files are removed and the threads stopped."""
-    timer = inp.timer
-    memory: list[tuple[float, float]] = []
-    observations = MarkerObservations()
-    seg_worker = ThreadPoolExecutor(1, thread_name_prefix="reeffield-segment")
-    depths_seen: list[float] = []
-    # only (time, pose) per frame: the images and depth maps are released as soon as they are fused,
-    # so memory does not grow with the length of the dive
-    trajectory: list[tuple[float, np.ndarray]] = []
-    skipped_empty = 0
-    frame_stream = _frames(cfg, inp, seg_worker, progress, memory)
-    stream = depth_stream(inp.estimator.run(frame_stream), inp.K, cfg, lambda df: df.payload is not None, timer)
-    in_cloud = inp.classes.lut("in_point_cloud")
+    With ``resume``, a checkpoint every ``resume.every_s`` of video, and a start from the one an
+    earlier run left. On failure the cloud's temporary files are removed and the threads stopped."""
     units = "metres" if inp.dp_info.depth_units == "metres" else "model units"
-    writer = None
+    seg_worker = ThreadPoolExecutor(1, thread_name_prefix="reeffield-segment")
+    writer = frame_stream = None
     try:
-        writer = PlyStreamWriter(ply_path, units, __version__, inp.classes)
-        samples = CloudSamples(keep_classes={TRANSECT_LINE})
-
-        def sink(points):
-            samples.add(points)
-            writer.append(points)
-
-        fuser = Fuser(cfg.fusion, sink, timer)
-        while True:
-            # the frame generator decodes inside next(): book that time to decode, not depth_pose
-            before = timer.seconds["decode"] + timer.seconds["depth_sweep"]
-            t_next = time.perf_counter()
-            df = next(stream, None)
-            inside = timer.seconds["decode"] + timer.seconds["depth_sweep"] - before
-            timer.seconds["depth_pose"] += time.perf_counter() - t_next - inside
-            if df is None:
-                break
-            trajectory.append((df.t, df.T_world_cam))
-            if df.payload is None:
-                continue
-            mask, full = df.payload
-            with timer("segmentation"):  # what this thread waits for the worker
-                seg = mask.result()
-            if inp.markers is not None:
-                with timer("scale"):
-                    inp.markers(full, df.depth, df.T_world_cam, observations)
-            valid, weight = fusion_pixels(df, seg.labels, in_cloud, cfg, inp.K)
-            if not valid.any():
-                skipped_empty += 1
-                continue
-            fuser.add(df.depth, df.rgb, seg.labels, seg.prob, df.uncertainty, inp.K, df.T_world_cam, valid, weight)
-            depths_seen.append(float(np.median(df.depth[valid])))
-        if fuser.volume is None:
+        st = resume.state if resume is not None else None
+        writer = PlyStreamWriter(ply_path, units, __version__, inp.classes,
+                                 body=resume.checkpoints.body_path if resume is not None else None,
+                                 resume_count=int(st["points"]) if st is not None else None)
+        s2 = _Stage2(cfg, inp, writer)
+        if st is not None:
+            s2.restore(st)
+            log.info("resuming at %.1f s of the dive (%d frames mapped before)", s2.pos.t - inp.dive.start_s, s2.pos.n)
+        next_checkpoint = s2.pos.t - inp.dive.start_s + resume.every_s if resume is not None else None
+        frame_stream = _frames(cfg, inp, seg_worker, progress, s2.memory, s2.pos)
+        for index, t, rgb, payload in frame_stream:
+            for df in s2.depth_frames(index, t, rgb, payload):
+                s2.fuse(df)
+            if next_checkpoint is not None and t - inp.dive.start_s >= next_checkpoint:
+                with inp.timer("writing"):
+                    size = resume.checkpoints.save(s2.state())
+                resume.saved += 1
+                log.info("checkpoint at %.1f s of the dive (%.1f MiB)", t - inp.dive.start_s, size / 2**20)
+                next_checkpoint += resume.every_s
+        for df in s2.last_frames():
+            s2.fuse(df)
+        if s2.fuser.volume is None:
             raise InputError("no frame could be fused (every pixel was masked or had no depth)",
                              "check that the video shows the reef; try --start/--end on the survey part")
-        fuser.close()
+        s2.fuser.close()
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
     finally:
-        # stop the decoder first, so nothing is submitted to the worker while it shuts down. The
-        # frame generator is closed here too, not only through the stream: Ctrl-C raises wherever
-        # the main thread is, and from some places it ends the stream without closing the frame
-        # generator, which then kept the decoder thread running (test_a_signal_during_a_map_unwinds_it)
-        stream.close()
-        frame_stream.close()
+        # stop the decoder first, so nothing is submitted to the worker while it shuts down (Ctrl-C
+        # raises wherever the main thread is: test_a_signal_during_a_map_unwinds_it)
+        if frame_stream is not None:
+            frame_stream.close()
         seg_worker.shutdown(wait=True, cancel_futures=True)
-    return Tracked(trajectory, writer, samples, fuser.volume, fuser.fused, depths_seen, observations, skipped_empty,
-                   memory)
+    return Tracked(s2.trajectory, writer, s2.samples, s2.fuser.volume, s2.fuser.fused, s2.depths_seen,
+                   s2.observations, s2.skipped_empty, s2.memory)
 
 
 @dataclass
@@ -446,7 +603,7 @@ def make_mosaic(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, o
         dem = filled_heights(grid)
         # every k-th depth-pose frame: a subset of the frames with a pose, decoded again on their grid
         every = max(1, int(round(cfg.ortho.mosaic_every_s * dive.fps / inp.step)))
-        decoded = dive.frames(inp.step * every)
+        decoded = dive.frames(inp.step * every, stats={})  # its own count: the record's is the map's
         first = min(pose_at) if pose_at else 0.0
         keys = [t for t in sorted(pose_at) if int(round((t - first) * dive.fps / inp.step)) % every == 0]
         tiles = {t: footprint_tiles(mg, dem, K, pose_at[t], (dive.width, dive.height)) for t in keys}
@@ -648,6 +805,13 @@ def find_scale(cfg: MapConfig, transect_points: np.ndarray, observations: Marker
     if sc.factor:
         return float(sc.factor), "given factor (--scale)"
     return 1.0, None
+
+
+def depth_sweeper(K: np.ndarray, cfg: MapConfig, wanted, timer=None) -> DepthSweep | None:
+    """The depth sweep of the map's settings (None where ``depth.sweep_baseline_s`` is 0)."""
+    if cfg.depth.sweep_baseline_s <= 0:
+        return None
+    return DepthSweep(K, neighbour_offsets(cfg.depth.rate_fps, cfg.depth.sweep_baseline_s), wanted, timer=timer)
 
 
 def depth_stream(frames, K: np.ndarray, cfg: MapConfig, wanted, timer=None):

@@ -36,6 +36,16 @@ class MarkerObservations:
             self.rays.setdefault(int(marker_id), []).append(
                 (np.asarray(centre, np.float64), d / np.linalg.norm(d, axis=1, keepdims=True)))
 
+    def state(self) -> dict:
+        """The sightings as a checkpoint tree."""
+        return {"corners": [[i, list(c)] for i, c in sorted(self.corners.items())],
+                "rays": [[i, [list(r) for r in rs]] for i, rs in sorted(self.rays.items())]}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "MarkerObservations":
+        return cls({int(i): list(c) for i, c in state["corners"]},
+                   {int(i): [tuple(r) for r in rs] for i, rs in state["rays"]})
+
     def side_lengths(self) -> np.ndarray:
         sides = []
         for obs in self.corners.values():

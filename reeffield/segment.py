@@ -90,6 +90,11 @@ class Segmenter:
         self.calls = 0
         self.seconds = 0.0  # spent in __call__, in whichever thread calls it
 
+    @property
+    def calls_per_frame(self) -> int:
+        """Network calls one frame takes (its tiles in batches)."""
+        return -(-len(self.tiles()) // self.batch)
+
     def tiles(self) -> list[tuple[int, int]]:
         cw, ch = self.canvas_size
         return [(x, y) for y in tile_starts(ch, self.patch[1], self.overlap)

@@ -3,9 +3,11 @@ survey's own tables (issue 36, local engine).
 
 - **Recordings from files.** A GoPro splits a recording into chapters of ~4 GB: GX01NNNN.MP4,
   GX02NNNN.MP4, … (HERO6 and later; GH for HEVC-less AVC modes) or GOPRNNNN.MP4, GP01NNNN.MP4, …
-  (older cameras) are chapters 1, 2, … of recording NNNN. Files named otherwise are one recording
-  each. A ``dives.csv`` (``dive,files[,site,transect,date,scale]``, files separated by ``;``)
-  overrides the grouping and adds the survey's labels.
+  (older cameras) are chapters 1, 2, … of recording NNNN. Files named otherwise are grouped by
+  their containers' creation times (a file that starts where another of the same format ended, within
+  2 s, continues it), and are one recording each where those say nothing. A ``dives.csv``
+  (``dive,files[,site,transect,date,scale]``, files separated by ``;``) overrides the grouping and
+  adds the survey's labels.
 - **One failed dive never stops the others**: its error is recorded in the survey's tables.
 - **Done is done.** A mapped dive leaves ``reef.batch.json`` with a key over its inputs' content
   (size and sha256 of each file's head, middle and tail), the models' sha256 and the configuration;
@@ -20,7 +22,6 @@ survey's own tables (issue 36, local engine).
 from __future__ import annotations
 
 import csv
-import hashlib
 import html
 import io
 import json
@@ -28,13 +29,13 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .checkpoint import content_key
 from .errors import InputError
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".m4v", ".avi", ".mkv"}
 _NEW = re.compile(r"^(G[XHL])(\d{2})(\d{4})$", re.I)  # GX01NNNN: chapter 01 of recording NNNN
 _OLD_FIRST = re.compile(r"^GOPR(\d{4})$", re.I)  # GOPRNNNN: chapter 1 of NNNN
 _OLD_NEXT = re.compile(r"^GP(\d{2})(\d{4})$", re.I)  # GP01NNNN: chapter 2 of NNNN
-SAMPLE = 1 << 20  # bytes read from each file's head, middle and tail for its content key
 
 
 @dataclass
@@ -80,14 +81,71 @@ def find_videos(inputs: list[Path]) -> list[Path]:
     return sorted(set(out), key=lambda q: (str(q.parent), q.name))
 
 
+CHAIN_GAP_S = 2.0  # a file that starts within this of where another ended continues its recording
+
+
+def recording_span(path: Path) -> tuple[float, float, tuple] | None:
+    """(start, end, format) of a video whose container says when it was made: start the creation
+    time (Unix seconds; a GoPro writes its clock there, at the recording's start), end = start + its
+    duration, format (width, height, fps). None where the container has no (set) creation time or
+    cannot be read."""
+    import datetime as dt
+
+    try:
+        import av
+    except ImportError:  # pragma: no cover - PyAV is a dependency
+        return None
+    try:
+        with av.open(str(path)) as c:
+            stamp = c.metadata.get("creation_time") or ""
+            v = c.streams.video[0]
+            fps = float(v.average_rate or 0)
+            duration = (v.frames / fps) if v.frames and fps else (c.duration or 0) / 1e6
+            fmt = (v.codec_context.width, v.codec_context.height, round(fps, 2))
+    except (av.FFmpegError, OSError, ValueError, IndexError):
+        return None
+    try:
+        start = dt.datetime.fromisoformat(stamp.replace("Z", "+00:00"))
+    except ValueError:
+        return None
+    if start.year in (1904, 1970) or duration <= 0:  # MP4's and Unix's epochs: an unset clock
+        return None
+    start = start if start.tzinfo else start.replace(tzinfo=dt.timezone.utc)
+    return start.timestamp(), start.timestamp() + duration, fmt
+
+
+def chain_by_time(files: list[Path], gap_s: float = CHAIN_GAP_S) -> list[list[Path]]:
+    """``files`` (of one folder) grouped into recordings by their creation times: a file of the same
+    format that starts within ``gap_s`` of where the previous one ended continues it (how a camera
+    that names its chapters otherwise, or files renamed after download, still split one
+    recording). Files without a creation time stay alone. Groups in the order of their first file."""
+    spans = {f: recording_span(f) for f in files}
+    timed = sorted((f for f in files if spans[f]), key=lambda f: spans[f][0])
+    groups: list[list[Path]] = [[f] for f in files if not spans[f]]
+    for f in timed:
+        prev = groups[-1][-1] if groups and spans.get(groups[-1][-1]) else None
+        if prev is not None and spans[prev][2] == spans[f][2] and abs(spans[f][0] - spans[prev][1]) <= gap_s:
+            groups[-1].append(f)
+        else:
+            groups.append([f])
+    return sorted(groups, key=lambda g: g[0].name)
+
+
 def group_recordings(files: list[Path]) -> list[DiveSpec]:
-    """Chapters grouped into recordings by GoPro's naming; any other file is a recording alone.
-    Dive names are the recording ids (``GX0042``) or the file stems, made unique."""
+    """Chapters grouped into recordings by GoPro's naming (GX01NNNN, GX02NNNN, ...); other files by
+    their creation times (:func:`chain_by_time`), alone where those say nothing. Dive names are the
+    recording ids (``GX0042``) or the first file's stem, made unique."""
     groups: dict[tuple[str, str], list[tuple[int, Path]]] = {}
+    others: dict[str, list[Path]] = {}
     for f in files:
         key = _chapter_key(f)
-        rec, chapter = key if key else (f.stem, 1)
-        groups.setdefault((str(f.parent), rec), []).append((chapter, f))
+        if key is None:
+            others.setdefault(str(f.parent), []).append(f)
+            continue
+        groups.setdefault((str(f.parent), key[0]), []).append((key[1], f))
+    for folder, fs in others.items():
+        for chain in chain_by_time(fs):
+            groups.setdefault((folder, chain[0].stem), []).extend(enumerate(chain, 1))
     dives, seen = [], set()
     for (_, rec), chapters in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1])):
         numbers = [c for c, _ in chapters]
@@ -131,21 +189,6 @@ def read_dives_table(path: Path) -> list[DiveSpec]:
         dives.append(DiveSpec(name, files, (row.get("site") or "").strip(), (row.get("transect") or "").strip(),
                               (row.get("date") or "").strip(), value))
     return dives
-
-
-def content_key(files: list[Path], models: list[str], config: dict) -> str:
-    """The key a mapped dive is known by: its files' sizes and sampled content, the models' sha256,
-    the configuration. Reading 3 MiB a file keeps a 4 GB chapter's key to milliseconds."""
-    h = hashlib.sha256()
-    for f in files:
-        size = f.stat().st_size
-        h.update(f"{f.name}:{size}".encode())
-        with open(f, "rb") as fh:
-            for at in (0, max(0, size // 2 - SAMPLE // 2), max(0, size - SAMPLE)):
-                fh.seek(at)
-                h.update(fh.read(SAMPLE))
-    h.update(json.dumps({"models": models, "config": config}, sort_keys=True).encode())
-    return h.hexdigest()
 
 
 @dataclass
@@ -246,11 +289,13 @@ def _marker(folder: Path) -> dict:
         return {}
 
 
-def map_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, progress=None) -> DiveResult:
+def map_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, progress=None,
+             checkpoint_every_s: float | None = None) -> DiveResult:
     """Map one dive of the batch into ``folder`` unless it is done with the same key. The marker
     says ``started`` before the map and ``done`` after its outputs are committed: a dive this batch
-    started and did not finish is redone; outputs of another configuration (a different key) or of
-    no batch are only replaced with ``force``."""
+    started and did not finish is redone (with ``checkpoint_every_s``, from its last checkpoint:
+    reeffield.pipeline.run); outputs of another configuration (a different key) or of no batch are
+    only replaced with ``force``."""
     from .errors import OutputError
     from .io.atomic import write_text_atomic
     from .pipeline import run
@@ -271,7 +316,8 @@ def map_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, 
     folder.mkdir(parents=True, exist_ok=True)
     files = [str(f) for f in spec.files]
     write_text_atomic(folder / MARKER, json.dumps({"key": key, "status": "started", "files": files}, indent=1))
-    result = run(cfg, list(spec.files), folder / "reef.ply", force=True, progress=progress)
+    result = run(cfg, list(spec.files), folder / "reef.ply", force=True, progress=progress,
+                 checkpoint_every_s=checkpoint_every_s)
     write_text_atomic(folder / MARKER, json.dumps({"key": key, "status": "done", "files": files}, indent=1))
     return DiveResult(spec, "done", record=result.record.to_dict())
 
@@ -286,7 +332,8 @@ def write_tables(out: Path, results: list[DiveResult]) -> None:
     write_text_atomic(out / "survey.report.html", survey_html(results, GROUP_COLORS))
 
 
-def attempt_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, progress=None) -> DiveResult:
+def attempt_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, progress=None,
+                 checkpoint_every_s: float | None = None) -> DiveResult:
     """:func:`map_dive`, its failure returned as a result instead of raised (one dive never stops
     the others; a Ray task returns it the same way)."""
     from dataclasses import replace
@@ -295,7 +342,7 @@ def attempt_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bo
 
     dive_cfg = replace(cfg, scale=replace(cfg.scale, factor=spec.scale)) if spec.scale else cfg
     try:
-        return map_dive(spec, folder, dive_cfg, models, force, progress)
+        return map_dive(spec, folder, dive_cfg, models, force, progress, checkpoint_every_s)
     except ReeffieldError as e:
         return DiveResult(spec, "failed", error=str(e))
     except (KeyboardInterrupt, SystemExit, MemoryError):
@@ -305,7 +352,8 @@ def attempt_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bo
 
 
 def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_dive=None, progress=None,
-              engine: str = "local", address: str | None = None, cpus_per_dive: int = 1) -> list[DiveResult]:
+              engine: str = "local", address: str | None = None, cpus_per_dive: int = 1,
+              checkpoint_every_s: float | None = None) -> list[DiveResult]:
     """Map every dive into ``out/<dive>/``, one failure never stopping the others, and write the
     survey's tables after each dive (a killed batch keeps those of the dives before).
 
@@ -313,7 +361,9 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
     ``progress`` the map's bars). ``engine`` ray: each dive a Ray task (``address``: a running
     cluster; None starts a local one) asking ``cpus_per_dive`` CPUs (and a GPU when the config's
     device is cuda), retried once if its worker dies; ``out`` must be a path every worker sees.
-    ``on_dive`` is then called as each dive finishes. The outputs and tables are the same."""
+    ``on_dive`` is then called as each dive finishes. The outputs and tables are the same.
+    ``checkpoint_every_s``: each map resumable (a killed batch continues the dive it was mapping
+    from that dive's last checkpoint instead of its start)."""
     from .io.atomic import OutputLock
     from .models import resolve
 
@@ -327,20 +377,21 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
     lock.acquire()  # a second batch into the same survey is refused
     try:
         if engine == "ray":
-            results = _run_on_ray(dives, out, cfg, models, force, on_dive, address, cpus_per_dive)
+            results = _run_on_ray(dives, out, cfg, models, force, on_dive, address, cpus_per_dive, checkpoint_every_s)
         else:
             results = []
             for k, spec in enumerate(dives):
                 if on_dive:
                     on_dive(k, len(dives), spec)
-                results.append(attempt_dive(spec, out / spec.name, cfg, models, force, progress))
+                results.append(attempt_dive(spec, out / spec.name, cfg, models, force, progress, checkpoint_every_s))
                 write_tables(out, results)
     finally:
         lock.release()
     return results
 
 
-def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per_dive) -> list[DiveResult]:
+def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per_dive,
+                checkpoint_every_s=None) -> list[DiveResult]:
     """The dives as Ray tasks; results in the dives' order, tables rewritten as each one lands."""
     from dataclasses import replace
 
@@ -358,7 +409,8 @@ def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per
     task_cfg = replace(cfg, threads=cpus_per_dive)
     gpus = 1 if cfg.device == "cuda" else 0
     remote = ray.remote(num_cpus=cpus_per_dive, num_gpus=gpus, max_retries=1)(attempt_dive)
-    pending = {remote.remote(spec, out / spec.name, task_cfg, models, force): k for k, spec in enumerate(dives)}
+    pending = {remote.remote(spec, out / spec.name, task_cfg, models, force, None, checkpoint_every_s): k
+               for k, spec in enumerate(dives)}
     done: dict[int, DiveResult] = {}
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)

@@ -584,6 +584,32 @@ class TsdfVolume:
         return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "count", "aweight", "rgb", "label", "vote",
                                                       "conf", "unc", "block_xyz", "last_seen", "keys", "vals"))
 
+    # --- checkpoints -------------------------------------------------------------------------
+    _BLOCK_FIELDS = ("tsdf", "weight", "count", "aweight", "rgb", "label", "vote", "conf", "unc", "block_xyz",
+                     "last_seen")
+
+    def state(self) -> dict:
+        """The volume as a checkpoint tree (reeffield.checkpoint): settings, the slots in use (the
+        pool's first ``n_blocks``, released ones included: their slots are handed out again in the
+        same order), the free list and the hash table."""
+        out = {k: getattr(self, k) for k in ("voxel", "trunc", "max_weight", "min_weight", "carve", "frame",
+                                             "n_blocks", "capacity")}
+        out.update({k: getattr(self, k)[:self.n_blocks].copy() for k in self._BLOCK_FIELDS})
+        out.update(free=self._free.copy(), keys=self.keys.copy(), vals=self.vals.copy())
+        return out
+
+    @classmethod
+    def from_state(cls, state: dict) -> "TsdfVolume":
+        """The volume :meth:`state` saved, to integrate on exactly as it would have."""
+        vol = cls(float(state["voxel"]), float(state["trunc"]), float(state["max_weight"]), float(state["min_weight"]),
+                  capacity=int(state["capacity"]), carve=bool(state["carve"]))
+        vol.frame, vol.n_blocks = int(state["frame"]), int(state["n_blocks"])
+        for k in cls._BLOCK_FIELDS:
+            getattr(vol, k)[:vol.n_blocks] = state[k]
+        vol._free = np.asarray(state["free"], np.int64).copy()
+        vol.keys, vol.vals = np.asarray(state["keys"], np.int64).copy(), np.asarray(state["vals"], np.int64).copy()
+        return vol
+
     # --- the three calls ----------------------------------------------------------------------
     def integrate(self, depth, rgb, labels, prob, uncertainty, K, T_world_cam, valid=None, weight=None) -> None:
         """Fuse one frame. depth (H, W) f4; rgb (H, W, 3) u1; labels (H, W) u1 class ids;

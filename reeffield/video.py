@@ -215,11 +215,16 @@ class Dive:
     def expected_frames(self, step: int) -> int:
         return int(math.ceil(self.window_s * self.fps / step))
 
-    def frames(self, step: int = 1, decoder: str | None = None) -> Iterator[Frame]:
+    def frames(self, step: int = 1, decoder: str | None = None, after: int | None = None,
+               stats: dict | None = None) -> Iterator[Frame]:
         """Every ``step``-th frame inside [start, end), across chapters; frames in between are
         passed over without being converted to RGB (or, by PyAV, decoded where nothing refers to
         them), and never reached by seeking. decoder: auto (PyAV when installed), pyav or
-        opencv; None reads REEFFIELD_DECODER (default auto)."""
+        opencv; None reads REEFFIELD_DECODER (default auto). after: only the frames after this
+        index of the whole dive (a resumed map: one seek to where it stopped, the same frames on
+        the same grid; the chapters before it count the frames an earlier read of them found,
+        ``stats["chapter_frames"]``, where the dive's stats hold them). stats: where the read is
+        counted (default the dive's own ``stats``, which the run record reports)."""
         decoder = decoder or os.environ.get("REEFFIELD_DECODER", "auto")
         if decoder not in DECODERS:
             raise InputError(f"unknown decoder '{decoder}'", f"use one of: {', '.join(DECODERS)}")
@@ -228,15 +233,27 @@ class Dive:
             raise InputError("the PyAV decoder was asked for but is not installed", "pip install av")
         first = int(round(self.start_s * self.fps))
         last = int(round(self.end_s * self.fps)) if self.end_s is not None else None
+        stats = self.stats if stats is None else stats
+        begin = first if after is None else max(first, after + 1)  # where reading starts
+        known = list(stats.get("chapter_frames", [])) if after is not None else []
         k = 0  # frame index in the whole dive
-        self.stats.update(decoded=0, passed=0, same_slot=0, decoder="pyav" if use_pyav else "opencv")
-        for chapter in self.chapters:
-            if k + chapter.frames <= first:
-                k += chapter.frames  # the window starts in a later chapter
+        if after is None:
+            stats.update(decoded=0, passed=0, same_slot=0)
+        for key in ("decoded", "passed", "same_slot"):
+            stats.setdefault(key, 0)
+        stats["decoder"] = "pyav" if use_pyav else "opencv"
+        stats["chapter_frames"] = []  # frames each chapter was read to hold, in order
+        for n, chapter in enumerate(self.chapters):
+            length = known[n] if n < len(known) else chapter.frames
+            if k + length <= begin:
+                k += length  # the window (or the resumed part) starts in a later chapter
+                stats["chapter_frames"].append(length)
                 continue
             read = _chapter_pyav if use_pyav else _chapter_opencv
             # the chapter's length as read from the stream, not trusted from the container's header
-            k += yield from read(chapter, k, first, last, step, self.fps, self.stats)
+            held = yield from read(chapter, k, first, last, step, self.fps, stats, begin)
+            stats["chapter_frames"].append(held)
+            k += held
             if last is not None and k >= last:
                 return
 
@@ -245,31 +262,33 @@ class Dive:
 Chapter = Generator[Frame, None, int]
 
 
-def _wanted(g: int, first: int, last: int | None, step: int) -> bool:
-    return g >= first and (last is None or g < last) and (g - first) % step == 0
+def _wanted(g: int, first: int, last: int | None, step: int, begin: int | None = None) -> bool:
+    """Frame g is on the step's grid from ``first``, before ``last`` and not before ``begin``."""
+    return g >= max(first, begin or first) and (last is None or g < last) and (g - first) % step == 0
 
 
 def _chapter_opencv(chapter: VideoInfo, k: int, first: int, last: int | None, step: int, fps: float,
-                    stats: dict) -> Chapter:
+                    stats: dict, begin: int | None = None) -> Chapter:
     """Wanted frames of one chapter whose first frame is frame k of the dive: index g = k + i in
-    [first, last) on the step's grid."""
+    [max(first, begin), last) on the step's grid from ``first``."""
     cap = cv2.VideoCapture(str(chapter.path))
     i = 0
-    if first - k > 150:
+    begin = first if begin is None else begin
+    if begin - k > 150:
         # one seek to the start of the window (skipping by seeking is what we never do)
-        cap.set(cv2.CAP_PROP_POS_FRAMES, first - k)
+        cap.set(cv2.CAP_PROP_POS_FRAMES, begin - k)
         i = int(cap.get(cv2.CAP_PROP_POS_FRAMES))
     try:
         while last is None or k + i < last:
             if not cap.grab():
                 break
-            if _wanted(k + i, first, last, step):
+            if _wanted(k + i, first, last, step, begin):
                 ok, bgr = cap.retrieve()
                 if not ok:
                     break
                 stats["decoded"] += 1
                 yield Frame(k + i, (k + i) / fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-            else:
+            elif k + i >= begin or begin == first:  # a resumed read counts only what is new
                 stats["passed"] += 1
             i += 1
     finally:
@@ -283,7 +302,7 @@ _REORDER = 32
 
 
 def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step: int, fps: float,
-                  stats: dict) -> Chapter:
+                  stats: dict, begin: int | None = None) -> Chapter:
     """:func:`_chapter_opencv` by PyAV: frames are placed by their timestamps."""
     container = av.open(str(chapter.path))
     seen = -1  # highest frame index met in the chapter
@@ -297,10 +316,11 @@ def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step
         def index(pts):
             return int(round((pts - t0) * tb * chapter.fps))
 
-        if first - k > 150:
+        begin = first if begin is None else begin
+        if begin - k > 150:
             # one seek, to the keyframe before the window (frames are placed by their timestamps,
             # so the seek's landing point does not shift any index)
-            container.seek(int(t0 + (first - k) / chapter.fps / tb), stream=stream, backward=True, any_frame=False)
+            container.seek(int(t0 + (begin - k) / chapter.fps / tb), stream=stream, backward=True, any_frame=False)
         n_out = 0
         last_out = -1  # index of the last frame given out
         try:
@@ -311,23 +331,24 @@ def _chapter_pyav(chapter: VideoInfo, k: int, first: int, last: int | None, step
                     if last is not None and k + i >= last + _REORDER:
                         break
                     # a frame nobody wants and nothing references is not decoded at all
-                    cc.skip_frame = "DEFAULT" if _wanted(k + i, first, last, step) else "NONREF"
+                    cc.skip_frame = "DEFAULT" if _wanted(k + i, first, last, step, begin) else "NONREF"
                 for frame in packet.decode():
                     i = index(frame.pts) if frame.pts is not None else n_out
                     n_out += 1
                     if i <= last_out:
                         # variable frame rate: a second frame in one slot of the nominal rate would
                         # repeat a time; the first one keeps it (counted, so the map can warn)
-                        stats["same_slot"] += 1
+                        if k + i >= begin or begin == first:
+                            stats["same_slot"] += 1
                         continue
                     last_out = i
                     seen = max(seen, i)
                     if last is not None and k + i >= last:
                         return seen + 1
-                    if _wanted(k + i, first, last, step):
+                    if _wanted(k + i, first, last, step, begin):
                         stats["decoded"] += 1
                         yield Frame(k + i, (k + i) / fps, frame.to_ndarray(format="rgb24"))
-                    else:
+                    elif k + i >= begin or begin == first:  # a resumed read counts only what is new
                         stats["passed"] += 1
         except av.FFmpegError as e:
             # a damaged or truncated file ends where it can no longer be read, as with OpenCV

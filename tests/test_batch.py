@@ -29,6 +29,35 @@ def test_gopro_chapters_group_into_recordings(tmp_path):
                      "GOPR0007": ["GOPR0007.MP4", "GP010007.MP4"], "reef_a": ["reef_a.mp4"]}
 
 
+def _timed_clip(path: Path, created: str, frames: int = 30, fps: int = 30) -> Path:
+    """A clip whose container says when it was made (as a camera's clock writes it)."""
+    import av
+    import numpy as np
+
+    with av.open(str(path), "w") as c:
+        c.metadata["creation_time"] = created
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        for k in range(frames):
+            img = np.full((48, 64, 3), 8 * k, np.uint8)
+            for packet in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(packet)
+        for packet in s.encode():
+            c.mux(packet)
+    return path
+
+
+def test_files_named_otherwise_are_chained_by_their_creation_times(tmp_path):
+    # one recording split in two (the second starts as the first's 1 s ends), another 10 min later,
+    # one without a creation time
+    a = _timed_clip(tmp_path / "dive_a.mp4", "2026-11-02T09:00:00.000000Z")
+    b = _timed_clip(tmp_path / "dive_a_part2.mp4", "2026-11-02T09:00:01.000000Z")
+    c = _timed_clip(tmp_path / "later.mp4", "2026-11-02T09:10:00.000000Z")
+    d = write_clip(tmp_path / "untimed.mp4", frames=10)
+    dives = {s.name: [f.name for f in s.files] for s in group_recordings([c, b, d, a])}
+    assert dives == {"dive_a": ["dive_a.mp4", "dive_a_part2.mp4"], "later": ["later.mp4"], "untimed": ["untimed.mp4"]}
+
+
 def test_a_dives_table_is_checked(tmp_path):
     (tmp_path / "d.csv").write_text("dive,files,site,scale\nT1,a.mp4;b.mp4,North,0.9\nT2,c.mp4,South,\n")
     t1, t2 = read_dives_table(tmp_path / "d.csv")
@@ -103,6 +132,36 @@ def test_a_dive_started_and_not_finished_is_mapped_again(kit, tmp_path):
     assert r.exit_code == 0, r.output
     assert [row["status"] for row in _rows(survey / "survey.dives.csv")] == ["done"]
     assert json.loads(marker.read_text())["status"] == "done"
+
+
+def test_a_batch_killed_mid_dive_resumes_that_dive_from_its_checkpoint(kit, tmp_path, monkeypatch, caplog):
+    """With --resume, a dive interrupted after a checkpoint is continued from it by the next batch,
+    and the survey comes out as an uninterrupted batch's."""
+    from reeffield.checkpoint import Checkpoints
+
+    d, videos, args = kit
+    video = str(videos / "GX010043.MP4")
+    common = ["--preset", "fast", "--resume", "--checkpoint-every", "0.5", *args]
+    r = runner.invoke(app, ["batch", video, "--out", str(tmp_path / "whole"), *common])
+    assert r.exit_code == 0, r.output
+    save = Checkpoints.save
+
+    def save_then_die(self, state):
+        save(self, state)
+        raise KeyboardInterrupt  # Ctrl-C (or a kill) right after the first checkpoint
+
+    monkeypatch.setattr(Checkpoints, "save", save_then_die)
+    survey = tmp_path / "survey"
+    r = runner.invoke(app, ["batch", video, "--out", str(survey), *common])
+    assert r.exit_code != 0 and (survey / "GX0043" / "reef.resume" / "state.npz").exists()
+    assert not (survey / "GX0043" / "reef.ply").exists()
+    monkeypatch.setattr(Checkpoints, "save", save)
+    with caplog.at_level("INFO", logger="reeffield"):
+        r = runner.invoke(app, ["batch", video, "--out", str(survey), *common])
+    assert r.exit_code == 0, r.output
+    assert any("resuming at" in m for m in caplog.messages)
+    assert not (survey / "GX0043" / "reef.resume").exists()
+    assert (survey / "survey.cover.csv").read_text() == (tmp_path / "whole" / "survey.cover.csv").read_text()
 
 
 def test_a_dives_table_names_and_labels_the_dives(kit, tmp_path):

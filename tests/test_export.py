@@ -3,6 +3,8 @@ runtime's geometry, ONNX export passes the contract and matches torch."""
 
 from __future__ import annotations
 
+import copy
+
 import json
 import shlex
 
@@ -256,6 +258,79 @@ def test_euler_pose_matches_the_release_convention():
     Ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
     Rz = np.array([[np.cos(z), -np.sin(z), 0], [np.sin(z), np.cos(z), 0], [0, 0, 1]])
     assert np.allclose(T[:3, :3], Rx @ Ry @ Rz) and np.allclose(T[:3, 3], [0.1, 0.2, 0.3])
+
+
+def test_deepreefmap_v2_converter_keeps_the_release_layout_and_its_forward(tmp_path):
+    """DeepReefMap v2's SfMModel re-declared with smp's DeepLabV3Plus key layout: a state dict of the
+    release's shape loads (head widths read from it), the vectorised window forward equals a frame-by-
+    frame, pair-by-pair evaluation of the same modules, and the ONNX graph matches torch."""
+    from export.convert import DeepReefMapSfM, DeepReefMapWrapper, convert_deepreefmap, euler_pose_to_matrix
+
+    torch.manual_seed(0)
+    net = DeepReefMapSfM(reduction=1024).eval()  # the wider of the two head widths in the wild
+    state = net.state_dict()
+    for key, shape in {"depth_net.encoder.conv1.weight": (64, 3, 7, 7),
+                       "depth_net.encoder.layer4.2.conv2.weight": (1024, 32, 3, 3),  # ResNeXt 32 groups
+                       "depth_net.decoder.aspp.0.convs.0.0.weight": (256, 2048, 1, 1),
+                       "depth_net.decoder.aspp.0.convs.1.0.0.weight": (2048, 1, 3, 3),  # separable: depthwise
+                       "depth_net.decoder.aspp.0.convs.1.0.1.weight": (256, 2048, 1, 1),  # then pointwise
+                       "depth_net.decoder.aspp.0.convs.4.1.weight": (256, 2048, 1, 1),  # image pooling
+                       "depth_net.decoder.aspp.0.project.0.weight": (256, 1280, 1, 1),
+                       "depth_net.decoder.aspp.1.0.weight": (256, 1, 3, 3),
+                       "depth_net.decoder.aspp.2.running_var": (256,),
+                       "depth_net.decoder.block1.0.weight": (48, 256, 1, 1),
+                       "depth_net.decoder.block2.0.1.weight": (256, 304, 1, 1),
+                       "depth_net.segmentation_head.0.weight": (1, 256, 1, 1),
+                       "depth_net.segmentation_head.0.bias": (1,),
+                       "pose_reduction.0.weight": (1024, 2048, 1, 1), "squeeze_unsqueeze.0.weight": (512, 4096, 1, 1),
+                       "squeeze_unsqueeze.8.running_mean": (2048,), "pose_decoder.0.weight": (256, 2048, 1, 1),
+                       "pose_decoder.9.weight": (6, 256, 3, 3)}.items():
+        assert tuple(state[key].shape) == shape, key
+    assert "pose_decoder.9.bias" not in state
+    with torch.no_grad():  # BatchNorm statistics that are not the identity, so the heads' order shows
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+    ckpt = tmp_path / "sfm_net.pth"
+    torch.save(net.state_dict(), ckpt)
+
+    # float64: with random weights the pose head's outputs for different pairs differ by little more
+    # than float32's rounding; in double, an order mistake (i and j swapped) would show
+    net64 = copy.deepcopy(net).double()
+    x = torch.randn(3, 3, 128, 160, dtype=torch.float64)
+    with torch.no_grad():
+        depth, P = net64(x)
+        d = net64.depth_net
+        feats = [d.features(x[i:i + 1]) for i in range(3)]
+        ref = feats[0][-1]
+        for i in range(3):  # each frame's depth: its own features, the last mixed with frame 0's
+            f = list(feats[i])
+            f[-1] = f[-1] + net64.squeeze_unsqueeze(torch.cat([f[-1], ref], 1))
+            one = 1 / (25 * torch.sigmoid(d.segmentation_head(d.decoder(f))) + 0.1)
+            assert torch.allclose(one[0, 0], depth[i], rtol=1e-9, atol=0)
+            feats[i] = f
+        red = [net64.pose_reduction(f[-1]) for f in feats]
+        spread = float((P - P.mean(dim=(0, 1))).abs().max())
+        assert spread > 1e-9  # the pairs do differ
+        for i in range(3):
+            for j in range(3):
+                pij = net64.pose_decoder(torch.cat([red[i], red[j]], 1)).mean(dim=(2, 3))[0] * 0.01
+                assert torch.allclose(pij, P[i, j], rtol=0, atol=1e-4 * spread)
+        frames = torch.from_numpy(np.random.default_rng(2).integers(0, 255, (1, 2, 128, 160, 3), dtype=np.uint8))
+        _, pose = DeepReefMapWrapper(net)(frames)
+        xn = ((frames[0].float() / 255 - 0.45) / 0.225).permute(0, 3, 1, 2)
+        _, P2 = net(xn)
+        assert torch.allclose(pose[0, 0], euler_pose_to_matrix(((P2[1, 0] - P2[0, 1]) / 2)[None])[0])
+
+    out = tmp_path / "deepreefmap.onnx"
+    assert convert_deepreefmap(ckpt, out, window=2, size=(160, 128)) < 1e-3
+    info = resolve(str(out), "depthpose")
+    assert info.window == 2 and info.input_size == (160, 128) and "Apache-2.0" in info.metadata["reeffield.license"]
+    older = {k: v for k, v in net.state_dict().items() if not k.startswith("squeeze_unsqueeze.")}
+    torch.save(older, tmp_path / "older.pth")
+    with pytest.raises(SystemExit, match="squeeze_unsqueeze"):
+        convert_deepreefmap(tmp_path / "older.pth", tmp_path / "older.onnx")
 
 
 def test_segformer_converter(tmp_path):

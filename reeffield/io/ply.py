@@ -52,17 +52,45 @@ class PlyStreamWriter:
     without the points more uncertain than ``threshold`` and renames it onto ``path``.
     ``abort()`` leaves nothing behind."""
 
-    def __init__(self, path: str | Path, units: str, version: str, classes: ClassTable):
+    def __init__(self, path: str | Path, units: str, version: str, classes: ClassTable,
+                 body: Path | None = None, resume_count: int | None = None):
+        """body: keep the points in this file (a resumable map's checkpoint folder) instead of a
+        temporary one; it then outlives :meth:`abort` and :meth:`close`. resume_count: go on from
+        the first ``resume_count`` points already in ``body`` (those after them are cut off)."""
         self.path = Path(path)
         self.units, self.version, self.classes = units, version, classes
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".points", dir=self.path.parent)
-        except OSError as e:
-            raise OutputError(f"cannot write next to {self.path} ({e.strerror})", "choose a writable --out") from None
-        self._tmp = Path(tmp)
-        self._f = os.fdopen(fd, "wb")
         self.count = 0
         self.lower = None  # after close: (3,) f8 lowest x, y, z of the points written (None: none)
+        self._keep_body = body is not None
+        try:
+            if body is None:
+                fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".points", dir=self.path.parent)
+                self._tmp = Path(tmp)
+                self._f = os.fdopen(fd, "wb")
+            elif resume_count is not None:
+                self._tmp = Path(body)
+                self._f = open(body, "r+b")
+                if os.fstat(self._f.fileno()).st_size < resume_count * _RECORD.itemsize:
+                    self._f.close()
+                    raise OutputError(f"{body} holds fewer points than its checkpoint counts",
+                                      f"remove {Path(body).parent} to start the map over")
+                self._f.truncate(resume_count * _RECORD.itemsize)
+                self._f.seek(0, os.SEEK_END)
+                self.count = int(resume_count)
+            else:
+                self._tmp = Path(body)
+                self._f = open(body, "wb")
+        except FileNotFoundError:
+            raise OutputError(f"the checkpoint's points {body} are missing",
+                              f"remove {Path(body).parent} to start the map over") from None
+        except OSError as e:
+            raise OutputError(f"cannot write next to {self.path} ({e.strerror})", "choose a writable --out") from None
+
+    def sync(self) -> int:
+        """Make the points written so far durable (a checkpoint counts on them); returns their count."""
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        return self.count
 
     def append(self, points: Points) -> None:
         if len(points):
@@ -101,13 +129,15 @@ class PlyStreamWriter:
         finally:
             if os.path.exists(final_tmp):
                 os.unlink(final_tmp)
-            self._tmp.unlink(missing_ok=True)
+            if not self._keep_body:
+                self._tmp.unlink(missing_ok=True)
         return kept
 
     def abort(self) -> None:
         if not self._f.closed:
             self._f.close()
-        self._tmp.unlink(missing_ok=True)
+        if not self._keep_body:
+            self._tmp.unlink(missing_ok=True)
 
 
 # PLY's scalar types and their aliases

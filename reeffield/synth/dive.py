@@ -427,7 +427,7 @@ def _aruco_bits(ids: np.ndarray) -> np.ndarray:
 
 class VideoSink:
     """Frames in, an MP4 out: H.264 through PyAV's own FFmpeg and libx264 (no system ffmpeg; bit-exact
-    flags and fixed threads, so the same frames give the same file), or OpenCV's MPEG-4 writer."""
+    flags, macroblock-tree rate control off, so the same frames give the same file), or OpenCV's MPEG-4 writer."""
 
     def __init__(self, path: Path, width: int, height: int, fps: float, codec: str, crf: int):
         self.path = path
@@ -447,9 +447,12 @@ class VideoSink:
             rate = Fraction(fps).limit_denominator(1001)
             stream = self.container.add_stream("libx264", rate=rate)
             stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-            stream.options = {"crf": str(crf), "preset": "veryfast", "flags": "+bitexact"}
-            stream.codec_context.thread_count = 2
-            stream.codec_context.thread_type = "FRAME"
+            # macroblock-tree rate control off: with it, the libx264 of PyAV's wheel does not give the
+            # same bitstream for the same frames twice in one process (tests/test_synth.py::
+            # test_same_seed_same_files; docs/decisions.md, sixteenth session). Threads as a codec option:
+            # PyAV's thread_count attribute does not reach the encoder.
+            stream.options = {"crf": str(crf), "preset": "veryfast", "flags": "+bitexact", "threads": "2",
+                              "x264-params": "mbtree=0"}
             self.stream = stream
         else:
             self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
