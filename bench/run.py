@@ -27,11 +27,14 @@ SECTIONS = {
     "mosaic": ["-m", "bench.mosaic_bench"],
     "quickstart": ["-m", "bench.quickstart"],
     "batch": ["-m", "bench.batch_bench"],
+    "resume": ["-m", "bench.resume_bench"],
+    "peer_maps": ["-m", "bench.peer_maps"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve)
 ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover",
-         "accuracy", "real_points", "adapt_curve", "peer_models", "fuzz", "mosaic", "quickstart", "batch"]
+         "accuracy", "real_points", "adapt_curve", "peer_models", "peer_maps", "fuzz", "mosaic", "quickstart", "batch",
+         "resume"]
 
 
 def assemble() -> Path:

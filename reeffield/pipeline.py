@@ -12,7 +12,9 @@ cores"). Masks are joined to their frames in order,
 so the map is the one a serial run makes.
 
 Outputs (all next to ``out``, written atomically; existing ones are refused without ``force``):
-reef.ply, reef.trajectory.txt, reef.run.json.
+:func:`output_paths`. A resumable map keeps its checkpoints in reef.resume/ beside them
+(reeffield.checkpoint); stage 2 is one loop over frames so that its whole state can be saved
+between two of them.
 """
 
 from __future__ import annotations

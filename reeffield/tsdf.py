@@ -591,11 +591,12 @@ class TsdfVolume:
     def state(self) -> dict:
         """The volume as a checkpoint tree (reeffield.checkpoint): settings, the slots in use (the
         pool's first ``n_blocks``, released ones included: their slots are handed out again in the
-        same order), the free list and the hash table."""
+        same order), the free list and the hash table. Views, not copies (a checkpoint is written
+        before the next frame): valid until the volume changes."""
         out = {k: getattr(self, k) for k in ("voxel", "trunc", "max_weight", "min_weight", "carve", "frame",
                                              "n_blocks", "capacity")}
-        out.update({k: getattr(self, k)[:self.n_blocks].copy() for k in self._BLOCK_FIELDS})
-        out.update(free=self._free.copy(), keys=self.keys.copy(), vals=self.vals.copy())
+        out.update({k: getattr(self, k)[:self.n_blocks] for k in self._BLOCK_FIELDS})
+        out.update(free=self._free, keys=self.keys, vals=self.vals)
         return out
 
     @classmethod

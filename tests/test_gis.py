@@ -114,6 +114,9 @@ def test_the_mosaic_is_finer_than_the_grid_and_placed_on_it(mapped):
     # TagLab's scale is mm per pixel; a map in model units has none to give (1)
     expected = mi["cell"] * 1000 if mapped.record.units == "metres" else 1.0
     assert float(project["images"][0]["map_px_to_mm_factor"]) == pytest.approx(expected, rel=1e-5)
+    # the mosaic's second pass over the video counts apart: the record's frames are the map's (45
+    # frames at 30 fps, every third to depth-pose at 10 fps)
+    assert mapped.record.video.frames_mapped == mapped.record.frames.with_pose == 15
 
 
 @pytest.mark.skipif(shutil.which("gdalinfo") is None, reason="GDAL's gdalinfo is not installed")
