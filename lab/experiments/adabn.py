@@ -4,7 +4,8 @@ eye-labelled points (report and choose frames, the split of docs/decisions.md).
 
     python -m lab.experiments.adabn --checkpoint models/torch/segment.pt --out runs/adabn
 
-Writes the adapted graph (``segment_adabn.onnx``) under ``--out`` and prints the points' scores of
+``--mode blend --weight W`` blends the running statistics with each image's own instead (no pass over
+the dive). Writes the adapted graph (``segment_<mode>.onnx``) under ``--out`` and prints the points' scores of
 the net before and after. Needs ../shared/data/reef and the ``export`` extra (torch).
 """
 
@@ -53,6 +54,41 @@ def adapt_batchnorm(net, frames: np.ndarray, batch: int = 8, flip: bool = True) 
     return seen
 
 
+def blend_statistics(net, weight: float) -> int:
+    """Swap every BatchNorm2d of ``net`` for one that normalises with a convex blend of its running
+    statistics and the image's own (prediction-time BatchNorm with a prior, Schneider et al. 2020):
+    mean = (1 - w) mean_running + w mean_image, var = (1 - w) var_running + w var_image.
+    ``weight`` 0 is the net as trained, 1 is ``--mode frame``. Returns how many were swapped."""
+    import torch
+    from torch import nn
+
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"the blend weight must be in [0, 1], not {weight}")
+
+    class Blended(nn.Module):
+        def __init__(self, bn: nn.BatchNorm2d):
+            super().__init__()
+            self.weight, self.bias, self.eps = bn.weight, bn.bias, bn.eps
+            self.register_buffer("running_mean", bn.running_mean.clone())
+            self.register_buffer("running_var", bn.running_var.clone())
+
+        def forward(self, x):
+            m_img = x.mean(dim=(2, 3), keepdim=True)
+            v_img = (x - m_img).pow(2).mean(dim=(2, 3), keepdim=True)
+            mean = (1.0 - weight) * self.running_mean[None, :, None, None] + weight * m_img
+            var = (1.0 - weight) * self.running_var[None, :, None, None] + weight * v_img
+            return (x - mean) * torch.rsqrt(var + self.eps) * self.weight[None, :, None, None] \
+                + self.bias[None, :, None, None]
+
+    n = 0
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.BatchNorm2d):
+                setattr(parent, name, Blended(child))
+                n += 1
+    return n
+
+
 def synthetic_frames(dive: Path, size: tuple[int, int], every: int = 3) -> np.ndarray:
     """A rendered dive's GT frames (rectified, as its evaluation sees them) at the net's input size."""
     cam = load_truth(dive)["camera"]
@@ -68,8 +104,10 @@ def main(argv=None) -> None:
     ap.add_argument("--fps", type=float, default=6.0, help="real frames a second for the statistics")
     ap.add_argument("--camera", default="hero10-linear-housing")
     ap.add_argument("--cache", type=Path, default=Path("data/cache"))
-    ap.add_argument("--mode", choices=["dive", "frame"], default="dive",
-                    help="dive: statistics over the video's frames; frame: each image's own statistics")
+    ap.add_argument("--mode", choices=["dive", "frame", "blend"], default="dive",
+                    help="dive: statistics over the video's frames; frame: each image's own statistics; "
+                         "blend: running and image statistics blended by --weight")
+    ap.add_argument("--weight", type=float, default=0.5, help="--mode blend: the image statistics' weight")
     ap.add_argument("--splits", nargs="+", choices=sorted(SPLIT), default=sorted(SPLIT),
                     help="which labelled frames to score (choose before report: docs/decisions.md)")
     ap.add_argument("--synthetic", type=Path, default=None,
@@ -96,11 +134,16 @@ def main(argv=None) -> None:
     if args.mode == "dive":
         seen = adapt_batchnorm(net, frames)
         how = f"BatchNorm statistics re-estimated on {args.video.name} (unlabelled, {len(frames)} frames, AdaBN)"
-    else:
+    elif args.mode == "frame":
         seen = 0
         how = f"BatchNorm with each image's own statistics ({per_image_statistics(net)} layers)"
+    else:
+        seen = 0
+        n = blend_statistics(net, args.weight)
+        how = f"BatchNorm with running and image statistics blended, image weight {args.weight:g} ({n} layers)"
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"segment_{args.mode}.onnx"
+    tag = f"blend{args.weight:g}" if args.mode == "blend" else args.mode
+    path = args.out / f"segment_{tag}.onnx"
     wrapper = SegmentWrapper(net)
     export_graph(wrapper, torch.from_numpy(np.ascontiguousarray(frames[:1])), path, "image", ["probs"],
                  {"image": {0: "batch"}, "probs": {0: "batch"}})
@@ -109,20 +152,20 @@ def main(argv=None) -> None:
     set_metadata(path, md)
     if args.synthetic is not None:
         rows = {}
-        for name, model in (("as shipped", args.base), (args.mode, str(path))):
+        for name, model in (("as shipped", args.base), (tag, str(path))):
             r = evaluate_segmentation(model, [args.synthetic], every=3, flip=True)
             rows[name] = {k: r[k] for k in ("pixel_accuracy", "mean_class_accuracy")}
         print(json.dumps({"images_for_statistics": seen, "scores": rows}, indent=2))
         return
     rows = {}
-    for name, model in (("as shipped", args.base), (args.mode, str(path))):
+    for name, model in (("as shipped", args.base), (tag, str(path))):
         for split in args.splits:
             fr = SPLIT[split]
             s = score_model(model, fr)["sand_vs_hard"]
             rows[f"{name} / {split}"] = {k: s[k] for k in ("points", "accuracy", "sand_recall", "sand_precision",
                                                             "hard_recall")}
     print(json.dumps({"images_for_statistics": seen, "scores": rows}, indent=2))
-    (args.out / "scores.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (args.out / f"scores_{tag}.json").write_text(json.dumps(rows, indent=2) + "\n")
 
 
 if __name__ == "__main__":
