@@ -236,7 +236,7 @@ def map_(
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
     resume: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Checkpoint the map as it goes (in OUT's .resume/ folder) and continue from the checkpoint a killed run of the same map left; the map is the one an uninterrupted run makes.")] = False,
     checkpoint_every: Annotated[float, typer.Option(rich_help_panel="Outputs", help="With --resume: seconds of video between checkpoints (a kill costs at most this much mapping).")] = 120.0,
-    force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs (with --resume: start over from a checkpoint of other inputs or settings).")] = False,
+    force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs (an earlier map's outputs this run does not write go too; with --resume: start over from a checkpoint of other inputs or settings).")] = False,
 ) -> None:
     """Turn a dive video into a semantic 3D point cloud (PLY, LAZ), maps (GeoTIFF, orthomosaic), cover, a
     TagLab project, a report and a run record."""

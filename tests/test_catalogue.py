@@ -369,6 +369,34 @@ def test_outputs_commit_all_or_nothing_under_sigkill(tmp_path):
     assert outcomes  # the kills landed while it was committing, not only before the first commit
 
 
+def test_forced_outputs_replace_the_earlier_map_whole(tmp_path):
+    """With --force, an earlier map's output that the new run does not write (a mosaic, markers)
+    goes with the commit: no output of one map is left beside another's. A commit killed after its
+    renames is finished by the next run's recovery, removal included."""
+    from reeffield.io.atomic import StagedOutputs, _journal_path
+
+    roles = {r: tmp_path / f"reef.{r}" for r in ("ply", "markers", "mosaic")}
+    for p in roles.values():
+        p.write_text("old")
+    with StagedOutputs(roles, force=True) as st:
+        st["ply"].write_text("new")
+        st.commit()
+    assert roles["ply"].read_text() == "new"
+    assert not roles["markers"].exists() and not roles["mosaic"].exists()
+    # without force nothing of an earlier run is touched by a commit that does not write it
+    roles["markers"].write_text("old")
+    roles["ply"].unlink()
+    with StagedOutputs(roles) as st:
+        st["ply"].write_text("newer")
+        st.commit()
+    assert roles["markers"].read_text() == "old"
+    # a journal left by a kill after the renames: the removal is redone on the next run
+    _journal_path(roles["ply"]).write_text(json.dumps([["", str(roles["markers"])]]))
+    with StagedOutputs(roles):
+        pass
+    assert not roles["markers"].exists() and roles["ply"].read_text() == "newer"
+
+
 def test_a_killed_map_leaves_the_previous_or_the_new_result(kit, previous, tmp_path):
     """SIGKILL at random points of real maps (a fresh interpreter each): the outputs are the
     earlier complete set or a complete new one, once the next run has recovered what was left."""

@@ -127,7 +127,9 @@ def recover(finals) -> None:
         except (OSError, ValueError):
             pairs = []
         for tmp, final in pairs:
-            if Path(tmp).exists():
+            if not tmp:  # an earlier run's output this commit supersedes without rewriting
+                Path(final).unlink(missing_ok=True)
+            elif Path(tmp).exists():
                 os.replace(tmp, final)
         journal.unlink()
     for final in finals:
@@ -232,8 +234,13 @@ class StagedOutputs:
 
     def commit(self) -> list[Path]:
         """Rename every staged file that was written onto its output name; returns those outputs.
-        Refuses (and removes the staged files) if an output appeared meanwhile and ``force`` is off."""
+        Refuses (and removes the staged files) if an output appeared meanwhile and ``force`` is off.
+        With ``force``, an output of an earlier run that this one did not write (a mosaic, markers)
+        is removed in the same step: it described the map that is being replaced."""
         written = [(role, tmp) for role, tmp in self._staged.items() if tmp.exists()]
+        superseded = [] if not self.force else [
+            final for role, final in self.finals.items()
+            if final.exists() and role not in {r for r, _ in written}]
         if not self.force:
             for role, _ in written:
                 if self.finals[role].exists():
@@ -242,9 +249,12 @@ class StagedOutputs:
         # the journal makes the renames one step: a run killed between two of them is completed by
         # the next run into the same output (recover), so the outputs are all old or all new
         journal = _journal_path(next(iter(self.finals.values())))
-        write_text_atomic(journal, json.dumps([[str(tmp), str(self.finals[role])] for role, tmp in written]))
+        write_text_atomic(journal, json.dumps([[str(tmp), str(self.finals[role])] for role, tmp in written]
+                                              + [["", str(final)] for final in superseded]))
         for role, tmp in written:
             os.replace(tmp, self.finals[role])
+        for final in superseded:
+            final.unlink(missing_ok=True)
         journal.unlink()
         self.committed = True
         return [self.finals[role] for role, _ in written]
