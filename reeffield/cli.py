@@ -11,7 +11,7 @@ import logging
 import os
 import signal
 import threading
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
@@ -382,7 +382,7 @@ def cover_cmd(
     with user_errors():
         from .cover import cloud_cell, cover_from_cloud
         from .errors import InputError
-        from .io.atomic import check_writable
+        from .io.atomic import OutputLock, check_writable
         from .io.cover_csv import write_cover
 
         try:
@@ -392,9 +392,13 @@ def cover_cmd(
         cloud_cell(cloud, cell, scale, units, top_fraction)  # the cloud's problems are named before the output's
         target = out or cloud.with_suffix(".cover.csv")
         check_writable(target, force)
-        result = cover_from_cloud(cloud, cell, ignored, scale, units, top_fraction)
-        rows = result.rows
-        write_cover(target, rows, result.metric)
+        # a map writing this cloud holds its lock: its commit would replace the cloud (and its own
+        # cover table) under us; a cloud in a folder we cannot write is no map's output in progress
+        lock = OutputLock(cloud) if os.access(cloud.resolve().parent, os.W_OK) else nullcontext()
+        with lock:
+            result = cover_from_cloud(cloud, cell, ignored, scale, units, top_fraction)
+            rows = result.rows
+            write_cover(target, rows, result.metric)
         for r in sorted(rows, key=lambda r: -r.percent):
             typer.echo(f"{r.percent:6.2f}%  {r.name}")
         typer.echo("groups: " + ", ".join(f"{g} {p:.1f}%" for g, p in result.groups.items() if p > 0))

@@ -397,6 +397,22 @@ def test_forced_outputs_replace_the_earlier_map_whole(tmp_path):
     assert not roles["markers"].exists() and roles["ply"].read_text() == "newer"
 
 
+def test_cover_waits_for_no_map_writing_its_cloud(previous, tmp_path):
+    """`cover` on a cloud a map is writing (its lock held) is one error line and writes nothing;
+    once the map is done, it runs."""
+    from reeffield.io.atomic import OutputLock
+
+    out, before = _copy_of(previous, tmp_path)
+    target = tmp_path / "cell10.csv"
+    with OutputLock(out / "reef.ply"):
+        r = runner.invoke(app, ["cover", str(out / "reef.ply"), "--cell", "0.1", "--out", str(target)])
+        _one_error(r, "another reeffield run is writing")
+    assert not target.exists() and _snapshot(out) == before
+    r = runner.invoke(app, ["cover", str(out / "reef.ply"), "--cell", "0.1", "--out", str(target)])
+    assert r.exit_code == 0, r.output
+    assert target.exists() and not (out / ".reef.ply.lock").exists()
+
+
 def test_a_killed_map_leaves_the_previous_or_the_new_result(kit, previous, tmp_path):
     """SIGKILL at random points of real maps (a fresh interpreter each): the outputs are the
     earlier complete set or a complete new one, once the next run has recovered what was left."""

@@ -176,6 +176,13 @@ class OutputLock:
                 return
             os.close(fd)
 
+    def __enter__(self) -> "OutputLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
     def release(self) -> None:
         if self._fd is None:
             return
