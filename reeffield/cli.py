@@ -325,11 +325,11 @@ def batch(
         with progress_bars() as progress:
             def on_dive(k, n, spec):
                 console.print(f"[bold]dive {k + 1}/{n}[/] {verb}: {escape(spec.name)}", highlight=False)
-                # the survey's own bar: dives done (locally, the current dive's bars below it)
+                # the survey's own bar: dives done; below it the current dive's bars (on Ray: each running dive's)
                 progress("survey: dives done", k + 1 if engine == "ray" else k, n)
 
-            results = run_batch(specs, out, cfg, force=force, on_dive=on_dive,
-                                progress=progress if engine == "local" else None, engine=engine, address=address,
+            results = run_batch(specs, out, cfg, force=force, on_dive=on_dive, progress=progress, engine=engine,
+                                address=address,
                                 cpus_per_dive=cpus_per_dive, checkpoint_every_s=checkpoint_every if resume else None)
             progress("survey: dives done", len(specs), len(specs))
         for r in results:

@@ -361,7 +361,8 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
     ``progress`` the map's bars). ``engine`` ray: each dive a Ray task (``address``: a running
     cluster; None starts a local one) asking ``cpus_per_dive`` CPUs (and a GPU when the config's
     device is cuda), retried once if its worker dies; ``out`` must be a path every worker sees.
-    ``on_dive`` is then called as each dive finishes. The outputs and tables are the same.
+    ``on_dive`` is then called as each dive finishes, and ``progress`` gets each running dive's
+    bars as ``<dive>: <stage>``. The outputs and tables are the same.
     ``checkpoint_every_s``: each map resumable (a killed batch continues the dive it was mapping
     from that dive's last checkpoint instead of its start)."""
     from .io.atomic import OutputLock
@@ -377,7 +378,8 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
     lock.acquire()  # a second batch into the same survey is refused
     try:
         if engine == "ray":
-            results = _run_on_ray(dives, out, cfg, models, force, on_dive, address, cpus_per_dive, checkpoint_every_s)
+            results = _run_on_ray(dives, out, cfg, models, force, on_dive, address, cpus_per_dive, checkpoint_every_s,
+                                  progress)
         else:
             results = []
             for k, spec in enumerate(dives):
@@ -390,9 +392,45 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
     return results
 
 
+PROGRESS_FILE = ".batch-progress.json"  # a Ray task's map progress, in its dive's folder
+
+
+class ProgressFile:
+    """A map's progress callback ``(stage, done, total)`` that a Ray task carries (it pickles): the
+    stages' latest counts, written atomically to ``path`` at most every ``every_s`` seconds and
+    when a stage completes, for the driver to read (:func:`read_progress`). The workers see the
+    survey's folder already (outputs go there), so no actor or port is needed."""
+
+    def __init__(self, path: Path, every_s: float = 0.5):
+        self.path, self.every_s = Path(path), every_s
+        self.stages: dict[str, list] = {}
+        self._last = 0.0
+
+    def __call__(self, stage: str, done: int, total: int | None) -> None:
+        import time
+
+        self.stages[stage] = [done, total]
+        now = time.monotonic()
+        if now - self._last >= self.every_s or (total is not None and done >= total):
+            from .io.atomic import write_text_atomic
+
+            self._last = now
+            write_text_atomic(self.path, json.dumps(self.stages))
+
+
+def read_progress(path: Path) -> dict[str, tuple[int, int | None]]:
+    """The stages a :class:`ProgressFile` last wrote (nothing where it has not written yet)."""
+    try:
+        return {k: (int(v[0]), None if v[1] is None else int(v[1])) for k, v in json.loads(path.read_text()).items()}
+    except (FileNotFoundError, ValueError, TypeError, IndexError):
+        return {}
+
+
 def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per_dive,
-                checkpoint_every_s=None) -> list[DiveResult]:
-    """The dives as Ray tasks; results in the dives' order, tables rewritten as each one lands."""
+                checkpoint_every_s=None, progress=None) -> list[DiveResult]:
+    """The dives as Ray tasks; results in the dives' order, tables rewritten as each one lands.
+    ``progress``: each running dive's map bars, as ``<dive>: <stage>``, read from the file its task
+    writes (:class:`ProgressFile`)."""
     from dataclasses import replace
 
     try:
@@ -409,13 +447,23 @@ def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per
     task_cfg = replace(cfg, threads=cpus_per_dive)
     gpus = 1 if cfg.device == "cuda" else 0
     remote = ray.remote(num_cpus=cpus_per_dive, num_gpus=gpus, max_retries=1)(attempt_dive)
-    pending = {remote.remote(spec, out / spec.name, task_cfg, models, force, None, checkpoint_every_s): k
+    files = {k: out / spec.name / PROGRESS_FILE for k, spec in enumerate(dives)}
+    pending = {remote.remote(spec, out / spec.name, task_cfg, models, force,
+                             ProgressFile(files[k]) if progress else None, checkpoint_every_s): k
                for k, spec in enumerate(dives)}
     done: dict[int, DiveResult] = {}
     while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
+        ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5 if progress else None)
+        if progress:
+            for k in sorted(pending.values()):
+                for stage, (n, total) in read_progress(files[k]).items():
+                    progress(f"{dives[k].name}: {stage}", n, total)
         for ref in ready:
             k = pending.pop(ref)
+            if progress:  # the dive's last counts, then its file goes
+                for stage, (n, total) in read_progress(files[k]).items():
+                    progress(f"{dives[k].name}: {stage}", n, total)
+            files[k].unlink(missing_ok=True)
             try:
                 done[k] = ray.get(ref)
             except Exception as e:  # noqa: BLE001 - a worker lost twice: that dive failed, the others go on

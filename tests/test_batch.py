@@ -191,6 +191,9 @@ def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_pa
     finally:
         ray.shutdown()
     assert r.exit_code == 1, r.output  # the broken recording fails there too
+    # each running dive's bars come back from its task (the map's last stage reached, per dive)
+    assert "GX0042: writing" in r.output and "GX0043: writing" in r.output, r.output
+    assert not list(on_ray.rglob(".batch-progress.json"))
     assert (on_ray / "survey.cover.csv").read_text() == (local / "survey.cover.csv").read_text()
     keep = ("dive", "files", "status", "frames_with_pose", "video_s", "units", "scale_source", "levelling")
     rows = lambda p: [{k: row[k] for k in keep} for row in _rows(p / "survey.dives.csv")]  # noqa: E731
