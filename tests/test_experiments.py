@@ -74,3 +74,27 @@ def test_adabn_takes_the_batchnorm_statistics_of_the_frames_it_is_given():
     assert torch.allclose(net.encoder.bn1.running_mean, expected, atol=1e-4)
     with pytest.raises(ValueError, match="no BatchNorm"):
         adapt_batchnorm(torch.nn.Conv2d(3, 3, 1), frames)
+
+
+def test_colour_transfer_maps_a_dives_statistics_onto_the_reference():
+    """Per-dive colour transfer: CIELAB round-trips sRGB, a dive mapped onto its own statistics is
+    itself, and onto another's takes that one's mean and spread (up to uint8 rounding and clipping)."""
+    torch = pytest.importorskip("torch")
+    import numpy as np
+
+    from lab.experiments.colour_transfer import colour_statistics, from_space, to_space, transfer_wrapper
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(40, 200, (4, 24, 32, 3), dtype=np.uint8)
+    lab = to_space(torch.from_numpy(frames.astype(np.float64)), "lab")
+    assert torch.allclose(from_space(lab, "lab"), torch.from_numpy(frames.astype(np.float64)), atol=1e-6)
+    assert float(lab[..., 0].min()) >= 0 and float(lab[..., 0].max()) <= 100
+    for space in ("rgb", "lab"):
+        own = colour_statistics(frames, space)
+        same = transfer_wrapper(torch.nn.Identity(), space, own, own)(torch.from_numpy(frames)).numpy()
+        assert np.abs(same.astype(int) - frames).max() <= 1
+        bluer = np.clip(frames * np.array([0.5, 0.9, 1.1]) + [0, 10, 20], 0, 255).astype(np.uint8)
+        moved = transfer_wrapper(torch.nn.Identity(), space, colour_statistics(bluer, space), own)
+        mean, std = colour_statistics(moved(torch.from_numpy(bluer)).numpy(), space)
+        np.testing.assert_allclose(mean, own[0], atol=1.5)
+        np.testing.assert_allclose(std, own[1], rtol=0.08)

@@ -14,6 +14,7 @@ Each is a module with a ``main(argv)``, run from the repository root on rendered
     python -m lab.experiments.hires                                      # needs torch (export extras)
     python -m lab.experiments.label_shift runs/seg_t1/cand.onnx --source data/synth/train_camera/dive1100
     python -m lab.experiments.adabn --mode dive --out runs/adabn        # needs torch and ../shared/data/reef
+    python -m lab.experiments.colour_transfer --space lab --out runs/colour   # the same, colours per dive
 
 They print rather than write a results file: docs/decisions.md quotes their output with the date,
 next to the rule each was read against. Unlike bench/'s tables they are not rerun by bench.run;
