@@ -153,20 +153,29 @@ def progress_bars():
                    transient=False)
     tasks: dict[str, int] = {}
 
+    started: list[bool] = []
+
     def update(stage: str, done: int, total: int | None) -> None:
         stop_if_terminated()
-        if not tasks:
+        if not started:
             bar.start()
+            started.append(True)
         if stage not in tasks:
             tasks[stage] = bar.add_task(stage, total=total)
         bar.update(tasks[stage], completed=done, total=total)
 
+    def drop(prefix: str) -> None:
+        """Remove the bars whose stage starts with ``prefix`` (a finished dive's, on Ray)."""
+        for stage in [s for s in tasks if s.startswith(prefix)]:
+            bar.remove_task(tasks.pop(stage))
+
+    update.drop = drop
     _progress_shown.append(True)
     try:
         yield update
     finally:
         _progress_shown.clear()
-        if tasks:
+        if started:
             bar.stop()
 
 

@@ -412,10 +412,14 @@ class ProgressFile:
         self.stages[stage] = [done, total]
         now = time.monotonic()
         if now - self._last >= self.every_s or (total is not None and done >= total):
+            from .errors import ReeffieldError
             from .io.atomic import write_text_atomic
 
             self._last = now
-            write_text_atomic(self.path, json.dumps(self.stages))
+            try:
+                write_text_atomic(self.path, json.dumps(self.stages))
+            except (OSError, ReeffieldError):  # a bar that cannot be shown must not fail the map
+                pass
 
 
 def read_progress(path: Path) -> dict[str, tuple[int, int | None]]:
@@ -460,9 +464,11 @@ def _run_on_ray(dives, out: Path, cfg, models, force, on_dive, address, cpus_per
                     progress(f"{dives[k].name}: {stage}", n, total)
         for ref in ready:
             k = pending.pop(ref)
-            if progress:  # the dive's last counts, then its file goes
+            if progress:  # the dive's last counts; then its bars go (its line says it finished), and its file
                 for stage, (n, total) in read_progress(files[k]).items():
                     progress(f"{dives[k].name}: {stage}", n, total)
+                if hasattr(progress, "drop"):
+                    progress.drop(f"{dives[k].name}: ")
             files[k].unlink(missing_ok=True)
             try:
                 done[k] = ray.get(ref)

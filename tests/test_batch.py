@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import csv
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+from reeffield import cli
 from reeffield.cli import app
 from reeffield.errors import InputError
 from reeffield.survey import group_recordings, read_dives_table
@@ -176,7 +178,7 @@ def test_a_dives_table_names_and_labels_the_dives(kit, tmp_path):
     assert rows[0]["date"] == "2026-03-01" and (survey / "north-1" / "reef.ply").exists()
 
 
-def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_path):
+def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_path, monkeypatch):
     """Each dive a Ray task on a local cluster of two worker processes (one CPU each): the same
     dives mapped, the same survey tables as the local engine."""
     ray = pytest.importorskip("ray")
@@ -184,6 +186,16 @@ def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_pa
     local, on_ray = tmp_path / "local", tmp_path / "ray"
     r = runner.invoke(app, ["batch", str(videos), "--out", str(local), "--preset", "fast", "--threads", "1", *args])
     assert r.exit_code == 1, r.output
+    bars, dropped = [], []
+
+    @contextmanager
+    def recorded_bars():
+        def update(stage, done, total):
+            bars.append((stage, done, total))
+        update.drop = dropped.append
+        yield update
+
+    monkeypatch.setattr(cli, "progress_bars", recorded_bars)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         r = runner.invoke(app, ["batch", str(videos), "--out", str(on_ray), "--preset", "fast", "--engine", "ray",
@@ -191,8 +203,12 @@ def test_the_same_batch_on_a_local_ray_cluster_gives_the_same_survey(kit, tmp_pa
     finally:
         ray.shutdown()
     assert r.exit_code == 1, r.output  # the broken recording fails there too
-    # each running dive's bars come back from its task (the map's last stage reached, per dive)
-    assert "GX0042: writing" in r.output and "GX0043: writing" in r.output, r.output
+    # each running dive's bars come back from its task (up to the map's last stage), then go
+    for dive in ("GX0042", "GX0043"):
+        assert (f"{dive}: writing", 1, 1) in bars, bars
+        assert max(d for s, d, t in bars if s == f"{dive}: frames") > 0
+        assert f"{dive}: " in dropped
+    assert ("survey: dives done", 3, 3) in bars
     assert not list(on_ray.rglob(".batch-progress.json"))
     assert (on_ray / "survey.cover.csv").read_text() == (local / "survey.cover.csv").read_text()
     keep = ("dive", "files", "status", "frames_with_pose", "video_s", "units", "scale_source", "levelling")
