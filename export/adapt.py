@@ -38,6 +38,10 @@ from reeffield.pipeline import load_camera
 from reeffield.segment import Segmenter
 
 from .nets import SegNet, normalise
+
+# the steps the published adaptation curve measures (bench/results/adapt_curve.md): the default is
+# the setting whose accuracy the README quotes
+DEFAULT_STEPS = 60
 from .onnx_export import SegmentWrapper, export_graph, parity, set_metadata
 
 
@@ -113,7 +117,7 @@ def sample_logits(logits: torch.Tensor, xy: torch.Tensor, size: tuple[int, int])
     return F.grid_sample(logits[None], grid[None, None], mode="bilinear", align_corners=False)[0, :, 0].T
 
 
-def adapt(net: SegNet, images: np.ndarray, coords, masks, steps: int = 150, lr: float = 1e-3,
+def adapt(net: SegNet, images: np.ndarray, coords, masks, steps: int = DEFAULT_STEPS, lr: float = 1e-3,
           distill: float = 0.1, seed: int = 0, log=print) -> SegNet:
     """Fine-tune ``net``'s decoder in place on the points (and their mirror images)."""
     torch.manual_seed(seed)
@@ -193,7 +197,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--base", default="segment", help="the starting ONNX model (name or path): its contract")
     ap.add_argument("--init", type=Path, default=Path("models/torch/segment.pt"), help="its torch checkpoint")
     ap.add_argument("--camera", default="hero10-linear-housing")
-    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--distill", type=float, default=0.1,
                     help="weight of the pull towards the starting net on unlabelled pixels")
