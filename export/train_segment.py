@@ -97,6 +97,9 @@ def parser() -> argparse.ArgumentParser:
                          "BatchNorm's running ones; a --init net's BatchNorm weights carry over")
     ap.add_argument("--fda", type=float, default=0.7, help="probability of a Fourier style swap (with --real)")
     ap.add_argument("--fda-beta", type=float, default=0.03)
+    ap.add_argument("--sand-look", type=float, default=0.0,
+                    help="probability that a training crop's sand (by its GT label) is made to look like real "
+                         "sand under water (export.train_transfer.real_sand): pale, smooth, faintly rippled")
     add_common_args(ap, size="384x224", batch=8, lr=1e-3, steps=10000, save_every=250)
     return ap
 
@@ -117,6 +120,29 @@ def real_restyler(videos, size, camera: str, cache: Path, p: float, beta: float)
         return underwater(img, rng)
 
     return restyle, len(styles)
+
+
+class SandLook(torch.utils.data.Dataset):
+    """``dataset``'s samples, where with probability ``p`` the pixels labelled sand are given real
+    sand's look (export.train_transfer.real_sand), after the crop's other augmentation."""
+
+    def __init__(self, dataset: SegDataset, p: float, seed: int = 0):
+        from .train_transfer import SAND_CHANNEL
+
+        self.dataset, self.p, self.seed, self.sand = dataset, p, seed, SAND_CHANNEL
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i):
+        from .train_transfer import real_sand
+
+        item = self.dataset[i]
+        rng = np.random.default_rng((self.seed, i, np.random.randint(1 << 30)))
+        if rng.random() < self.p:
+            sand = item["target"].numpy() == self.sand
+            item["image"] = torch.from_numpy(real_sand(item["image"].numpy(), sand, rng))
+        return item
 
 
 def main(argv=None) -> None:
@@ -151,6 +177,10 @@ def main(argv=None) -> None:
                        scale_range=zoom, restyle=restyle)
     if not len(train):
         ap.error("no training samples: give --dives, --cityscapes or --images/--masks")
+    if args.sand_look > 0:
+        if class_ids != SYNTH_CLASSES:
+            ap.error("--sand-look needs the synthetic classes (it finds sand by the synthetic label)")
+        train = SandLook(train, args.sand_look, args.seed)
     loader = DataLoader(train, batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)
     val_loader = None
     if args.val:
