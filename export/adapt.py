@@ -38,11 +38,11 @@ from reeffield.pipeline import load_camera
 from reeffield.segment import Segmenter
 
 from .nets import SegNet, normalise
+from .onnx_export import SegmentWrapper, export_graph, parity, set_metadata
 
 # the steps the published adaptation curve measures (bench/results/adapt_curve.md): the default is
 # the setting whose accuracy the README quotes
 DEFAULT_STEPS = 60
-from .onnx_export import SegmentWrapper, export_graph, parity, set_metadata
 
 
 def load_net(checkpoint: Path) -> tuple[SegNet, dict]:

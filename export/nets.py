@@ -247,16 +247,21 @@ class ImageStatsNorm(nn.Module):
         return (x - mean) * torch.rsqrt(var + self.eps) * self.weight[None, :, None, None] + self.bias[None, :, None, None]
 
 
-def per_image_statistics(net: nn.Module) -> int:
-    """Swap every BatchNorm2d of ``net`` for an ImageStatsNorm with the same weight and bias (their
-    state-dict names stay; the running statistics go). Returns how many were swapped."""
+def swap_batchnorm(net: nn.Module, make) -> int:
+    """Replace every BatchNorm2d ``bn`` of ``net`` by ``make(bn)`` in place. Returns how many."""
     n = 0
     for parent in list(net.modules()):
         for name, child in list(parent.named_children()):
             if isinstance(child, nn.BatchNorm2d):
-                setattr(parent, name, ImageStatsNorm(child))
+                setattr(parent, name, make(child))
                 n += 1
     return n
+
+
+def per_image_statistics(net: nn.Module) -> int:
+    """Swap every BatchNorm2d of ``net`` for an ImageStatsNorm with the same weight and bias (their
+    state-dict names stay; the running statistics go). Returns how many were swapped."""
+    return swap_batchnorm(net, ImageStatsNorm)
 
 
 class SegNet(nn.Module):

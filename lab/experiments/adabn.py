@@ -62,6 +62,8 @@ def blend_statistics(net, weight: float) -> int:
     import torch
     from torch import nn
 
+    from export.nets import swap_batchnorm
+
     if not 0.0 <= weight <= 1.0:
         raise ValueError(f"the blend weight must be in [0, 1], not {weight}")
 
@@ -80,13 +82,7 @@ def blend_statistics(net, weight: float) -> int:
             return (x - mean) * torch.rsqrt(var + self.eps) * self.weight[None, :, None, None] \
                 + self.bias[None, :, None, None]
 
-    n = 0
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, nn.BatchNorm2d):
-                setattr(parent, name, Blended(child))
-                n += 1
-    return n
+    return swap_batchnorm(net, Blended)
 
 
 def synthetic_frames(dive: Path, size: tuple[int, int], every: int = 3) -> np.ndarray:
