@@ -97,6 +97,9 @@ def parser() -> argparse.ArgumentParser:
                          "BatchNorm's running ones; a --init net's BatchNorm weights carry over")
     ap.add_argument("--fda", type=float, default=0.7, help="probability of a Fourier style swap (with --real)")
     ap.add_argument("--fda-beta", type=float, default=0.03)
+    ap.add_argument("--colour-standardise", choices=["rgb"], default=None,
+                    help="map each dive's frames onto the colour statistics (per-channel mean and standard "
+                         "deviation) of all the training dives together, as a per-dive colour transfer does at run time")
     ap.add_argument("--sand-look", type=float, default=0.0,
                     help="probability that a training crop's sand (by its GT label) is made to look like real "
                          "sand under water (export.train_transfer.real_sand): pale, smooth, faintly rippled")
@@ -120,6 +123,33 @@ def real_restyler(videos, size, camera: str, cache: Path, p: float, beta: float)
         return underwater(img, rng)
 
     return restyle, len(styles)
+
+
+def standardise_colours(arrays: list) -> tuple[list, dict]:
+    """Each dive's frames (the ``(frames [F, H, W, 3] u1, labels)`` pairs) mapped per RGB channel so
+    that their mean and standard deviation are those of all the dives' frames together; returns the
+    mapped pairs and that reference ``{"space": "rgb", "mean": [3], "std": [3]}``."""
+    def moments(frames):
+        total, sq, n = np.zeros(3), np.zeros(3), 0
+        for s in range(0, len(frames), 32):
+            v = frames[s:s + 32].reshape(-1, 3).astype(np.float64)
+            total, sq, n = total + v.sum(0), sq + (v ** 2).sum(0), n + len(v)
+        return total, sq, n
+
+    per_dive = [moments(f) for f, _ in arrays]
+    T, S, N = (sum(m[i] for m in per_dive) for i in range(3))
+    ref_mean = T / N
+    ref_std = np.sqrt(np.maximum(S / N - ref_mean ** 2, 1e-12))
+    out = []
+    for (frames, labels), (t, q, n) in zip(arrays, per_dive):
+        mean = t / n
+        std = np.sqrt(np.maximum(q / n - mean ** 2, 1e-12))
+        gain, shift = (ref_std / std).astype(np.float32), (ref_mean - mean * ref_std / std).astype(np.float32)
+        mapped = np.empty_like(frames)
+        for s in range(0, len(frames), 32):
+            mapped[s:s + 32] = np.clip(np.round(frames[s:s + 32] * gain + shift), 0, 255).astype(np.uint8)
+        out.append((mapped, labels))
+    return out, {"space": "rgb", "mean": ref_mean.tolist(), "std": ref_std.tolist()}
 
 
 class SandLook(torch.utils.data.Dataset):
@@ -164,6 +194,10 @@ def main(argv=None) -> None:
         ap.error("--zoom takes two numbers LOW,HIGH with 0 < LOW <= HIGH")
     arrays = [(clip.frames, clip.labels) for clip in (load_synth_dive(Path(d), source, args.cache)
                                                       for d in args.dives)]
+    colour_reference = None
+    if args.colour_standardise:
+        arrays, colour_reference = standardise_colours(arrays)
+        print(f"colours standardised onto {colour_reference}", flush=True)
     files = []
     if args.cityscapes:
         files += cityscapes_pairs(args.cityscapes)
@@ -202,7 +236,7 @@ def main(argv=None) -> None:
             "class_weights": None if weight is None else weight.tolist(),
             "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])
             + [f"{Path(v).name} (unlabelled: style)" for v in args.real],
-            "domain": "synthetic+real" if args.real else "synthetic"}
+            "domain": "synthetic+real" if args.real else "synthetic", "colour_reference": colour_reference}
     if args.init:
         init_norm = torch.load(args.init, map_location="cpu", weights_only=True).get("meta", {}).get("norm", "batch")
         if init_norm == "image" and args.norm != "image":
