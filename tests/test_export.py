@@ -399,6 +399,40 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path, capsys):
                             "--init", str(tmp_path / "dp" / "best.pt"), *common])
 
 
+def test_colour_standardised_dives_share_the_pooled_statistics_and_sand_looks_real():
+    """train_segment --colour-standardise: each dive mapped onto all dives' per-channel mean and
+    spread (what the run-time colour transfer gives the net); --sand-look: only sand pixels change."""
+    from export.train_segment import SYNTH_CLASSES, SandLook, standardise_colours
+    from export.train_transfer import SAND_CHANNEL
+
+    rng = np.random.default_rng(0)
+    murky = rng.normal([60, 110, 120], [12, 15, 12], (6, 16, 16, 3)).clip(0, 255).astype(np.uint8)
+    clear = rng.normal([120, 130, 125], [20, 30, 25], (6, 16, 16, 3)).clip(0, 255).astype(np.uint8)
+    mapped, ref = standardise_colours([(murky, None), (clear, None)])
+    pooled = np.concatenate([murky, clear]).reshape(-1, 3).astype(np.float64)
+    np.testing.assert_allclose(ref["mean"], pooled.mean(0))
+    np.testing.assert_allclose(ref["std"], pooled.std(0))
+    for frames, _ in mapped:
+        v = frames.reshape(-1, 3).astype(np.float64)
+        np.testing.assert_allclose(v.mean(0), ref["mean"], atol=1.0)
+        np.testing.assert_allclose(v.std(0), ref["std"], rtol=0.03)
+
+    class Crops(torch.utils.data.Dataset):
+        def __len__(self):
+            return 4
+
+        def __getitem__(self, i):
+            target = np.zeros((32, 48), np.int64)
+            target[:, :24] = SAND_CHANNEL
+            target[:, 24:] = (SAND_CHANNEL + 1) % len(SYNTH_CLASSES)
+            return {"image": torch.from_numpy(np.full((32, 48, 3), 60, np.uint8)), "target": torch.from_numpy(target)}
+
+    always = SandLook(Crops(), 1.0)[0]["image"].numpy().astype(int)
+    assert always[:, :16].mean() > 90  # the sand is lifted towards real sand's pale tone
+    assert np.abs(always[:, 30:] - 60).max() == 0  # away from the sand's feathered edge nothing moves
+    assert np.array_equal(SandLook(Crops(), 0.0)[0]["image"].numpy(), np.full((32, 48, 3), 60, np.uint8))
+
+
 def test_training_steps_do_not_grow_memory():
     """Resident memory stays flat over training steps (in-place writes into new tensors in the
     losses once kept every step's autograd graph alive: training grew 60 MB a step)."""
