@@ -8,7 +8,7 @@ only their time is reported), on one synthetic dive, 2 threads.
 
 Each peer runs at a preset made to fit it, stated in the table: fewer depth-pose frames a second
 for the heavy depth network, fewer keyframes and no flip averaging for the SegFormer, whose one call
-at 1024x1024 costs about 13 s here (bench.peer_models).
+at 1024x1024 costs seconds on a laptop CPU (bench/results/peer_models.md).
 """
 
 from __future__ import annotations

@@ -29,6 +29,22 @@ SEG_PER_S = 3.75 * 2  # balanced: every second depth frame at 7.5 fps, flip-aver
 DEPTH_FPS = 7.5
 
 
+def torch_and_ort_ms(wrapper, onnx_path: Path, input_name: str | None, x: np.ndarray,
+                     repeat: int) -> tuple[float, float]:
+    """ms per call of ``wrapper`` (torch eager, no grad) and of its exported graph (onnxruntime) on
+    ``x``, fed as ``input_name`` (None: the graph's first input)."""
+    import torch
+
+    from export.onnx_export import ort_session, time_ms
+
+    wrapper.eval()
+    with torch.no_grad():
+        t_ms = time_ms(lambda: wrapper(torch.from_numpy(x)), repeat)
+    session = ort_session(onnx_path)
+    name = input_name or session.get_inputs()[0].name
+    return t_ms, time_ms(lambda: session.run(None, {name: x}), repeat)
+
+
 def main(argv=None) -> None:
     import torch
     import transformers
@@ -36,7 +52,7 @@ def main(argv=None) -> None:
     from export.convert import (DeepReefMapSfM, DeepReefMapWrapper, ScDispResNet, ScPoseResNet, ScSfmWrapper,
                                 SegformerWrapper, convert_deepreefmap, convert_scsfm, convert_segformer,
                                 coralscapes_segformer_config)
-    from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint, ort_session, time_ms
+    from export.onnx_export import DepthPoseWrapper, SegmentWrapper, load_checkpoint
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=5)
@@ -50,32 +66,22 @@ def main(argv=None) -> None:
         seg = transformers.SegformerForSemanticSegmentation(coralscapes_segformer_config()).eval()
         x = rng.integers(0, 255, (1, 1024, 1024, 3), dtype=np.uint8)
         convert_segformer(seg, tmp / "segformer.onnx", size=(1024, 1024))
-        wrapper = SegformerWrapper(seg).eval()
-        with torch.no_grad():
-            t_ms = time_ms(lambda: wrapper(torch.from_numpy(x)), args.repeat)
-        s = ort_session(tmp / "segformer.onnx")
-        o_ms = time_ms(lambda: s.run(None, {"image": x}), args.repeat)
+        t_ms, o_ms = torch_and_ort_ms(SegformerWrapper(seg), tmp / "segformer.onnx", "image", x, args.repeat)
         rows.append(("Coralscapes SegFormer (MiT-B2), segment", "1024x1024", t_ms, o_ms, SEG_PER_S * o_ms))
 
         disp, pose = ScDispResNet(18), ScPoseResNet(18)
         convert_scsfm(None, None, tmp / "scsfm.onnx", window=2, size=(832, 256), disp=disp, pose=pose)
         frames = rng.integers(0, 255, (1, 2, 256, 832, 3), dtype=np.uint8)
-        w = ScSfmWrapper(disp.eval(), pose.eval()).eval()
-        with torch.no_grad():
-            t_ms = time_ms(lambda: w(torch.from_numpy(frames)), args.repeat)
-        s = ort_session(tmp / "scsfm.onnx")
-        o_ms = time_ms(lambda: s.run(None, {"frames": frames}), args.repeat)
+        t_ms, o_ms = torch_and_ort_ms(ScSfmWrapper(disp.eval(), pose.eval()), tmp / "scsfm.onnx", "frames", frames,
+                                      args.repeat)
         rows.append(("SC-SfMLearner ResNet-18 (disp + pose), depthpose N=2", "2 x 832x256", t_ms, o_ms,
                      DEPTH_FPS / (2 - 1) * o_ms))
 
         v2 = DeepReefMapSfM()
         convert_deepreefmap(None, tmp / "deepreefmap.onnx", window=2, size=(640, 384), net=v2)
         frames = rng.integers(0, 255, (1, 2, 384, 640, 3), dtype=np.uint8)
-        w = DeepReefMapWrapper(v2.eval()).eval()
-        with torch.no_grad():
-            t_ms = time_ms(lambda: w(torch.from_numpy(frames)), args.repeat)
-        s = ort_session(tmp / "deepreefmap.onnx")
-        o_ms = time_ms(lambda: s.run(None, {"frames": frames}), args.repeat)
+        t_ms, o_ms = torch_and_ort_ms(DeepReefMapWrapper(v2.eval()), tmp / "deepreefmap.onnx", "frames", frames,
+                                      args.repeat)
         rows.append(("DeepReefMap v2 SfMModel (DeepLabV3+ ResNeXt-50), depthpose N=2", "2 x 640x384", t_ms, o_ms,
                      DEPTH_FPS / (2 - 1) * o_ms))
 
@@ -90,11 +96,7 @@ def main(argv=None) -> None:
             wrapper = DepthPoseWrapper(net).eval()
             feed = rng.integers(0, 255, (1, N, H, W, 3), dtype=np.uint8)
             per_s, label = DEPTH_FPS / (N - 1), f"shipped `{name}` (light, window {N})"
-        with torch.no_grad():
-            t_ms = time_ms(lambda: wrapper(torch.from_numpy(feed)), args.repeat)
-        s = ort_session(MODELS / f"{name}.onnx")
-        input_name = s.get_inputs()[0].name
-        o_ms = time_ms(lambda: s.run(None, {input_name: feed}), args.repeat)
+        t_ms, o_ms = torch_and_ort_ms(wrapper, MODELS / f"{name}.onnx", None, feed, args.repeat)
         size = f"{W}x{H}" if kind == "segment" else f"{N} x {W}x{H}"
         rows.append((label, size, t_ms, o_ms, per_s * o_ms))
 

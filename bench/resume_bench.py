@@ -21,26 +21,7 @@ import time
 from pathlib import Path
 
 from .common import median, write_section
-
-CLOCKS = ("timings_s", "worker_s", "wall_s", "cpu_s", "realtime_factor", "memory_mb")
-
-
-def _outputs(folder: Path) -> dict[str, bytes]:
-    out = {}
-    for p in sorted(folder.glob("reef.*")):
-        if p.is_dir():
-            continue
-        data = p.read_bytes()
-        if p.name.endswith(".run.json"):
-            record = json.loads(data)
-            for k in CLOCKS:
-                record.pop(k, None)
-            data = json.dumps(record, sort_keys=True).encode()
-        elif p.name.endswith(".report.html"):
-            data = re.sub(rb"<tr><th>wall time</th><td>[^<]*</td></tr>", b"", data)
-        out[p.name] = data.replace(str(folder.resolve()).encode(), b"OUT").replace(str(folder).encode(), b"OUT")
-    return out
-
+from .same_map import comparable_outputs
 
 def _map(video: Path, out: Path, extra: list[str]) -> tuple[float, str]:
     shutil.rmtree(out, ignore_errors=True)
@@ -110,7 +91,8 @@ def main(argv=None) -> None:
         saves.append(len(re.findall("checkpoint at", log)))
     record = json.loads((args.work / "resumable" / "reef.run.json").read_text())
     k = _killed_and_resumed(video, args.work / "killed", args.every, 0.5 * record["video"]["window_s"])
-    whole, resumed = _outputs(args.work / "plain"), _outputs(args.work / "killed")
+    whole = comparable_outputs(args.work / "plain", relocated=True)
+    resumed = comparable_outputs(args.work / "killed", relocated=True)
     differ = sorted(n for n in set(whole) | set(resumed) if whole.get(n) != resumed.get(n))
     video_s = record["video"]["window_s"]
     body = f"""

@@ -21,20 +21,34 @@ from pathlib import Path
 CLOCK_KEYS = ("timings_s", "worker_s", "wall_s", "cpu_s", "realtime_factor", "memory_mb")
 
 
-def digests(folder: Path) -> dict[str, str]:
-    """sha256 of each output in ``folder`` (reef.*), wall-clock fields removed where they live."""
+def comparable_outputs(folder: Path, relocated: bool = False) -> dict[str, bytes]:
+    """Every output of a map in ``folder`` (reef.*, files), as bytes, with what differs between two
+    runs of the same map taken out: the run record's wall-clock fields and the report's wall-time
+    line. ``relocated``: two maps in different folders (of the same videos, perhaps from other
+    paths) — the folder's own path (written by the TagLab project) and the inputs' folders go too."""
     out = {}
     for path in sorted(folder.glob("reef.*")):
+        if path.is_dir():
+            continue
         data = path.read_bytes()
         if path.name.endswith(".run.json"):
             record = json.loads(data)
             for k in CLOCK_KEYS:
                 record.pop(k, None)
+            if relocated:
+                record["inputs"] = [Path(i).name for i in record["inputs"]]
             data = json.dumps(record, sort_keys=True).encode()
         elif path.name.endswith(".report.html"):
             data = re.sub(rb"<tr><th>wall time</th><td>[^<]*</td></tr>", b"", data)
-        out[path.name] = hashlib.sha256(data).hexdigest()
+        if relocated:
+            data = data.replace(str(folder.resolve()).encode(), b"OUT").replace(str(folder).encode(), b"OUT")
+        out[path.name] = data
     return out
+
+
+def digests(folder: Path) -> dict[str, str]:
+    """sha256 of each output in ``folder`` (:func:`comparable_outputs`)."""
+    return {name: hashlib.sha256(data).hexdigest() for name, data in comparable_outputs(folder).items()}
 
 
 def main(argv=None) -> None:

@@ -143,6 +143,14 @@ def user_errors():
         raise typer.Exit(128 + t.signum) from None
 
 
+def _check_checkpoint_every(resume: bool, seconds: float) -> None:
+    """--checkpoint-every, checked before any work (map and batch)."""
+    from .errors import InputError
+
+    if resume and not seconds > 0:
+        raise InputError(f"--checkpoint-every {seconds:g} is not a period", "give seconds of video > 0")
+
+
 @contextmanager
 def progress_bars():
     """A progress callback ``(stage, done, total)``; each stage gets a bar with ETA. The display
@@ -152,7 +160,6 @@ def progress_bars():
                    TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), console=console,
                    transient=False)
     tasks: dict[str, int] = {}
-
     started: list[bool] = []
 
     def update(stage: str, done: int, total: int | None) -> None:
@@ -257,8 +264,7 @@ def map_(
 
         if sweep is not None and sweep < 0:
             raise InputError(f"--sweep {sweep:g} is not a time", "give seconds >= 0 (0 turns the depth sweep off)")
-        if resume and not checkpoint_every > 0:
-            raise InputError(f"--checkpoint-every {checkpoint_every:g} is not a period", "give seconds of video > 0")
+        _check_checkpoint_every(resume, checkpoint_every)
         cfg = with_overrides(get_preset(preset), **{
             "video.start": start, "video.end": end, "video.camera": camera, "depth.rate_fps": rate,
             "depth.refine": refine, "depth.sweep_baseline_s": sweep, "segment.flip": flip, "segment.zoom": seg_zoom,
@@ -325,8 +331,7 @@ def batch(
             "depth.model": depth_model, "segment.model": segment_model, "ortho.mosaic": mosaic, "threads": threads})
         if cpus_per_dive < 1:
             raise InputError(f"--cpus-per-dive {cpus_per_dive} is not a CPU count", "give 1 or more")
-        if resume and not checkpoint_every > 0:
-            raise InputError(f"--checkpoint-every {checkpoint_every:g} is not a period", "give seconds of video > 0")
+        _check_checkpoint_every(resume, checkpoint_every)
         console.print(f"{len(specs)} dive(s): " + ", ".join(f"{s.name} ({len(s.files)} file{'s' * (len(s.files) > 1)})"
                                                           for s in specs), highlight=False)
         verb = "finished" if engine == "ray" else "mapping"

@@ -312,11 +312,14 @@ class DepthSweep:
         self.window.extend(window)
         self.n_in = int(n_in)
 
+    def run(self, frames: Iterable) -> Iterator:
+        """Every frame of ``frames`` (DepthFrames, in order) through the sweep, then :meth:`finish`."""
+        for df in frames:
+            yield from self.push(df)
+        yield from self.finish()
+
 
 def swept(frames: Iterable, K: np.ndarray, offsets: tuple[int, ...], wanted: Callable[[object], bool],
           settings: SweepSettings = SweepSettings(), timer=None) -> Iterator:
     """:class:`DepthSweep` over an iterable of DepthFrames, in order."""
-    sweep = DepthSweep(K, offsets, wanted, settings, timer)
-    for df in frames:
-        yield from sweep.push(df)
-    yield from sweep.finish()
+    return DepthSweep(K, offsets, wanted, settings, timer).run(frames)

@@ -56,7 +56,7 @@ from .mosaic import (MosaicBuilder, MosaicGrid, dem_block, filled_heights, footp
                      mosaic_grid, occupied_mask)
 from .record import (FramesRecord, LevellingRecord, MemoryRecord, ModelRecord, OrthoRecord, RunRecord, ScaleRecord,
                      TelemetryRecord, VideoRecord)
-from .mvs import DepthSweep, neighbour_offsets, swept
+from .mvs import DepthSweep, neighbour_offsets
 from .fusion import CloudSamples, Fuser, fusion_pixels
 from .ortho import enclosed_holes, ortho_grid_chunked
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
@@ -113,10 +113,16 @@ def resume_folder(out: Path) -> Path:
     return Path(f"{Path(out).with_suffix('')}.resume")
 
 
-def map_key(cfg: MapConfig, videos: list[Path]) -> str:
+def model_digests(cfg: MapConfig) -> list[str]:
+    """The sha256 of the map's depth-pose and segmentation models (what a map key names them by)."""
+    return [resolve(cfg.depth.model, "depthpose").sha256, resolve(cfg.segment.model, "segment").sha256]
+
+
+def map_key(cfg: MapConfig, videos: list[Path], models: list[str] | None = None) -> str:
     """The key a map is known by (reeffield.checkpoint.content_key): its videos' content, its models'
-    sha256, its settings; threads and device change how fast, not what."""
-    models = [resolve(cfg.depth.model, "depthpose").sha256, resolve(cfg.segment.model, "segment").sha256]
+    sha256 (``models``: :func:`model_digests`, computed when not given), its settings; threads and
+    device change how fast, not what."""
+    models = model_digests(cfg) if models is None else models
     settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device")}
     return content_key([Path(v) for v in videos], models, settings)
 
@@ -819,7 +825,5 @@ def depth_sweeper(K: np.ndarray, cfg: MapConfig, wanted, timer=None) -> DepthSwe
 def depth_stream(frames, K: np.ndarray, cfg: MapConfig, wanted, timer=None):
     """The depth-pose network's frames, the ``wanted`` ones (those to fuse) with their depth
     refined against their neighbours (reeffield.mvs) unless ``depth.sweep_baseline_s`` is 0."""
-    if cfg.depth.sweep_baseline_s <= 0:
-        return frames
-    offsets = neighbour_offsets(cfg.depth.rate_fps, cfg.depth.sweep_baseline_s)
-    return swept(frames, K, offsets, wanted, timer=timer)
+    sweep = depth_sweeper(K, cfg, wanted, timer)
+    return frames if sweep is None else sweep.run(frames)

@@ -29,7 +29,6 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .checkpoint import content_key
 from .errors import InputError
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".m4v", ".avi", ".mkv"}
@@ -89,7 +88,7 @@ def recording_span(path: Path) -> tuple[float, float, tuple] | None:
     time (Unix seconds; a GoPro writes its clock there, at the recording's start), end = start + its
     duration, format (width, height, fps). None where the container has no (set) creation time or
     cannot be read."""
-    import datetime as dt
+    from .video import creation_time
 
     try:
         import av
@@ -104,13 +103,9 @@ def recording_span(path: Path) -> tuple[float, float, tuple] | None:
             fmt = (v.codec_context.width, v.codec_context.height, round(fps, 2))
     except (av.FFmpegError, OSError, ValueError, IndexError):
         return None
-    try:
-        start = dt.datetime.fromisoformat(stamp.replace("Z", "+00:00"))
-    except ValueError:
+    start = creation_time(stamp)
+    if start is None or duration <= 0:
         return None
-    if start.year in (1904, 1970) or duration <= 0:  # MP4's and Unix's epochs: an unset clock
-        return None
-    start = start if start.tzinfo else start.replace(tzinfo=dt.timezone.utc)
     return start.timestamp(), start.timestamp() + duration, fmt
 
 
@@ -298,14 +293,13 @@ def map_dive(spec: DiveSpec, folder: Path, cfg, models: list[str], force: bool, 
     only replaced with ``force``."""
     from .errors import OutputError
     from .io.atomic import write_text_atomic
-    from .pipeline import run
+    from .pipeline import map_key, run
 
     missing = [str(f) for f in spec.files if not f.is_file()]
     if missing:
         raise InputError(f"{spec.name}: not found: {', '.join(missing)}", "check the paths in the dives table")
     # threads and device change how fast, not what: a dive mapped on a laptop is done on the cluster too
-    settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device")}
-    key = content_key(spec.files, models, settings)
+    key = map_key(cfg, spec.files, models)
     mark = _marker(folder)
     if mark.get("key") == key and mark.get("status") == "done" and (folder / "reef.run.json").is_file():
         return DiveResult(spec, "skipped", record=json.loads((folder / "reef.run.json").read_text()))
@@ -366,14 +360,14 @@ def run_batch(dives: list[DiveSpec], out: Path, cfg, force: bool = False, on_div
     ``checkpoint_every_s``: each map resumable (a killed batch continues the dive it was mapping
     from that dive's last checkpoint instead of its start)."""
     from .io.atomic import OutputLock
-    from .models import resolve
+    from .pipeline import model_digests
 
     if engine not in ("local", "ray"):
         raise InputError(f"unknown engine '{engine}'", "use --engine local or --engine ray")
     if not dives:
         raise InputError("no dives to map", "give video files or folders, or a dives table with rows")
     out.mkdir(parents=True, exist_ok=True)
-    models = [resolve(cfg.depth.model, "depthpose").sha256, resolve(cfg.segment.model, "segment").sha256]
+    models = model_digests(cfg)
     lock = OutputLock(out / "survey.cover.csv")
     lock.acquire()  # a second batch into the same survey is refused
     try:

@@ -579,14 +579,15 @@ class TsdfVolume:
     def n_live(self) -> int:
         return self.n_blocks - len(self._free)
 
-    @property
-    def nbytes(self) -> int:
-        return sum(getattr(self, f).nbytes for f in ("tsdf", "weight", "count", "aweight", "rgb", "label", "vote",
-                                                      "conf", "unc", "block_xyz", "last_seen", "keys", "vals"))
-
-    # --- checkpoints -------------------------------------------------------------------------
+    # the per-block arrays of the pool (one row per block slot)
     _BLOCK_FIELDS = ("tsdf", "weight", "count", "aweight", "rgb", "label", "vote", "conf", "unc", "block_xyz",
                      "last_seen")
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, f).nbytes for f in self._BLOCK_FIELDS + ("keys", "vals"))
+
+    # --- checkpoints -------------------------------------------------------------------------
 
     def state(self) -> dict:
         """The volume as a checkpoint tree (reeffield.checkpoint): settings, the slots in use (the

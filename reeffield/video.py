@@ -126,6 +126,20 @@ def parse_time(text: str | float | None) -> float | None:
     return seconds
 
 
+def creation_time(stamp: str | None):
+    """The container's ``creation_time`` tag as an aware datetime (UTC where it names no zone);
+    None where it is missing, unreadable or an unset clock (1904/1970: MP4's and Unix's epochs)."""
+    import datetime as dt
+
+    try:
+        when = dt.datetime.fromisoformat((stamp or "").strip().replace("Z", "+00:00"))
+    except ValueError:
+        return None
+    if when.year in (1904, 1970):
+        return None
+    return when if when.tzinfo else when.replace(tzinfo=dt.timezone.utc)
+
+
 def recording_date(path: str | Path) -> tuple[str, str]:
     """(YYYY-MM-DD, where it came from) of a recording: the container's creation time (a GoPro
     writes its clock there), else the file's modification time. Camera clocks are often unset or
@@ -139,10 +153,9 @@ def recording_date(path: str | Path) -> tuple[str, str]:
                 stamp = c.metadata.get("creation_time")
         except (av.FFmpegError, OSError, ValueError):
             stamp = None
-    m = re.match(r"(\d{4})-(\d{2})-(\d{2})", stamp or "")
-    # 1904/1970: MP4's and Unix's epochs, what an unset clock writes
-    if m and m.group(1) not in ("1904", "1970"):
-        return m.group(0), "the video's creation time"
+    when = creation_time(stamp)
+    if when is not None:
+        return when.date().isoformat(), "the video's creation time"
     try:
         mtime = os.stat(path).st_mtime
     except OSError:

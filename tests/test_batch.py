@@ -60,6 +60,18 @@ def test_files_named_otherwise_are_chained_by_their_creation_times(tmp_path):
     assert dives == {"dive_a": ["dive_a.mp4", "dive_a_part2.mp4"], "later": ["later.mp4"], "untimed": ["untimed.mp4"]}
 
 
+def test_a_creation_time_is_read_once_for_dates_and_chains():
+    """The container's creation_time tag: zone kept (UTC where none is named); an unset clock (the
+    MP4 or Unix epoch), nothing, or garbage gives None, so no date and no chaining rest on it."""
+    from reeffield.video import creation_time
+
+    assert creation_time("2026-11-02T09:00:00.000000Z").isoformat() == "2026-11-02T09:00:00+00:00"
+    assert creation_time("2026-11-02 09:00:00").isoformat() == "2026-11-02T09:00:00+00:00"
+    assert creation_time("2026-03-01T10:00:00+03:00").utcoffset().total_seconds() == 3 * 3600
+    for unset in ("1904-01-01T00:00:00.000000Z", "1970-01-01T00:00:00Z", "", None, "yesterday"):
+        assert creation_time(unset) is None, unset
+
+
 def test_a_dives_table_is_checked(tmp_path):
     (tmp_path / "d.csv").write_text("dive,files,site,scale\nT1,a.mp4;b.mp4,North,0.9\nT2,c.mp4,South,\n")
     t1, t2 = read_dives_table(tmp_path / "d.csv")

@@ -8,12 +8,12 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from bench.same_map import CLOCK_KEYS, comparable_outputs
 from reeffield.checkpoint import Checkpoints, pack, unpack
 from reeffield.cli import app
 from reeffield.tsdf import TsdfVolume
@@ -22,30 +22,6 @@ from reeffield.video import Dive
 from .graphs import depthpose_graph, pinhole_json, segment_graph, write_clip
 
 runner = CliRunner()
-CLOCKS = ("timings_s", "worker_s", "wall_s", "cpu_s", "realtime_factor", "memory_mb")
-
-
-def outputs(folder: Path) -> dict[str, bytes]:
-    """Every output of a map, as bytes, with what may differ between two runs of the same map taken
-    out: the clocks (run record, report) and the folder's own path (the TagLab project's files)."""
-    out = {}
-    for p in sorted(folder.glob("reef.*")):
-        if p.is_dir():
-            continue
-        data = p.read_bytes()
-        if p.name.endswith(".run.json"):
-            record = json.loads(data)
-            for k in CLOCKS:
-                record.pop(k)
-            record["inputs"] = [Path(i).name for i in record["inputs"]]
-            data = json.dumps(record, sort_keys=True).encode()
-        elif p.name.endswith(".report.html"):
-            import re
-
-            data = re.sub(rb"<tr><th>wall time</th><td>[^<]*</td></tr>", b"", data)
-        data = data.replace(str(folder.resolve()).encode(), b"OUT").replace(str(folder).encode(), b"OUT")
-        out[p.name] = data
-    return out
 
 
 def test_a_checkpoint_tree_round_trips_without_pickle(tmp_path):
@@ -142,7 +118,9 @@ def test_a_killed_map_resumes_to_the_uninterrupted_map(dive, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "resuming at 2." in r.stderr
     assert not (out.parent / "reef.resume").exists()  # a finished map leaves no checkpoint
-    whole, resumed = outputs(d / "whole"), outputs(out.parent)
+    for folder in (d / "whole", out.parent):  # the clocks left out of the comparison are there
+        assert set(CLOCK_KEYS) <= set(json.loads((folder / "reef.run.json").read_text()))
+    whole, resumed = comparable_outputs(d / "whole", relocated=True), comparable_outputs(out.parent, relocated=True)
     assert sorted(whole) == sorted(resumed)
     assert [k for k in whole if whole[k] != resumed[k]] == []
 
