@@ -243,7 +243,8 @@ class SegDataset(Dataset):
     model was trained without it)."""
 
     def __init__(self, size: tuple[int, int], class_ids: list[int], arrays=(), files=(), augment=True, seed=0,
-                 zoom_out: bool = False, scale_range: tuple[float, float] = (0.5, 1.4), restyle=None):
+                 zoom_out: bool = False, scale_range: tuple[float, float] = (0.5, 1.4), restyle=None,
+                 passthrough: dict[int, int] | None = None):
         self.size = size
         # restyle(image (H, W, 3) u1 at the output size, rng) -> image: a look of another domain
         # (export.train_transfer's Fourier style of real frames and underwater augmentation)
@@ -251,6 +252,9 @@ class SegDataset(Dataset):
         self.zoom_out = zoom_out
         self.scale_range = scale_range
         self.lut = label_lut(class_ids)
+        # label ids that are not classes but codes the loss reads (a partial label), id -> target code
+        for label_id, code in (passthrough or {}).items():
+            self.lut[label_id] = code
         self.arrays = list(arrays)  # (images [F, H, W, 3], labels [F, H, W])
         self.items = [("a", a, f) for a, (imgs, _) in enumerate(self.arrays) for f in range(len(imgs))]
         self.items += [("f", p, None) for p in files]

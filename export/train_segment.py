@@ -24,6 +24,9 @@ from .data import SegDataset, cityscapes_pairs, folder_pairs, load_synth_dive
 from .nets import ImageStatsNorm, SegNet, load_imagenet, normalise, per_image_statistics
 from .training import Run, add_common_args, load_init, parse_size
 
+# the channel-index code of a partial label ("any class of a group") in training targets
+PARTIAL_TARGET = 254
+
 # the classes a synthetic dive can show (reeffield.synth)
 SYNTH_CLASSES = sorted({C.SEAGRASS_ID, C.SAND, C.TRANSECT_TOOLS, C.FISH, C.ALGAE_SUBSTRATE, C.HARD_SUBSTRATE,
                         C.BACKGROUND, C.TRANSECT_LINE, C.MASSIVE_BLEACHED, C.MASSIVE_ALIVE, C.RUBBLE,
@@ -49,6 +52,78 @@ def evaluate(net, loader, n_classes: int, max_batches: int = 100) -> dict:
     return {"pixel_acc": float(conf.diagonal().sum() / max(conf.sum(), 1)),
             "mean_class_acc": float(per_class[present].mean()) if present.any() else 0.0,
             "per_class": per_class.tolist(), "pixels": conf.sum(1).tolist(), "confusion": conf.tolist()}
+
+
+def partial_cross_entropy(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None,
+                          group: torch.Tensor | None) -> torch.Tensor:
+    """Cross-entropy over logits (B, C, H, W) and targets (B, H, W) of channel indices (255 = ignore),
+    where ``PARTIAL_TARGET`` pixels name a group of channels (``group``: their indices) and score
+    -log of the group's summed probability. Class pixels weigh ``weight[class]``, group pixels 1;
+    the mean is over those weights, so without group pixels this is ``F.cross_entropy``'s."""
+    logp = F.log_softmax(logits, 1)
+    plain = (target != 255) & (target != PARTIAL_TARGET)
+    safe = torch.where(plain, target, torch.zeros_like(target))
+    nll = -logp.gather(1, safe[:, None])[:, 0]
+    w = weight[safe] if weight is not None else torch.ones_like(nll)
+    w = torch.where(plain, w, torch.zeros_like(w))
+    total, norm = (nll * w).sum(), w.sum()
+    if group is not None:
+        in_group = target == PARTIAL_TARGET
+        if in_group.any():
+            g = -torch.logsumexp(logp[:, group], 1)
+            total, norm = total + g[in_group].sum(), norm + in_group.sum()
+    return total / norm.clamp(min=1e-12)
+
+
+def pseudo_dataset(paths, size, class_ids, zoom, seed) -> tuple[SegDataset, list[str]]:
+    """export.pseudo_label's frames as a SegDataset (the partial hard label kept as ``PARTIAL_TARGET``),
+    and a line per file saying where its labels came from."""
+    import json
+
+    from .pseudo_label import HARD_GROUP
+
+    arrays, sources = [], []
+    for path in paths:
+        z = np.load(path)
+        arrays.append((z["frames"], z["labels"]))
+        prov = json.loads(str(z["provenance"]))
+        sources.append(f"{Path(prov['video']).name} frames {prov['frames']} (real, pseudo-labelled by "
+                       f"{Path(prov['teacher']).name} sha256 {prov['teacher_sha256'][:12]})")
+    return SegDataset(size, class_ids, arrays, augment=True, seed=seed + 1, scale_range=zoom,
+                      passthrough={HARD_GROUP: PARTIAL_TARGET}), sources
+
+
+class Tagged(torch.utils.data.Dataset):
+    """``dataset``'s items with ``"real": real`` added (which samples a distillation term skips)."""
+
+    def __init__(self, dataset, real: bool):
+        self.dataset, self.real = dataset, real
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i):
+        return {**self.dataset[i], "real": self.real}
+
+
+def distillation(logits: torch.Tensor, teacher_logits: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """Mean over the ``keep`` (B,) samples' pixels of KL(teacher || student), logits (B, C, H, W)."""
+    if not keep.any():
+        return logits.sum() * 0.0
+    kl = F.kl_div(F.log_softmax(logits[keep], 1), F.log_softmax(teacher_logits[keep], 1), log_target=True,
+                  reduction="none").sum(1)
+    return kl.mean()
+
+
+def mixed_loader(train, real, share: float, batch: int) -> DataLoader:
+    """Batches drawing ``real``'s samples with probability ``share`` and ``train``'s otherwise (each
+    item tagged ``real``)."""
+    from torch.utils.data import ConcatDataset, WeightedRandomSampler
+
+    train, real = Tagged(train, False), Tagged(real, True)
+    weights = np.concatenate([np.full(len(train), (1 - share) / len(train)), np.full(len(real), share / len(real))])
+    sampler = WeightedRandomSampler(torch.from_numpy(weights), num_samples=len(train) + len(real), replacement=True)
+    return DataLoader(ConcatDataset([train, real]), batch_size=batch, sampler=sampler, drop_last=True, num_workers=0)
 
 
 def class_weights(arrays, class_ids: list[int], power: float) -> np.ndarray:
@@ -100,6 +175,15 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--colour-standardise", choices=["rgb"], default=None,
                     help="map each dive's frames onto the colour statistics (per-channel mean and standard "
                          "deviation) of all the training dives together, as a per-dive colour transfer does at run time")
+    ap.add_argument("--pseudo", nargs="*", default=[],
+                    help="pseudo-labelled real frames (export.pseudo_label's .npz): trained on beside the dives, "
+                         "their partial 'hard benthos' label through the group's summed probability")
+    ap.add_argument("--pseudo-share", type=float, default=0.25,
+                    help="the expected share of each batch drawn from the --pseudo frames")
+    ap.add_argument("--distil", default=None,
+                    help="a checkpoint (same classes) whose answers on the synthetic samples the student is held "
+                         "to: + KL(it || student) per pixel (learning without forgetting, Li & Hoiem 2016)")
+    ap.add_argument("--distil-weight", type=float, default=1.0)
     ap.add_argument("--sand-look", type=float, default=0.0,
                     help="probability that a training crop's sand (by its GT label) is made to look like real "
                          "sand under water (export.train_transfer.real_sand): pale, smooth, faintly rippled")
@@ -215,7 +299,19 @@ def main(argv=None) -> None:
         if class_ids != SYNTH_CLASSES:
             ap.error("--sand-look needs the synthetic classes (it finds sand by the synthetic label)")
         train = SandLook(train, args.sand_look, args.seed)
-    loader = DataLoader(train, batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)
+    pseudo_sources, group = [], None
+    if args.pseudo:
+        if not 0 < args.pseudo_share < 1:
+            ap.error("--pseudo-share is a fraction between 0 and 1")
+        real, pseudo_sources = pseudo_dataset(args.pseudo, size, class_ids, zoom, args.seed)
+        names = [C.CORALSCAPES.by_id(c).name for c in class_ids]
+        from .pseudo_label import class_groups
+
+        group = torch.tensor(class_groups(names)[1])
+        loader = mixed_loader(train, real, args.pseudo_share, args.batch)
+        print(f"{len(real)} pseudo-labelled real frames, {args.pseudo_share:.0%} of the samples", flush=True)
+    else:
+        loader = DataLoader(Tagged(train, False), batch_size=args.batch, shuffle=True, drop_last=True, num_workers=0)
     val_loader = None
     if args.val:
         val_arrays = []
@@ -235,8 +331,8 @@ def main(argv=None) -> None:
             "class_ids": class_ids, "size": list(size), "backbone": args.backbone, "act": "relu",
             "class_weights": None if weight is None else weight.tolist(),
             "trained_on": [Path(d).name for d in args.dives] + ([str(args.cityscapes)] if args.cityscapes else [])
-            + [f"{Path(v).name} (unlabelled: style)" for v in args.real],
-            "domain": "synthetic+real" if args.real else "synthetic", "colour_reference": colour_reference}
+            + [f"{Path(v).name} (unlabelled: style)" for v in args.real] + pseudo_sources,
+            "domain": "synthetic+real" if args.real or args.pseudo else "synthetic", "colour_reference": colour_reference}
     if args.init:
         init_norm = torch.load(args.init, map_location="cpu", weights_only=True).get("meta", {}).get("norm", "batch")
         if init_norm == "image" and args.norm != "image":
@@ -247,6 +343,16 @@ def main(argv=None) -> None:
     if args.norm == "image" and not isinstance(net.encoder.bn1, ImageStatsNorm):
         per_image_statistics(net)  # after the init: its BatchNorm weights carry over, its running statistics go
     meta["norm"] = args.norm
+    anchor = None
+    if args.distil:
+        from .adapt import load_net
+
+        anchor, anchor_meta = load_net(Path(args.distil))
+        if anchor_meta["class_ids"] != class_ids:
+            ap.error(f"--distil {args.distil} has other classes than the student")
+        for p in anchor.parameters():
+            p.requires_grad_(False)
+        meta["distilled_from"] = str(args.distil)
     run = Run(args, net, opt, meta, lr_floor=0.05, higher_is_better=True)
     if val_loader is not None:
         run.validate, run.metric = (lambda: evaluate(net, val_loader, len(class_ids))), "mean_class_acc"
@@ -255,7 +361,13 @@ def main(argv=None) -> None:
     while not done:
         for batch in loader:
             run.set_lr()
-            loss = F.cross_entropy(net(normalise(batch["image"])), batch["target"], weight=weight, ignore_index=255)
+            x = normalise(batch["image"])
+            logits = net(x)
+            loss = partial_cross_entropy(logits, batch["target"], weight, group)
+            if anchor is not None:
+                with torch.no_grad():
+                    held = anchor(x)
+                loss = loss + args.distil_weight * distillation(logits, held, ~batch["real"])
             opt.zero_grad()
             loss.backward()
             opt.step()
