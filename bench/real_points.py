@@ -4,6 +4,7 @@ those that were (choose); docs/decisions.md, "Thirteenth session", fixed the spl
 
     python -m bench.real_points                                   # the shipped net
     python -m bench.real_points segment runs/seg_t1/cand.onnx     # side by side with candidates
+    python -m bench.real_points segment runs/seg_t9/cand.onnx --name real_points_selftrain  # another file
 
 Writes bench/results/real_points.md. Needs ../shared/data/reef.
 """
@@ -33,6 +34,8 @@ def score_model(model: str, frames) -> dict:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("models", nargs="*", default=["segment"])
+    ap.add_argument("--name", default="real_points",
+                    help="the results file (bench/results/NAME.md): a set of candidates of its own keeps the others'")
     args = ap.parse_args(argv)
     if not (REEF / "demo_points.csv").exists():
         raise SystemExit(f"{REEF} is not here: this bench needs the real clip and its points")
@@ -52,8 +55,9 @@ def main(argv=None) -> None:
             "answer counts wrong), live coral vs other hard a rough one (its labels are often a guess). Segmented as "
             "the balanced preset maps (HERO10 lens rectified, whole-frame patch, flip-averaged). Goal (issue 34): "
             ">= 90% sand vs hard and >= 85% sand recall on the report frames.\n\n" + "\n".join(lines))
-    write_section("real_points", "Segmentation on real footage (point labels)",
-                  "python -m bench.real_points " + " ".join(args.models), body)
+    title = "Segmentation on real footage (point labels)" + ("" if args.name == "real_points" else f": {args.name}")
+    command = "python -m bench.real_points " + " ".join(args.models)
+    write_section(args.name, title, command + ("" if args.name == "real_points" else f" --name {args.name}"), body)
 
 
 if __name__ == "__main__":

@@ -31,9 +31,9 @@ SECTIONS = {
     "peer_maps": ["-m", "bench.peer_maps"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
-# adapt_curve (python -m bench.adapt_curve)
+# adapt_curve (python -m bench.adapt_curve); real_points_selftrain (candidates in runs/, the command in the file)
 ORDER = ["synth", "tsdf", "models", "map", "resolution", "scale", "colmap", "cover",
-         "accuracy", "real_points", "adapt_curve", "peer_models", "peer_maps", "fuzz", "mosaic", "quickstart", "batch",
+         "accuracy", "real_points", "real_points_selftrain", "adapt_curve", "peer_models", "peer_maps", "fuzz", "mosaic", "quickstart", "batch",
          "resume"]
 
 

@@ -4,7 +4,8 @@
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
-    python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2]  # rerun one tried, not
+    python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
+                                     selftrain-t9|selftrain-t10|selftrain-t11|selftrain-t12]  # rerun one tried, not
                                         # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
@@ -119,6 +120,39 @@ SEGMENT_IMAGENORM_T5_TRIED = (
     "--batch 8 --lr 4e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 --norm image")
 EXPORT_IMAGENORM_T5_TRIED = ("python -m export.onnx_export segment runs/seg_t5/best.pt --out runs/seg_t5/cand.onnx "
                              "--patch 5312x2988 --overlap 0.1")
+# self-training on the real clip (docs/decisions.md, "Eighteenth session"), tried and not shipped. The teacher is
+# T8 (the shipped net fine-tuned with real sand's look on colour-standardised dives, seventeenth session) run
+# through the clip's rgb colour transfer; its pixels are labelled by class thresholds on its probabilities, on
+# the half of the clip nearest the choose frames; the students are the shipped net trained on those beside the
+# synthetic dives. Report frames (sand vs hard / sand recall): T9 87.7% / 62.9%, T10 86.1% / 68.6% against the
+# shipped net's 59.8% / 0%; synthetic mean class 1-2.3 points down on the test dives
+# (python -m export.defaults tried selftrain-t10; t9, t11 and t12 likewise)
+FT_DIVES = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)),
+                     *(f"data/synth/train_camera/dive{s}" for s in range(1100, 1108))])
+SEGMENT_T8_TEACHER_TRIED = (
+    f"python -m export.train_segment --init models/torch/segment.pt --dives {FT_DIVES} --out runs/seg_t8 "
+    "--size 384x224 --backbone light --batch 8 --lr 2e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 "
+    "--sand-look 0.5 --colour-standardise rgb")
+EXPORT_T8_TEACHER_TRIED = "python -m export.onnx_export segment runs/seg_t8/best.pt --out runs/seg_t8/cand.onnx"
+# writes runs/colour_t8/segment_rgb_demo_input.mp4.onnx: T8 behind the clip's colour transfer (and scores the
+# choose frames)
+COLOUR_T8_TEACHER_TRIED = ("python -m lab.experiments.colour_transfer --space rgb --checkpoint runs/seg_t8/best.pt "
+                           f"--base runs/seg_t8/cand.onnx --splits choose --reference {FT_DIVES} --out runs/colour_t8")
+CHOOSE_HALF = "0-25,57-87,119-149,181-211,243-273"  # the clip's frames nearest a choose frame
+PSEUDO_T9_TRIED = ("python -m export.pseudo_label --model runs/colour_t8/segment_rgb_demo_input.mp4.onnx "
+                   f"--video {REAL_STYLE} --frames {CHOOSE_HALF} --hard-at 0.5 --nonbenthic-below 1.01 "
+                   "--others-at 1.01 --out runs/pseudo/demo.npz")
+PSEUDO_T10_TRIED = ("python -m export.pseudo_label --model runs/colour_t8/segment_rgb_demo_input.mp4.onnx "
+                    f"--video {REAL_STYLE} --frames {CHOOSE_HALF} --out runs/pseudo/demo_t10.npz")
+SEGMENT_T9_TRIED = (
+    f"python -m export.train_segment --init models/torch/segment.pt --dives {FT_DIVES} --out runs/seg_t9 "
+    "--size 384x224 --backbone light --batch 8 --lr 2e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 "
+    "--pseudo runs/pseudo/demo.npz --pseudo-share 0.25")
+SEGMENT_T10_TRIED = (SEGMENT_T9_TRIED.replace("runs/seg_t9", "runs/seg_t10").replace("demo.npz", "demo_t10.npz")
+                     + " --distil models/torch/segment.pt --distil-weight 1")
+SEGMENT_T11_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t11").replace("share 0.25", "share 0.1")
+SEGMENT_T12_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t12").replace("--lr 2e-4", "--lr 5e-5")
+_TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
          "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
@@ -127,7 +161,15 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "more": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED],
          # its start is "more"'s best.pt: that run first (each training resumes from its last.pt)
          "more2": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED, DEPTHPOSE_MORE2_TRIED,
-                   EXPORT_MORE2_TRIED]}
+                   EXPORT_MORE2_TRIED],
+         "selftrain-t9": [*_TEACHER, PSEUDO_T9_TRIED, SEGMENT_T9_TRIED,
+                          "python -m export.onnx_export segment runs/seg_t9/best.pt --out runs/seg_t9/cand.onnx"],
+         "selftrain-t10": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T10_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t10/best.pt --out runs/seg_t10/cand.onnx"],
+         "selftrain-t11": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T11_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx"],
+         "selftrain-t12": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T12_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t12/best.pt --out runs/seg_t12/cand.onnx"]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
