@@ -29,7 +29,6 @@ video, thresholds, frames). ``export.train_segment --pseudo`` trains on it.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ import numpy as np
 
 from reeffield import classes as C
 from reeffield import points as P
+from reeffield.models import sha256
 
 # the partial label "any live-coral or other-hard class", in class-id space: an id no class table uses
 HARD_GROUP = 254
@@ -186,15 +186,7 @@ def probe(teacher: Teacher, points_csv: Path, video: Path, frames: set[int], th:
             "hard_as_sand": int((neg >= th.sand_at).sum()), "hard_as_hard": int((neg < th.not_sand_below).sum())}
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def main(argv=None) -> None:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", required=True, help="the teacher: an ONNX segmentation model or a model name")
     ap.add_argument("--video", type=Path, required=True)
@@ -206,6 +198,11 @@ def main(argv=None) -> None:
     ap.add_argument("--points", type=Path)
     for name, value in asdict(Thresholds()).items():
         ap.add_argument("--" + name.replace("_", "-"), type=float, default=value)
+    return ap
+
+
+def main(argv=None) -> None:
+    ap = parser()
     args = ap.parse_args(argv)
     try:
         frames = parse_frames(args.frames)
