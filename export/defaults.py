@@ -5,7 +5,7 @@
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
-                                     selftrain-t9|selftrain-t10|selftrain-t11|selftrain-t12]  # rerun one tried, not
+                                     selftrain-t9|selftrain-t10|selftrain-t11|selftrain-t12|selftrain-t13]  # rerun one tried, not
                                         # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
@@ -126,7 +126,7 @@ EXPORT_IMAGENORM_T5_TRIED = ("python -m export.onnx_export segment runs/seg_t5/b
 # the half of the clip nearest the choose frames; the students are the shipped net trained on those beside the
 # synthetic dives. Report frames (sand vs hard / sand recall): T9 87.7% / 62.9%, T10 86.1% / 68.6%, T11 and T12
 # 86.9% / 65.7% against the shipped net's 59.8% / 0%; synthetic mean class 0.7-3.3 points down on the test dives
-# (python -m export.defaults tried selftrain-t10; t9, t11 and t12 likewise)
+# (python -m export.defaults tried selftrain-t10; t9, t11, t12 and t13 likewise)
 FT_DIVES = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)),
                      *(f"data/synth/train_camera/dive{s}" for s in range(1100, 1108))])
 SEGMENT_T8_TEACHER_TRIED = (
@@ -152,6 +152,10 @@ SEGMENT_T10_TRIED = (SEGMENT_T9_TRIED.replace("runs/seg_t9", "runs/seg_t10").rep
                      + " --distil models/torch/segment.pt --distil-weight 1")
 SEGMENT_T11_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t11").replace("share 0.25", "share 0.1")
 SEGMENT_T12_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t12").replace("--lr 2e-4", "--lr 5e-5")
+# the second round: T11 the teacher, thresholds for its calibrated probabilities
+PSEUDO_T13_TRIED = (f"python -m export.pseudo_label --model runs/seg_t11/cand.onnx --video {REAL_STYLE} "
+                    f"--frames {CHOOSE_HALF} --sand-at 0.5 --not-sand-below 0.05 --out runs/pseudo/demo_t13.npz")
+SEGMENT_T13_TRIED = SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t13").replace("demo_t10.npz", "demo_t13.npz")
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
@@ -169,7 +173,11 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "selftrain-t11": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T11_TRIED,
                            "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx"],
          "selftrain-t12": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T12_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t12/best.pt --out runs/seg_t12/cand.onnx"]}
+                           "python -m export.onnx_export segment runs/seg_t12/best.pt --out runs/seg_t12/cand.onnx"],
+         "selftrain-t13": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T11_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx",
+                           PSEUDO_T13_TRIED, SEGMENT_T13_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t13/best.pt --out runs/seg_t13/cand.onnx"]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
