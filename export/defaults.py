@@ -125,7 +125,8 @@ EXPORT_IMAGENORM_T5_TRIED = ("python -m export.onnx_export segment runs/seg_t5/b
 # through the clip's rgb colour transfer; its pixels are labelled by class thresholds on its probabilities, on
 # the half of the clip nearest the choose frames; the students are the shipped net trained on those beside the
 # synthetic dives. Report frames (sand vs hard / sand recall): T9 87.7% / 62.9%, T10 86.1% / 68.6%, T11 and T12
-# 86.9% / 65.7% against the shipped net's 59.8% / 0%; synthetic mean class 0.7-3.3 points down on the test dives
+# 86.9% / 65.7%, T13 85.2% / 62.9% against the shipped net's 59.8% / 0%; synthetic mean class 0.6-3.3 points down
+# on the test dives
 # (python -m export.defaults tried selftrain-t10; t9, t11, t12 and t13 likewise)
 FT_DIVES = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)),
                      *(f"data/synth/train_camera/dive{s}" for s in range(1100, 1108))])
