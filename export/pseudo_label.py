@@ -116,17 +116,15 @@ class Teacher:
         self.cfg, self.camera_spec, self._per_size = get_preset(preset).segment, camera, {}
 
     def canvas_and_prob(self, rgb: np.ndarray):
-        """(the rectified camera at the frame's size, canvas (h, w, 3) u1, probabilities (C, h, w))."""
-        from reeffield.camera import FrameAdapter
+        """(the video's camera at the frame's size, the FrameAdapter onto the canvas, canvas (h, w, 3)
+        u1, probabilities (C, h, w))."""
         from reeffield.pipeline import load_camera
-        from reeffield.segment import Segmenter, zoom_patch
+        from reeffield.segment import map_segmenter
 
         H, W = rgb.shape[:2]
         if (W, H) not in self._per_size:
             camera = load_camera(self.camera_spec, W, H)
-            patch = zoom_patch((W, H), self.cfg.zoom, self.cfg.patch)
-            seg = Segmenter(self.info, self.session, (W, H), patch, self.cfg.overlap, flip=self.cfg.flip)
-            self._per_size[(W, H)] = (camera, seg, FrameAdapter(camera, seg.canvas_size))
+            self._per_size[(W, H)] = (camera, *map_segmenter(self.info, self.session, camera, self.cfg))
         camera, seg, adapter = self._per_size[(W, H)]
         canvas = adapter(rgb)
         return camera, adapter, canvas, seg.probabilities(canvas)
@@ -160,7 +158,7 @@ def probe(teacher: Teacher, points_csv: Path, video: Path, frames: set[int], th:
     """How the teacher's p(sand) separates sand from hard benthos at labelled points: AUC, quantiles,
     and the coarse labels the thresholds give. Points of other groups and ``unsure`` are left out."""
     pts = [p for p in P.read_points(points_csv) if p.source in frames and p.label in (P.SAND, P.LIVE, P.HARD_OTHER)]
-    sand_ch, hard, _ = class_groups(teacher.names)
+    sand_ch = class_groups(teacher.names)[0]
     p_sand, is_sand = [], []
     for index, rgb in P.video_frames(video, {p.source for p in pts}):
         camera, adapter, canvas, prob = teacher.canvas_and_prob(rgb)

@@ -262,6 +262,14 @@ class SandLook(torch.utils.data.Dataset):
 def main(argv=None) -> None:
     ap = parser()
     args = ap.parse_args(argv)
+    # the cheap checks before minutes of loading dives
+    missing = [f for f in [*args.pseudo, *([args.distil] if args.distil else [])] if not Path(f).is_file()]
+    if missing:
+        ap.error(f"not a file: {missing[0]} (--pseudo takes export.pseudo_label's .npz, --distil a checkpoint)")
+    if args.pseudo and not 0 < args.pseudo_share < 1:
+        ap.error("--pseudo-share is a fraction between 0 and 1")
+    if args.distil_weight < 0:
+        ap.error("--distil-weight cannot be negative")
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -301,8 +309,6 @@ def main(argv=None) -> None:
         train = SandLook(train, args.sand_look, args.seed)
     pseudo_sources, group = [], None
     if args.pseudo:
-        if not 0 < args.pseudo_share < 1:
-            ap.error("--pseudo-share is a fraction between 0 and 1")
         real, pseudo_sources = pseudo_dataset(args.pseudo, size, class_ids, zoom, args.seed)
         names = [C.CORALSCAPES.by_id(c).name for c in class_ids]
         from .pseudo_label import class_groups

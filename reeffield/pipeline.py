@@ -60,7 +60,7 @@ from .mvs import DepthSweep, neighbour_offsets
 from .fusion import CloudSamples, Fuser, fusion_pixels
 from .ortho import enclosed_holes, ortho_grid_chunked
 from .scale import MarkerDetector, MarkerObservations, scale_from_markers, scale_from_transect
-from .segment import Segmentation, Segmenter, zoom_patch
+from .segment import Segmentation, Segmenter, map_segmenter
 from .telemetry import read_telemetry
 from .timing import StageTimer
 from .tsdf import TsdfVolume
@@ -235,10 +235,7 @@ def inputs_for(cfg: MapConfig, dive: Dive) -> Inputs:
     dp_sess = create_session(dp_info, cfg.device, session_threads)
     seg_sess = create_session(seg_info, cfg.device, session_threads)
     depth_adapter = FrameAdapter(camera, dp_info.input_size)
-    seg_patch = zoom_patch((dive.width, dive.height), cfg.segment.zoom, cfg.segment.patch)
-    segmenter = Segmenter(seg_info, seg_sess, (dive.width, dive.height), seg_patch, cfg.segment.overlap,
-                          flip=cfg.segment.flip)
-    seg_adapter = FrameAdapter(camera, segmenter.canvas_size)
+    segmenter, seg_adapter = map_segmenter(seg_info, seg_sess, camera, cfg.segment)
     estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=depth_adapter.camera.K,
                                    refine=cfg.depth.refine)
     step = max(1, int(round(dive.fps / cfg.depth.rate_fps)))

@@ -308,10 +308,9 @@ def predict_points(points: list[PointLabel], model: str, segment_cfg, camera_spe
     frames the points are on. Returns (scored points, points skipped, the model's class names,
     LabelledFrames when ``keep_frames``). Labels that resolve to nothing raise one InputError
     naming them, so a typo is never silently dropped."""
-    from .camera import FrameAdapter
     from .models import create_session, resolve
     from .pipeline import load_camera
-    from .segment import Segmenter, zoom_patch
+    from .segment import map_segmenter
 
     mapping = mapping or {}
     targets = {p.label: resolve_label(p.label, mapping) for p in points}
@@ -340,9 +339,7 @@ def predict_points(points: list[PointLabel], model: str, segment_cfg, camera_spe
         H, W = rgb.shape[:2]
         if seg is None or seg[0] != (W, H):  # once per frame size: the camera, its rectification, the tiles
             camera = load_camera(camera_spec, W, H)
-            patch = zoom_patch((W, H), segment_cfg.zoom, segment_cfg.patch)
-            segmenter = Segmenter(info, sess, (W, H), patch, segment_cfg.overlap, flip=segment_cfg.flip)
-            seg = ((W, H), camera, segmenter, FrameAdapter(camera, segmenter.canvas_size))
+            seg = ((W, H), camera, *map_segmenter(info, sess, camera, segment_cfg))
         _, camera, segmenter, adapter = seg
         canvas = adapter(rgb)
         rect = adapter.camera.scaled(W, H)  # the rectified camera at the video's own size

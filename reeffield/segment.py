@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .camera import FrameAdapter
 from .errors import InputError, ModelError
 from .models import ModelInfo
 
@@ -161,3 +162,13 @@ class Segmenter:
             probs = probs.reshape(H, W, -1).transpose(2, 0, 1)
         best = probs.argmax(0)
         return Segmentation(self.ids[best], np.take_along_axis(probs, best[None], 0)[0].astype(np.float32))
+
+
+def map_segmenter(info: ModelInfo, session, camera, cfg) -> tuple[Segmenter, FrameAdapter]:
+    """The Segmenter and the FrameAdapter that feeds it, as ``reeffield map`` segments frames of
+    ``camera`` (the video's own, distorted or not) with a ``SegmentConfig`` ``cfg`` (zoom, patch,
+    overlap, flip). Everything that scores or labels frames "as the map does" builds them here."""
+    frame_size = (camera.width, camera.height)
+    patch = zoom_patch(frame_size, cfg.zoom, cfg.patch)
+    segmenter = Segmenter(info, session, frame_size, patch, cfg.overlap, flip=cfg.flip)
+    return segmenter, FrameAdapter(camera, segmenter.canvas_size)

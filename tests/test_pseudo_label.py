@@ -156,3 +156,32 @@ def test_a_video_is_pseudo_labelled_through_the_maps_path(tmp_path):
         sand_right += int(((lab == C.SAND) & (rect == C.SAND)).sum())
         assert set(np.unique(lab)) <= {0, C.SAND, HARD_GROUP, C.BACKGROUND, C.FISH, C.TRANSECT_TOOLS, C.TRANSECT_LINE}
     assert sand_called > 0 and sand_right / sand_called > 0.6
+
+
+def test_training_on_pseudo_labels_with_distillation_records_both_and_refuses_bad_options(tmp_path, capsys):
+    from export import train_segment
+    from export.pseudo_label import HARD_GROUP
+    from reeffield.synth import DiveSpec, write_dive
+
+    dive = tmp_path / "dive"
+    write_dive(DiveSpec(seed=2, width=192, height=128, duration_s=1.0, gt_every=3, lens="pinhole", codec="h264"), dive)
+    common = ["--dives", str(dive), "--cache", str(tmp_path / "cache"), "--size", "96x64", "--batch", "2",
+              "--threads", "2", "--source-size", "192x128"]
+    train_segment.main([*common, "--out", str(tmp_path / "base"), "--steps", "1"])
+    frames = np.random.default_rng(0).integers(0, 255, (2, 128, 192, 3), dtype=np.uint8)
+    labels = np.full((2, 128, 192), HARD_GROUP, np.uint8)
+    labels[:, :64] = C.SAND
+    prov = {"video": "real.mp4", "frames": "0-1", "teacher": "t.onnx", "teacher_sha256": "cd" * 32}
+    np.savez(tmp_path / "p.npz", frames=frames, labels=labels, indices=np.arange(2), provenance=json.dumps(prov))
+    base = str(tmp_path / "base" / "best.pt")
+    student = [*common, "--init", base, "--pseudo", str(tmp_path / "p.npz"), "--pseudo-share", "0.5",
+               "--distil", base]
+    train_segment.main([*student, "--out", str(tmp_path / "st"), "--steps", "2"])
+    meta = torch.load(tmp_path / "st" / "best.pt", weights_only=False)["meta"]
+    assert meta["domain"] == "synthetic+real" and meta["distilled_from"] == base
+    assert any("pseudo-labelled by t.onnx" in t for t in meta["trained_on"])
+    for bad, says in ((["--pseudo-share", "1.5"], "fraction"), (["--distil", str(tmp_path / "none.pt")], "not a file"),
+                      (["--distil-weight", "-1"], "negative")):
+        with pytest.raises(SystemExit):
+            train_segment.main([*student, *bad, "--out", str(tmp_path / "bad"), "--steps", "1"])
+        assert says in capsys.readouterr().err and not (tmp_path / "bad").exists()  # refused before any work
