@@ -5,7 +5,7 @@
                                         # fine-tune the segmentation net on camera-like dives
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
-                                     selftrain-t9|selftrain-t10|selftrain-t11|selftrain-t12|selftrain-t13]  # rerun one tried, not
+                                     selftrain-t9|...|selftrain-t14]  # rerun one tried, not
                                         # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
@@ -157,6 +157,11 @@ SEGMENT_T12_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t12").re
 PSEUDO_T13_TRIED = (f"python -m export.pseudo_label --model runs/seg_t11/cand.onnx --video {REAL_STYLE} "
                     f"--frames {CHOOSE_HALF} --sand-at 0.5 --not-sand-below 0.05 --out runs/pseudo/demo_t13.npz")
 SEGMENT_T13_TRIED = SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t13").replace("demo_t10.npz", "demo_t13.npz")
+# T14: T11 on an encoder of twice the channels holding the shipped net (export.widen)
+WIDEN_T14_TRIED = "python -m export.widen models/torch/segment.pt --backbone light2x --out runs/seg_w1/init.pt --force"
+SEGMENT_T14_TRIED = (SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t14")
+                     .replace("--init models/torch/segment.pt", "--init runs/seg_w1/init.pt")
+                     .replace("--backbone light ", "--backbone light2x "))
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
@@ -178,7 +183,9 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "selftrain-t13": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T11_TRIED,
                            "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx",
                            PSEUDO_T13_TRIED, SEGMENT_T13_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t13/best.pt --out runs/seg_t13/cand.onnx"]}
+                           "python -m export.onnx_export segment runs/seg_t13/best.pt --out runs/seg_t13/cand.onnx"],
+         "selftrain-t14": [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t14/best.pt --out runs/seg_t14/cand.onnx"]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

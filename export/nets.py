@@ -67,6 +67,8 @@ class Bottleneck(nn.Module):
 # name -> (block, blocks per stage, stem width, stage widths ("planes"))
 BACKBONES = {
     "light": (BasicBlock, (1, 1, 1, 1), 16, (24, 40, 64, 96)),
+    # twice "light"'s channels: export.widen embeds a trained "light" net in it
+    "light2x": (BasicBlock, (1, 1, 1, 1), 32, (48, 80, 128, 192)),
     "resnet18": (BasicBlock, (2, 2, 2, 2), 64, (64, 128, 256, 512)),
     "resnet34": (BasicBlock, (3, 4, 6, 3), 64, (64, 128, 256, 512)),
     "resnext50_32x4d": (Bottleneck, (3, 4, 6, 3), 64, (64, 128, 256, 512)),

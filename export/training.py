@@ -21,7 +21,7 @@ def add_common_args(ap: argparse.ArgumentParser, size: str, batch: int, lr: floa
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--cache", type=Path, default=Path("data/cache"))
     ap.add_argument("--size", default=size, help="network input W x H (sides divisible by 32)")
-    ap.add_argument("--backbone", default="light", help="light, resnet18, resnet34, resnext50_32x4d")
+    ap.add_argument("--backbone", default="light", help="light, light2x, resnet18, resnet34, resnext50_32x4d")
     ap.add_argument("--imagenet", type=Path, default=None, help="local torchvision-format ImageNet weights")
     ap.add_argument("--init", type=Path, default=None,
                     help="start from the weights of this checkpoint (best.pt, last.pt or models/torch/*.pt) "
@@ -50,6 +50,8 @@ def load_init(net: torch.nn.Module, path: Path, meta: dict) -> None:
                          "use the same --backbone and classes it was trained with") from None
     before = state.get("meta", {}).get("trained_on", [])
     meta["init"] = {"checkpoint": str(path), "step": int(state.get("step", 0)), "trained_on": before}
+    if "widened_from" in state.get("meta", {}):  # export.widen's checkpoint: the trained net it holds
+        meta["init"]["widened_from"] = state["meta"]["widened_from"]
     meta["trained_on"] = list(dict.fromkeys([*before, *meta.get("trained_on", [])]))
 
 
