@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -100,6 +101,9 @@ def main() -> None:
                     help="which dives: validation (to choose with), test, bench, check (2112-2117, kept out of "
                          "choices made on the validation dives; comma-separated)")
     ap.add_argument("--map-args", default="", help="more `reeffield map` options, e.g. '--seg-zoom 1.9' (a candidate)")
+    ap.add_argument("--name", default="cover",
+                    help="results section (bench/results/NAME.md): another name keeps the default table, e.g. for a "
+                         "side-by-side on the dives one machine has")
     args = ap.parse_args()
     roles = set(args.roles.split(","))
     synth = [(role, d) for role, d in SYNTH if role in roles]
@@ -123,7 +127,12 @@ def main() -> None:
             f"against gt/cover.csv; the worst error over classes with >= {MAJOR_PERCENT:g}% true cover (issue goal: "
             "5 points), re-voted with several fractions of each cell's highest points (the paper: 0.3). "
             f"{args.label}\n\n" + body)
-    write_section("cover", "Cover and cloud accuracy with the shipped models", "python -m bench.cover_bench", text)
+    command = "python -m bench.cover_bench" + "".join(
+        f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in
+        (("roles", args.roles), ("map_args", args.map_args), ("label", args.label), ("name", args.name))
+        if v != ap.get_default(k))
+    title = "Cover and cloud accuracy with the shipped models" + ("" if args.name == "cover" else f": {args.name}")
+    write_section(args.name, title, command, text)
 
 
 if __name__ == "__main__":

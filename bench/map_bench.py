@@ -62,7 +62,9 @@ def realtime(args) -> None:
             window = runs[m][0]["video"]["window_s"]
             walls = [r["command_wall_s"] for r in runs[m]]
             stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs[m]]) for s in STAGES}
-            rows.append((preset if len(models) == 1 else f"{preset}, {Path(m).stem}", window, median(walls), stage,
+            # a file is named by its path (many candidates are runs/NAME/cand.onnx), an installed model by its name
+            label = m if m.endswith(".onnx") else Path(m).stem
+            rows.append((preset if len(models) == 1 else f"{preset}, {label}", window, median(walls), stage,
                          runs[m][0]))
     lines = ["| preset | depth fps | wall s (command) | real-time factor | " + " | ".join(STAGES) + " |",
              "|---|---|---|---|" + "---|" * len(STAGES)]
@@ -80,7 +82,8 @@ def realtime(args) -> None:
         write_section("map", "`reeffield map` real-time factor per preset and stage", "python -m bench.map_bench", body)
     else:
         write_section("map_models", "`reeffield map` with other segmentation models, side by side",
-                      f"python -m bench.map_bench --presets {args.presets} --segment-models {args.segment_models}", body)
+                      f"python -m bench.map_bench --presets {args.presets} --segment-models {args.segment_models}"
+                      + (f" --repeat {args.repeat}" if args.repeat != 2 else ""), body)
 
 
 def scale(args) -> None:

@@ -2,8 +2,9 @@
 models side by side, the eye-labelled points on each (green ring: the model agrees with the label's
 group, red: not).
 
-    python docs/make_real_figure.py --before segment --after runs/seg_t11/cand.onnx \\
-        --after-name "self-trained candidate T11" --frames 41,165 --out docs/real_before_after.png
+    git show b34e303:models/segment.onnx > runs/segment_synthetic.onnx   # the net shipped before T14
+    python docs/make_real_figure.py --before runs/segment_synthetic.onnx --after segment \\
+        --after-name "shipped net (T14, self-trained)" --frames 41,165 --out docs/real_before_after.png
 
 Frames 41 and 165 are report frames (docs/decisions.md, "Thirteenth session"): never used to choose
 a model. Needs ../shared/data/reef.
@@ -54,6 +55,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--before", required=True)
     ap.add_argument("--after", required=True)
+    ap.add_argument("--before-name", default="shipped net (synthetic only)", help="the before model's name in its panel's title")
     ap.add_argument("--after-name", default="candidate", help="the after model's name in its panel's title")
     ap.add_argument("--frames", default="41,165")
     ap.add_argument("--out", type=Path, default=Path("docs/real_before_after.png"))
@@ -80,7 +82,7 @@ def main(argv=None) -> None:
             info, kept = results[tag]
             fr = kept[f]
             n_ok = sum(s.predicted_coarse == s.target.coarse for s, _, _ in fr.points)
-            name = "shipped net (synthetic only)" if tag == "before" else args.after_name
+            name = args.before_name if tag == "before" else args.after_name
             cells.append(panel(fr, info.classes, f"{name}: {n_ok} of {len(fr.points)} points agree", W))
             for i in np.unique(fr.labels):
                 c = info.classes.by_id(int(i))

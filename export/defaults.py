@@ -2,7 +2,8 @@
 
     python -m export.defaults data      # render the synthetic training, validation and test dives
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
-                                        # fine-tune the segmentation net on camera-like dives
+                                        # fine-tune the segmentation net on camera-like dives, then
+                                        # self-train it on the real clip (widened: T14)
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
                                      selftrain-t9|...|selftrain-t14]  # rerun one tried, not
@@ -81,7 +82,7 @@ EXPORT_GRAD_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_grad
 # 2000 steps (docs/decisions.md, "Ninth session"): better segmentation (test 90.6% / 85.5% -> 91.4% / 87.0%,
 # flip-averaged), cover a little better on average (validation 3.81 -> 3.67), short of the 0.3 its rule asked
 RENDER_CAM2_TRIED = "python -m export.make_dataset --out data/synth --camera-train2"
-SEGMENT_CAM2_TRIED = ("python -m export.train_segment --init models/torch/segment.pt --dives "
+SEGMENT_CAM2_TRIED = ("python -m export.train_segment --init models/torch/segment_synthetic.pt --dives "
                       "data/synth/train/dive1000 data/synth/train/dive1001 data/synth/train/dive1002 "
                       "data/synth/train/dive1003 data/synth/train/dive1004 data/synth/train/dive1005 "
                       "data/synth/train_camera/* data/synth/train_camera2/* --val {val_ft} --out runs/segment_cam2 "
@@ -113,7 +114,7 @@ EXPORT_MORE2_TRIED = ("python -m export.onnx_export depthpose runs/depthpose_mor
 # (docs/decisions.md, "Fourteenth session"): real report frames 59.8% -> 84.4% sand vs hard, synthetic dive
 # 3001 89.0% / 82.5% -> 80.7% / 73.6%; not shipped. Its AdaBN relatives: python -m lab.experiments.adabn
 SEGMENT_IMAGENORM_T5_TRIED = (
-    "python -m export.train_segment --init models/torch/segment.pt --dives data/synth/train_camera/dive1100 "
+    "python -m export.train_segment --init models/torch/segment_synthetic.pt --dives data/synth/train_camera/dive1100 "
     "data/synth/train_camera/dive1101 data/synth/train_camera/dive1102 data/synth/train_camera/dive1103 "
     "data/synth/train_camera/dive1104 data/synth/train_camera/dive1105 data/synth/train_camera/dive1106 "
     f"data/synth/train_camera/dive1107 --real {REAL_STYLE} --out runs/seg_t5 --size 384x224 --backbone light "
@@ -127,11 +128,13 @@ EXPORT_IMAGENORM_T5_TRIED = ("python -m export.onnx_export segment runs/seg_t5/b
 # synthetic dives. Report frames (sand vs hard / sand recall): T9 87.7% / 62.9%, T10 86.1% / 68.6%, T11 and T12
 # 86.9% / 65.7%, T13 85.2% / 62.9% against the shipped net's 59.8% / 0%; synthetic mean class 0.6-3.3 points down
 # on the test dives
-# (python -m export.defaults tried selftrain-t10; t9, t11, t12 and t13 likewise)
+# (python -m export.defaults tried selftrain-t10; t9, t11, t12 and t13 likewise). Every tried command's
+# models/torch/segment_synthetic.pt is the file they ran with as models/torch/segment.pt, the net shipped
+# until T14 (renamed, the same bytes)
 FT_DIVES = " ".join([*(f"data/synth/train/dive{s}" for s in range(1000, 1006)),
                      *(f"data/synth/train_camera/dive{s}" for s in range(1100, 1108))])
 SEGMENT_T8_TEACHER_TRIED = (
-    f"python -m export.train_segment --init models/torch/segment.pt --dives {FT_DIVES} --out runs/seg_t8 "
+    f"python -m export.train_segment --init models/torch/segment_synthetic.pt --dives {FT_DIVES} --out runs/seg_t8 "
     "--size 384x224 --backbone light --batch 8 --lr 2e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 "
     "--sand-look 0.5 --colour-standardise rgb")
 EXPORT_T8_TEACHER_TRIED = "python -m export.onnx_export segment runs/seg_t8/best.pt --out runs/seg_t8/cand.onnx"
@@ -146,11 +149,11 @@ PSEUDO_T9_TRIED = ("python -m export.pseudo_label --model runs/colour_t8/segment
 PSEUDO_T10_TRIED = ("python -m export.pseudo_label --model runs/colour_t8/segment_rgb_demo_input.mp4.onnx "
                     f"--video {REAL_STYLE} --frames {CHOOSE_HALF} --out runs/pseudo/demo_t10.npz")
 SEGMENT_T9_TRIED = (
-    f"python -m export.train_segment --init models/torch/segment.pt --dives {FT_DIVES} --out runs/seg_t9 "
+    f"python -m export.train_segment --init models/torch/segment_synthetic.pt --dives {FT_DIVES} --out runs/seg_t9 "
     "--size 384x224 --backbone light --batch 8 --lr 2e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 "
     "--pseudo runs/pseudo/demo.npz --pseudo-share 0.25")
 SEGMENT_T10_TRIED = (SEGMENT_T9_TRIED.replace("runs/seg_t9", "runs/seg_t10").replace("demo.npz", "demo_t10.npz")
-                     + " --distil models/torch/segment.pt --distil-weight 1")
+                     + " --distil models/torch/segment_synthetic.pt --distil-weight 1")
 SEGMENT_T11_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t11").replace("share 0.25", "share 0.1")
 SEGMENT_T12_TRIED = SEGMENT_T10_TRIED.replace("runs/seg_t10", "runs/seg_t12").replace("--lr 2e-4", "--lr 5e-5")
 # the second round: T11 the teacher, thresholds for its calibrated probabilities
@@ -158,9 +161,9 @@ PSEUDO_T13_TRIED = (f"python -m export.pseudo_label --model runs/seg_t11/cand.on
                     f"--frames {CHOOSE_HALF} --sand-at 0.5 --not-sand-below 0.05 --out runs/pseudo/demo_t13.npz")
 SEGMENT_T13_TRIED = SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t13").replace("demo_t10.npz", "demo_t13.npz")
 # T14: T11 on an encoder of twice the channels holding the shipped net (export.widen)
-WIDEN_T14_TRIED = "python -m export.widen models/torch/segment.pt --backbone light2x --out runs/seg_w1/init.pt --force"
+WIDEN_T14_TRIED = "python -m export.widen models/torch/segment_synthetic.pt --backbone light2x --out runs/seg_w1/init.pt --force"
 SEGMENT_T14_TRIED = (SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t14")
-                     .replace("--init models/torch/segment.pt", "--init runs/seg_w1/init.pt")
+                     .replace("--init models/torch/segment_synthetic.pt", "--init runs/seg_w1/init.pt")
                      .replace("--backbone light ", "--backbone light2x "))
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
@@ -192,8 +195,15 @@ EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.
 # the patch: the whole 16:9 frame at any resolution up to GoPro's 5.3K, as the net was trained (whole
 # 1280x720 frames); shipped first with 1920x1080 and changed by export.set_patch on 2026-12-18 (the
 # manifest's metadata_command), which leaves the network as it was
-EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/segment_cam/best.pt --out models/segment.onnx "
-                  "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 "
+# the shipped segmentation net since 2026-12-24 (docs/decisions.md, "Nineteenth session", T14): the synthetic
+# fine-tune above (runs/segment_cam, in the repo as models/torch/segment_synthetic.pt, which the tried commands
+# start from), then self-training on the real clip's choose half: the teacher T8, its pseudo-labels, the encoder
+# widened to light2x holding the synthetic net, the student
+SELFTRAIN = [c.replace("models/torch/segment_synthetic.pt", "runs/segment_cam/best.pt")
+             for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED)]
+# no --int8: the runtime reads the manifest's fp32 file only, so a kept int8 copy would ship unread
+EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t14/best.pt --out models/segment.onnx "
+                  "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 "
                   "--manifest models/manifest.json --name segment")
 
 
@@ -227,9 +237,12 @@ def main() -> None:
         if any(p.wait() for p in procs):
             sys.exit("training failed")
         subprocess.run(argv(SEGMENT_FT), check=True)
+        for cmd in SELFTRAIN:
+            subprocess.run(argv(cmd), check=True)
     elif what == "ship":
         subprocess.run(argv(EXPORT_DEPTHPOSE) + ["--command", shown(DEPTHPOSE)], check=True)
-        subprocess.run(argv(EXPORT_SEGMENT) + ["--command", f"{shown(SEGMENT)} && {shown(SEGMENT_FT)}"], check=True)
+        chain = " && ".join(shown(c) for c in (SEGMENT, SEGMENT_FT, *SELFTRAIN))
+        subprocess.run(argv(EXPORT_SEGMENT) + ["--command", chain], check=True)
         subprocess.run([sys.executable, "-c", _SAVE_TORCH], check=True)
         subprocess.run([sys.executable, "-m", "export.accuracy", "--dives", *sorted(glob.glob("data/synth/test/*"))],
                        check=True)
@@ -244,7 +257,7 @@ def main() -> None:
 _SAVE_TORCH = """
 import pathlib, torch
 pathlib.Path("models/torch").mkdir(exist_ok=True)
-for name, run in (("depthpose", "depthpose"), ("segment", "segment_cam")):
+for name, run in (("depthpose", "depthpose"), ("segment", "seg_t14"), ("segment_synthetic", "segment_cam")):
     s = torch.load(f"runs/{run}/best.pt", map_location="cpu", weights_only=True)
     torch.save({"model": s["model"], "meta": s["meta"], "step": s["step"], "val": s.get("val", {})},
                f"models/torch/{name}.pt")

@@ -637,16 +637,33 @@ def test_the_recorded_segmentation_commands_still_parse():
         assert args.size == "384x224" and args.backbone in ("light", "light2x") and args.balance == 0.5
     students = [parser().parse_args(shlex.split(defaults.shown(c))[3:]) for c in trainings if "--pseudo " in c]
     assert len(students) == 6
-    # each starts from the shipped net, T14 through export.widen's checkpoint of it
-    assert {str(a.init) for a in students} == {"models/torch/segment.pt", "runs/seg_w1/init.pt"}
+    # each starts from the synthetic net shipped before T14, T14 through export.widen's checkpoint of it
+    assert {str(a.init) for a in students} == {"models/torch/segment_synthetic.pt", "runs/seg_w1/init.pt"}
     widen = next(a for a in students if a.backbone == "light2x")
     assert str(widen.init) == "runs/seg_w1/init.pt"
-    assert defaults.WIDEN_T14_TRIED.split()[3] == "models/torch/segment.pt" and "--backbone light2x" in defaults.WIDEN_T14_TRIED
+    assert defaults.WIDEN_T14_TRIED.split()[3] == "models/torch/segment_synthetic.pt"
     labellings = sorted({c for c in commands if "export.pseudo_label" in c})
     assert len(labellings) == 3
     for cmd in labellings:
         args = pseudo_parser().parse_args(shlex.split(cmd)[3:])
         assert args.frames == defaults.CHOOSE_HALF and args.out.suffix == ".npz"
+
+
+def test_the_shipped_segmentation_chain_is_t14_from_the_synthetic_fine_tune():
+    """`export.defaults train` ends with T14's self-training, started from the synthetic fine-tune's
+    own output (not from a file in the repo), and `ship` exports its student."""
+    from export import defaults
+    from export.train_segment import parser
+
+    chain = [defaults.shown(c) for c in defaults.SELFTRAIN]
+    assert not any("models/torch" in c for c in chain)
+    *_, widen, student = chain
+    assert widen.split()[3] == "runs/segment_cam/best.pt" and "--backbone light2x" in widen
+    args = parser().parse_args(shlex.split(student)[3:])
+    assert args.backbone == "light2x" and str(args.init) == "runs/seg_w1/init.pt"
+    assert args.distil == "runs/segment_cam/best.pt" and args.pseudo_share == 0.1
+    assert str(args.out) in defaults.EXPORT_SEGMENT and "--int8" not in defaults.EXPORT_SEGMENT
+    assert 'models/torch/{name}.pt' in defaults._SAVE_TORCH and '("segment", "seg_t14")' in defaults._SAVE_TORCH
 
 
 def test_set_patch_changes_the_metadata_only(tmp_path):

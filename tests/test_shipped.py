@@ -82,8 +82,8 @@ REEF = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "d
 @pytest.mark.skipif(not REEF.exists(), reason="../shared/data/reef is not here")
 def test_real_reef_clip_maps_end_to_end(tmp_path):
     """The real Red Sea transect (HERO10 Linear, re-encoded, no telemetry): every frame gets a pose,
-    the cloud is levelled by its dominant plane, a cover table and report are written. (The shipped
-    models are trained on synthetic reefs; this checks the runtime on real video, not accuracy.)"""
+    the cloud is levelled by its dominant plane, a cover table and report are written. (This checks the
+    runtime on real video, not accuracy: that is bench.real_points.)"""
     r = runner.invoke(app, ["map", str(REEF), "--out", str(tmp_path / "reef.ply")])
     assert r.exit_code == 0, r.output
     run = json.loads((tmp_path / "reef.run.json").read_text())
