@@ -134,15 +134,19 @@ def test_a_video_is_pseudo_labelled_through_the_maps_path(tmp_path):
                             "--gt-every", "15", "--lens", "hero10"])
     assert r.exit_code == 0, r.output
     gt = sorted(int(p.stem) for p in (d / "gt/labels").glob("*.png"))
-    data = label_video(Teacher("segment", "hero10-linear-housing"), d / "dive.mp4", gt, (256, 144))
+    # sand where the teacher is sure of it (T13's thresholds): the defaults were read off another
+    # teacher's calibration; what this checks is that the labels land on the pixels they describe
+    sure = Thresholds(sand_at=0.5, not_sand_below=0.05)
+    data = label_video(Teacher("segment", "hero10-linear-housing"), d / "dive.mp4", gt, (256, 144), sure)
     assert data["frames"].shape == (len(gt), 144, 256, 3) and data["indices"].tolist() == gt
     # the command writes the same labels, with the thresholds it was given in its provenance
     out = tmp_path / "p.npz"
     main(["--model", "segment", "--video", str(d / "dive.mp4"), "--frames", ",".join(map(str, gt)),
-          "--size", "256x144", "--out", str(out), "--nonbenthic-below", "0.2"])
+          "--size", "256x144", "--out", str(out), "--sand-at", "0.5", "--not-sand-below", "0.05",
+          "--nonbenthic-below", "0.2"])
     z = np.load(out)
     prov = json.loads(str(z["provenance"]))
-    assert prov["thresholds"] == {**asdict(Thresholds()), "nonbenthic_below": 0.2}
+    assert prov["thresholds"] == {**asdict(sure), "nonbenthic_below": 0.2}
     assert z["labels"].shape == data["labels"].shape and not list(tmp_path.glob("*.tmp.npz"))
     adapter = FrameAdapter(load_camera("hero10-linear-housing", 640, 360), (256, 144))
     sand_right = sand_called = 0
