@@ -129,7 +129,8 @@ def main() -> None:
             f"{args.label}\n\n" + body)
     command = "python -m bench.cover_bench" + "".join(
         f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in
-        (("roles", args.roles), ("map_args", args.map_args), ("label", args.label), ("name", args.name))
+        (("src", args.src), ("preset", args.preset), ("roles", args.roles), ("map_args", args.map_args),
+         ("label", args.label), ("name", args.name))
         if v != ap.get_default(k))
     title = "Cover and cloud accuracy with the shipped models" + ("" if args.name == "cover" else f": {args.name}")
     write_section(args.name, title, command, text)

@@ -4,7 +4,7 @@ wider one, every weight from a new channel into an old one is zero, so the wide 
 trained net's exactly until training moves those weights. Capacity added where two training worlds
 compete for one set of features, from a net that already knows one of them.
 
-    python -m export.widen models/torch/segment.pt --backbone light2x --out runs/seg_w1/init.pt
+    python -m export.widen models/torch/segment_synthetic.pt --backbone light2x --out runs/seg_w1/init.pt
     python -m export.train_segment --init runs/seg_w1/init.pt --backbone light2x ...
 
 Only the encoder widens: the decoder keeps its widths (and so the map's full-resolution cost), its
@@ -44,13 +44,9 @@ def embed_weights(narrow: nn.Module, wide: nn.Module) -> int:
             old = small[name]
             if old.dim() != big.dim() or any(o > b for o, b in zip(old.shape, big.shape)):
                 raise ValueError(f"{name}: {tuple(old.shape)} does not fit in {tuple(big.shape)}")
-            if old.dim() == 0:
-                big.copy_(old)
-                copied += 1
-                continue
             if old.dim() >= 2:  # conv weight [out, in, k, k]: old outputs read nothing from new inputs
                 big[:old.shape[0]] = 0
-            big[tuple(slice(0, s) for s in old.shape)] = old
+            big[tuple(slice(0, s) for s in old.shape)] = old  # a 0-d buffer: the empty index, the whole
             copied += 1
     return copied
 
@@ -61,6 +57,8 @@ def widen(checkpoint: Path, backbone: str, seed: int = 0) -> tuple[dict, float]:
     if backbone not in BACKBONES:
         raise ValueError(f"unknown backbone {backbone!r}; choose from {sorted(BACKBONES)}")
     state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or not {"model", "meta"} <= state.keys():
+        raise ValueError(f"{checkpoint} is not a segment checkpoint of export.train_segment (no model and meta)")
     meta = dict(state["meta"])
     n = len(meta["class_ids"])
     act = meta.get("act", "relu")

@@ -93,3 +93,50 @@ def test_the_command_writes_a_checkpoint_with_its_provenance(tmp_path):
         main([str(src), "--backbone", "nope", "--out", str(tmp_path / "x.pt"), "--force"])
     _, diff = widen(src, "light2x")
     assert diff < 1e-4
+
+
+def test_a_widening_that_changes_the_logits_is_not_written(tmp_path, monkeypatch):
+    import export.widen as W
+
+    src = tmp_path / "seg.pt"
+    torch.save({"model": _trained_like(3).state_dict(), "step": 5,
+                "meta": {"class_ids": [1, 5, 8], "backbone": "light", "size": [96, 64]}}, src)
+
+    def copy_without_zeroing(narrow, wide):  # the old channels would read the new ones
+        with torch.no_grad():
+            for name, big in wide.state_dict().items():
+                old = narrow.state_dict()[name]
+                big[tuple(slice(0, s) for s in old.shape)] = old
+
+    monkeypatch.setattr(W, "embed_weights", copy_without_zeroing)
+    out = tmp_path / "wide.pt"
+    with pytest.raises(SystemExit, match="logits differ"):
+        W.main([str(src), "--backbone", "light2x", "--out", str(out)])
+    assert not out.exists()
+
+
+def test_a_file_that_is_not_a_segment_checkpoint_gets_one_clear_error(tmp_path, capsys):
+    bad = tmp_path / "weights.pt"
+    torch.save({"state_dict": {}}, bad)
+    with pytest.raises(SystemExit):
+        main([str(bad), "--backbone", "light2x", "--out", str(tmp_path / "w.pt")])
+    assert "not a segment checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "w.pt").exists()
+
+
+def test_a_run_started_from_the_widened_checkpoint_records_what_it_holds(tmp_path):
+    from export.training import load_init
+
+    src = tmp_path / "seg.pt"
+    torch.save({"model": _trained_like(3).state_dict(), "step": 5,
+                "meta": {"class_ids": [1, 5, 8], "backbone": "light", "size": [96, 64],
+                         "trained_on": ["dive1000"]}}, src)
+    out = tmp_path / "wide.pt"
+    main([str(src), "--backbone", "light2x", "--out", str(out)])
+    meta = {"trained_on": ["demo.mp4 frames"]}
+    load_init(SegNet(3, "light2x"), out, meta)
+    assert meta["init"]["widened_from"]["checkpoint"] == str(src)
+    assert meta["trained_on"] == ["dive1000", "demo.mp4 frames"]
+    plain = {}
+    load_init(SegNet(3, "light"), src, plain)
+    assert "widened_from" not in plain["init"]
