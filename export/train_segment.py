@@ -106,13 +106,26 @@ class Tagged(torch.utils.data.Dataset):
         return {**self.dataset[i], "real": self.real}
 
 
-def distillation(logits: torch.Tensor, teacher_logits: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-    """Mean over the ``keep`` (B,) samples' pixels of KL(teacher || student), logits (B, C, H, W)."""
+def distillation(logits: torch.Tensor, teacher_logits: torch.Tensor, keep: torch.Tensor,
+                 pixel_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean over the ``keep`` (B,) samples' pixels of KL(teacher || student), logits (B, C, H, W);
+    with ``pixel_weight`` (B, H, W) the mean is weighted by it."""
     if not keep.any():
         return logits.sum() * 0.0
     kl = F.kl_div(F.log_softmax(logits[keep], 1), F.log_softmax(teacher_logits[keep], 1), log_target=True,
                   reduction="none").sum(1)
-    return kl.mean()
+    if pixel_weight is None:
+        return kl.mean()
+    w = pixel_weight[keep]
+    return (kl * w).sum() / w.sum().clamp(min=1e-12)
+
+
+def label_weights(target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Per-pixel weights (B, H, W) of targets (B, H, W) of channel indices: ``weight[class]`` where a
+    pixel names one class, 1 where it is ignored (255) or names a group."""
+    plain = (target != 255) & (target != PARTIAL_TARGET)
+    safe = torch.where(plain, target, torch.zeros_like(target))
+    return torch.where(plain, weight[safe], torch.ones_like(weight[safe]))
 
 
 def mixed_loader(train, real, share: float, batch: int) -> DataLoader:
@@ -184,6 +197,9 @@ def parser() -> argparse.ArgumentParser:
                     help="a checkpoint (same classes) whose answers on the synthetic samples the student is held "
                          "to: + KL(it || student) per pixel (learning without forgetting, Li & Hoiem 2016)")
     ap.add_argument("--distil-weight", type=float, default=1.0)
+    ap.add_argument("--distil-balance", action="store_true",
+                    help="weight each pixel's distillation term by its labelled class's --balance weight, so "
+                         "rare classes (fish, transect tools) are held as firmly as the cross-entropy trains them")
     ap.add_argument("--sand-look", type=float, default=0.0,
                     help="probability that a training crop's sand (by its GT label) is made to look like real "
                          "sand under water (export.train_transfer.real_sand): pale, smooth, faintly rippled")
@@ -270,6 +286,8 @@ def main(argv=None) -> None:
         ap.error("--pseudo-share is a fraction between 0 and 1")
     if args.distil_weight < 0:
         ap.error("--distil-weight cannot be negative")
+    if args.distil_balance and not (args.distil and args.balance > 0):
+        ap.error("--distil-balance weights the --distil term by the --balance class weights: give both")
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -373,7 +391,8 @@ def main(argv=None) -> None:
             if anchor is not None:
                 with torch.no_grad():
                     held = anchor(x)
-                loss = loss + args.distil_weight * distillation(logits, held, ~batch["real"])
+                pixel_weight = label_weights(batch["target"], weight) if args.distil_balance else None
+                loss = loss + args.distil_weight * distillation(logits, held, ~batch["real"], pixel_weight)
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -90,6 +90,27 @@ def test_distillation_holds_only_the_synthetic_samples():
     assert float(distillation(student, anchor, torch.zeros(3, dtype=torch.bool))) == 0.0
 
 
+def test_class_balanced_distillation_weighs_each_pixel_by_its_labelled_class():
+    """--distil-balance: a pixel of a rare class holds the student as its --balance weight says;
+    ignored and group pixels weigh 1; equal weights give the plain mean."""
+    from export.train_segment import PARTIAL_TARGET, distillation, label_weights
+
+    g = torch.Generator().manual_seed(2)
+    student, anchor = torch.randn(2, 3, 1, 2, generator=g), torch.randn(2, 3, 1, 2, generator=g)
+    keep = torch.tensor([True, True])
+    weight = torch.tensor([0.5, 1.0, 8.0])
+    target = torch.tensor([[[2, 0]], [[255, PARTIAL_TARGET]]])
+    w = label_weights(target, weight)
+    assert w.tolist() == [[[8.0, 0.5]], [[1.0, 1.0]]]
+    plain = distillation(student, anchor, keep)
+    assert float(distillation(student, anchor, keep, torch.full((2, 1, 2), 3.0))) == pytest.approx(float(plain))
+    # only the rare pixel differs from the anchor: its weight raises the mean over the plain one
+    moved = anchor.clone()
+    moved[0, :, 0, 0] += torch.tensor([2.0, -1.0, 0.5])
+    kl_one = float(distillation(moved, anchor, keep)) * 4  # the plain mean spreads it over four pixels
+    assert float(distillation(moved, anchor, keep, w)) == pytest.approx(kl_one * 8.0 / w.sum().item(), rel=1e-5)
+
+
 def test_pseudo_labelled_frames_keep_the_partial_code_through_augmentation(tmp_path):
     from export.pseudo_label import HARD_GROUP
     from export.train_segment import PARTIAL_TARGET, SYNTH_CLASSES, mixed_loader, pseudo_dataset
@@ -183,9 +204,11 @@ def test_training_on_pseudo_labels_with_distillation_records_both_and_refuses_ba
     train_segment.main([*student, "--out", str(tmp_path / "st"), "--steps", "2"])
     meta = torch.load(tmp_path / "st" / "best.pt", weights_only=False)["meta"]
     assert meta["domain"] == "synthetic+real" and meta["distilled_from"] == base
+    train_segment.main([*student, "--balance", "0.5", "--distil-balance", "--out", str(tmp_path / "stb"), "--steps", "1"])
+    assert torch.load(tmp_path / "stb" / "best.pt", weights_only=False)["meta"]["config"]["distil_balance"]
     assert any("pseudo-labelled by t.onnx" in t for t in meta["trained_on"])
     for bad, says in ((["--pseudo-share", "1.5"], "fraction"), (["--distil", str(tmp_path / "none.pt")], "not a file"),
-                      (["--distil-weight", "-1"], "negative")):
+                      (["--distil-weight", "-1"], "negative"), (["--distil-balance"], "--balance")):
         with pytest.raises(SystemExit):
             train_segment.main([*student, *bad, "--out", str(tmp_path / "bad"), "--steps", "1"])
         assert says in capsys.readouterr().err and not (tmp_path / "bad").exists()  # refused before any work
