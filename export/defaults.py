@@ -3,7 +3,7 @@
     python -m export.defaults data      # render the synthetic training, validation and test dives
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives, then
-                                        # self-train it on the real clip (widened: T14)
+                                        # self-train it on the real clip (three rounds: T18)
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
                                      selftrain-t9|...|selftrain-t18]  # rerun one tried, not
@@ -166,8 +166,12 @@ SEGMENT_T14_TRIED = (SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t14")
                      .replace("--init models/torch/segment_synthetic.pt", "--init runs/seg_w1/init.pt")
                      .replace("--backbone light ", "--backbone light2x "))
 # T15: a second round, the shipped T14 (segment, sha256 a1372b51d156) the teacher, T14's student recipe
-PSEUDO_T15_TRIED = (f"python -m export.pseudo_label --model segment --video {REAL_STYLE} --frames {CHOOSE_HALF} "
-                    "--sand-at 0.2 --not-sand-below 0.03 --out runs/pseudo/demo_t15.npz")
+# (run as `--model segment` while T14 was the shipped net; named here by T14's own export, the same bytes,
+# since `segment` has changed since)
+_EXPORT_T14 = "python -m export.onnx_export segment runs/seg_t14/best.pt --out runs/seg_t14/cand.onnx"
+_EXPORT_T15 = "python -m export.onnx_export segment runs/seg_t15/best.pt --out runs/seg_t15/cand.onnx"
+PSEUDO_T15_TRIED = (f"python -m export.pseudo_label --model runs/seg_t14/cand.onnx --video {REAL_STYLE} "
+                    f"--frames {CHOOSE_HALF} --sand-at 0.2 --not-sand-below 0.03 --out runs/pseudo/demo_t15.npz")
 SEGMENT_T15_TRIED = SEGMENT_T14_TRIED.replace("runs/seg_t14", "runs/seg_t15").replace("demo_t10.npz", "demo_t15.npz")
 # T16: T15 with twice the distillation weight (a firmer hold on the synthetic net's answers)
 SEGMENT_T16_TRIED = (SEGMENT_T15_TRIED.replace("runs/seg_t15", "runs/seg_t16")
@@ -179,6 +183,7 @@ SEGMENT_T17_TRIED = SEGMENT_T16_TRIED.replace("runs/seg_t16", "runs/seg_t17").re
 # T18: T17 with each synthetic pixel's distillation weighted by its class's --balance weight
 SEGMENT_T18_TRIED = SEGMENT_T17_TRIED.replace("runs/seg_t17", "runs/seg_t18") + " --distil-balance"
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
+_T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _EXPORT_T14]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
          "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
@@ -200,20 +205,16 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
                            "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx",
                            PSEUDO_T13_TRIED, SEGMENT_T13_TRIED,
                            "python -m export.onnx_export segment runs/seg_t13/best.pt --out runs/seg_t13/cand.onnx"],
-         "selftrain-t14": [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t14/best.pt --out runs/seg_t14/cand.onnx"],
-         "selftrain-t15": [PSEUDO_T15_TRIED, WIDEN_T14_TRIED, SEGMENT_T15_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t15/best.pt --out runs/seg_t15/cand.onnx"],
-         "selftrain-t16": [PSEUDO_T15_TRIED, WIDEN_T14_TRIED, SEGMENT_T16_TRIED,
+         "selftrain-t14": _T14_CHAIN,
+         # each round's teacher is the round before's student: those runs first (each resumes from its last.pt)
+         "selftrain-t15": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15],
+         "selftrain-t16": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T16_TRIED,
                            "python -m export.onnx_export segment runs/seg_t16/best.pt --out runs/seg_t16/cand.onnx"],
-         # its teacher is T15: that run first
-         "selftrain-t17": [PSEUDO_T15_TRIED, WIDEN_T14_TRIED, SEGMENT_T15_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t15/best.pt --out runs/seg_t15/cand.onnx",
-                           PSEUDO_T17_TRIED, SEGMENT_T17_TRIED,
+         "selftrain-t17": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
+                           SEGMENT_T17_TRIED,
                            "python -m export.onnx_export segment runs/seg_t17/best.pt --out runs/seg_t17/cand.onnx"],
-         "selftrain-t18": [PSEUDO_T15_TRIED, WIDEN_T14_TRIED, SEGMENT_T15_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t15/best.pt --out runs/seg_t15/cand.onnx",
-                           PSEUDO_T17_TRIED, SEGMENT_T18_TRIED,
+         "selftrain-t18": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
+                           SEGMENT_T18_TRIED,
                            "python -m export.onnx_export segment runs/seg_t18/best.pt --out runs/seg_t18/cand.onnx"]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
@@ -221,14 +222,16 @@ EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.
 # the patch: the whole 16:9 frame at any resolution up to GoPro's 5.3K, as the net was trained (whole
 # 1280x720 frames); shipped first with 1920x1080 and changed by export.set_patch on 2026-12-18 (the
 # manifest's metadata_command), which leaves the network as it was
-# the shipped segmentation net since 2026-12-24 (docs/decisions.md, "Nineteenth session", T14): the synthetic
+# the shipped segmentation net since 2026-12-24 (docs/decisions.md, "Twentieth session", T18): the synthetic
 # fine-tune above (runs/segment_cam, in the repo as models/torch/segment_synthetic.pt, which the tried commands
-# start from), then self-training on the real clip's choose half: the teacher T8, its pseudo-labels, the encoder
-# widened to light2x holding the synthetic net, the student
+# start from), then three rounds of self-training on the real clip's choose half, each round's student the next
+# one's teacher: T8's labels -> T14, T14's -> T15, T15's -> T18; each student the synthetic net widened to
+# light2x and distilled towards it
 SELFTRAIN = [c.replace("models/torch/segment_synthetic.pt", "runs/segment_cam/best.pt")
-             for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED)]
+             for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _EXPORT_T14,
+                       PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED, SEGMENT_T18_TRIED)]
 # no --int8: the runtime reads the manifest's fp32 file only, so a kept int8 copy would ship unread
-EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t14/best.pt --out models/segment.onnx "
+EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t18/best.pt --out models/segment.onnx "
                   "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 "
                   "--manifest models/manifest.json --name segment")
 
@@ -283,7 +286,7 @@ def main() -> None:
 _SAVE_TORCH = """
 import pathlib, torch
 pathlib.Path("models/torch").mkdir(exist_ok=True)
-for name, run in (("depthpose", "depthpose"), ("segment", "seg_t14"), ("segment_synthetic", "segment_cam")):
+for name, run in (("depthpose", "depthpose"), ("segment", "seg_t18"), ("segment_synthetic", "segment_cam")):
     s = torch.load(f"runs/{run}/best.pt", map_location="cpu", weights_only=True)
     torch.save({"model": s["model"], "meta": s["meta"], "step": s["step"], "val": s.get("val", {})},
                f"models/torch/{name}.pt")

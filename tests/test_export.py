@@ -649,21 +649,35 @@ def test_the_recorded_segmentation_commands_still_parse():
         assert args.frames == defaults.CHOOSE_HALF and args.out.suffix == ".npz"
 
 
-def test_the_shipped_segmentation_chain_is_t14_from_the_synthetic_fine_tune():
-    """`export.defaults train` ends with T14's self-training, started from the synthetic fine-tune's
-    own output (not from a file in the repo), and `ship` exports its student."""
+def test_the_shipped_segmentation_chain_is_t18_from_the_synthetic_fine_tune():
+    """`export.defaults train` ends with three self-training rounds (T14, T15, T18), started from the
+    synthetic fine-tune's own output (not from a file in the repo); each round's labels come from the
+    round before's exported student, never from the installed `segment` (which changes when a net
+    ships), and `ship` exports the last student."""
     from export import defaults
+    from export.pseudo_label import parser as pseudo_parser
     from export.train_segment import parser
 
     chain = [defaults.shown(c) for c in defaults.SELFTRAIN]
     assert not any("models/torch" in c for c in chain)
-    *_, widen, student = chain
+    widen = next(c for c in chain if "export.widen" in c)
     assert widen.split()[3] == "runs/segment_cam/best.pt" and "--backbone light2x" in widen
-    args = parser().parse_args(shlex.split(student)[3:])
-    assert args.backbone == "light2x" and str(args.init) == "runs/seg_w1/init.pt"
-    assert args.distil == "runs/segment_cam/best.pt" and args.pseudo_share == 0.1
-    assert str(args.out) in defaults.EXPORT_SEGMENT and "--int8" not in defaults.EXPORT_SEGMENT
-    assert 'models/torch/{name}.pt' in defaults._SAVE_TORCH and '("segment", "seg_t14")' in defaults._SAVE_TORCH
+    students = [parser().parse_args(shlex.split(c)[3:]) for c in chain if "export.train_segment" in c]
+    assert [a.out.name for a in students] == ["seg_t8", "seg_t14", "seg_t15", "seg_t18"]
+    for a in students[1:]:
+        assert a.backbone == "light2x" and str(a.init) == "runs/seg_w1/init.pt"
+        assert a.distil == "runs/segment_cam/best.pt" and a.pseudo_share == 0.1
+    assert students[-1].distil_balance and students[-1].distil_weight == 2
+    teachers = [pseudo_parser().parse_args(shlex.split(c)[3:]).model for c in chain if "export.pseudo_label" in c]
+    assert teachers[1:] == ["runs/seg_t14/cand.onnx", "runs/seg_t15/cand.onnx"]
+    exported = [c.split()[-1] for c in chain if "export.onnx_export" in c]
+    assert "runs/seg_t14/cand.onnx" in exported and "runs/seg_t15/cand.onnx" in exported
+    assert chain.index(next(c for c in chain if c.endswith("runs/seg_t15/cand.onnx"))) < chain.index(
+        next(c for c in chain if "demo_t17.npz" in c))
+    assert str(students[-1].out) in defaults.EXPORT_SEGMENT and "--int8" not in defaults.EXPORT_SEGMENT
+    assert '("segment", "seg_t18")' in defaults._SAVE_TORCH
+    # no tried command labels with the installed net: it is not the teacher it was
+    assert not any("export.pseudo_label --model segment " in c for cmds in defaults.TRIED.values() for c in cmds)
 
 
 def test_set_patch_changes_the_metadata_only(tmp_path):
