@@ -6,7 +6,7 @@
                                         # self-train it on the real clip (three rounds: T18)
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
-                                     selftrain-t9|...|selftrain-t18]  # rerun one tried, not
+                                     selftrain-t9|...|selftrain-t19]  # rerun one tried, not
                                         # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
@@ -182,6 +182,10 @@ PSEUDO_T17_TRIED = (f"python -m export.pseudo_label --model runs/seg_t15/cand.on
 SEGMENT_T17_TRIED = SEGMENT_T16_TRIED.replace("runs/seg_t16", "runs/seg_t17").replace("demo_t15.npz", "demo_t17.npz")
 # T18: T17 with each synthetic pixel's distillation weighted by its class's --balance weight
 SEGMENT_T18_TRIED = SEGMENT_T17_TRIED.replace("runs/seg_t17", "runs/seg_t18") + " --distil-balance"
+# T19: a fourth round, T18 (shipped) the teacher, T18's student recipe
+PSEUDO_T19_TRIED = (f"python -m export.pseudo_label --model runs/seg_t18/cand.onnx --video {REAL_STYLE} "
+                    f"--frames {CHOOSE_HALF} --sand-at 0.1 --not-sand-below 0.03 --out runs/pseudo/demo_t19.npz")
+SEGMENT_T19_TRIED = SEGMENT_T18_TRIED.replace("runs/seg_t18", "runs/seg_t19").replace("demo_t17.npz", "demo_t19.npz")
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 _T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _EXPORT_T14]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
@@ -215,7 +219,12 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
                            "python -m export.onnx_export segment runs/seg_t17/best.pt --out runs/seg_t17/cand.onnx"],
          "selftrain-t18": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
                            SEGMENT_T18_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t18/best.pt --out runs/seg_t18/cand.onnx"]}
+                           "python -m export.onnx_export segment runs/seg_t18/best.pt --out runs/seg_t18/cand.onnx"],
+         "selftrain-t19": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
+                           SEGMENT_T18_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t18/best.pt --out runs/seg_t18/cand.onnx",
+                           PSEUDO_T19_TRIED, SEGMENT_T19_TRIED,
+                           "python -m export.onnx_export segment runs/seg_t19/best.pt --out runs/seg_t19/cand.onnx"]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

@@ -623,7 +623,7 @@ def test_the_recorded_depthpose_commands_still_parse():
 
 def test_the_recorded_segmentation_commands_still_parse():
     """The same for the segmentation runs: the shipped net's two, the fine-tune tried on it, the
-    per-image normalisation tried (T5), the self-training's teacher (T8) and students (T9-T18), and
+    per-image normalisation tried (T5), the self-training's teacher (T8) and students (T9-T19), and
     the students' pseudo-labels."""
     from export import defaults
     from export.pseudo_label import parser as pseudo_parser
@@ -631,19 +631,19 @@ def test_the_recorded_segmentation_commands_still_parse():
 
     commands = [defaults.SEGMENT, defaults.SEGMENT_FT, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     trainings = sorted({c for c in commands if "export.train_segment" in c})
-    assert len(trainings) == 15
+    assert len(trainings) == 16
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.size == "384x224" and args.backbone in ("light", "light2x") and args.balance == 0.5
     students = [parser().parse_args(shlex.split(defaults.shown(c))[3:]) for c in trainings if "--pseudo " in c]
-    assert len(students) == 10
+    assert len(students) == 11
     # each starts from the synthetic net shipped before T14, T14 through export.widen's checkpoint of it
     assert {str(a.init) for a in students} == {"models/torch/segment_synthetic.pt", "runs/seg_w1/init.pt"}
     widen = next(a for a in students if a.backbone == "light2x")
     assert str(widen.init) == "runs/seg_w1/init.pt"
     assert defaults.WIDEN_T14_TRIED.split()[3] == "models/torch/segment_synthetic.pt"
     labellings = sorted({c for c in commands if "export.pseudo_label" in c})
-    assert len(labellings) == 5
+    assert len(labellings) == 6
     for cmd in labellings:
         args = pseudo_parser().parse_args(shlex.split(cmd)[3:])
         assert args.frames == defaults.CHOOSE_HALF and args.out.suffix == ".npz"
