@@ -137,7 +137,14 @@ SEGMENT_T8_TEACHER_TRIED = (
     f"python -m export.train_segment --init models/torch/segment_synthetic.pt --dives {FT_DIVES} --out runs/seg_t8 "
     "--size 384x224 --backbone light --batch 8 --lr 2e-4 --steps 600 --balance 0.5 --threads 2 --save-every 100 "
     "--sand-look 0.5 --colour-standardise rgb")
-EXPORT_T8_TEACHER_TRIED = "python -m export.onnx_export segment runs/seg_t8/best.pt --out runs/seg_t8/cand.onnx"
+
+
+def _cand(run: str) -> str:
+    """The export of a tried segmentation run's best checkpoint, beside it as cand.onnx."""
+    return f"python -m export.onnx_export segment runs/{run}/best.pt --out runs/{run}/cand.onnx"
+
+
+EXPORT_T8_TEACHER_TRIED = _cand("seg_t8")
 # writes runs/colour_t8/segment_rgb_demo_input.mp4.onnx: T8 behind the clip's colour transfer (and scores the
 # choose frames)
 COLOUR_T8_TEACHER_TRIED = ("python -m lab.experiments.colour_transfer --space rgb --checkpoint runs/seg_t8/best.pt "
@@ -168,8 +175,6 @@ SEGMENT_T14_TRIED = (SEGMENT_T11_TRIED.replace("runs/seg_t11", "runs/seg_t14")
 # T15: a second round, the shipped T14 (segment, sha256 a1372b51d156) the teacher, T14's student recipe
 # (run as `--model segment` while T14 was the shipped net; named here by T14's own export, the same bytes,
 # since `segment` has changed since)
-_EXPORT_T14 = "python -m export.onnx_export segment runs/seg_t14/best.pt --out runs/seg_t14/cand.onnx"
-_EXPORT_T15 = "python -m export.onnx_export segment runs/seg_t15/best.pt --out runs/seg_t15/cand.onnx"
 PSEUDO_T15_TRIED = (f"python -m export.pseudo_label --model runs/seg_t14/cand.onnx --video {REAL_STYLE} "
                     f"--frames {CHOOSE_HALF} --sand-at 0.2 --not-sand-below 0.03 --out runs/pseudo/demo_t15.npz")
 SEGMENT_T15_TRIED = SEGMENT_T14_TRIED.replace("runs/seg_t14", "runs/seg_t15").replace("demo_t10.npz", "demo_t15.npz")
@@ -187,7 +192,7 @@ PSEUDO_T19_TRIED = (f"python -m export.pseudo_label --model runs/seg_t18/cand.on
                     f"--frames {CHOOSE_HALF} --sand-at 0.1 --not-sand-below 0.03 --out runs/pseudo/demo_t19.npz")
 SEGMENT_T19_TRIED = SEGMENT_T18_TRIED.replace("runs/seg_t18", "runs/seg_t19").replace("demo_t17.npz", "demo_t19.npz")
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
-_T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _EXPORT_T14]
+_T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14")]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
          "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
@@ -198,33 +203,33 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "more2": [RENDER_CAM2_TRIED, DEPTHPOSE_MORE_TRIED, EXPORT_MORE_TRIED, DEPTHPOSE_MORE2_TRIED,
                    EXPORT_MORE2_TRIED],
          "selftrain-t9": [*_TEACHER, PSEUDO_T9_TRIED, SEGMENT_T9_TRIED,
-                          "python -m export.onnx_export segment runs/seg_t9/best.pt --out runs/seg_t9/cand.onnx"],
+                          _cand("seg_t9")],
          "selftrain-t10": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T10_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t10/best.pt --out runs/seg_t10/cand.onnx"],
+                           _cand("seg_t10")],
          "selftrain-t11": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T11_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx"],
+                           _cand("seg_t11")],
          "selftrain-t12": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T12_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t12/best.pt --out runs/seg_t12/cand.onnx"],
+                           _cand("seg_t12")],
          "selftrain-t13": [*_TEACHER, PSEUDO_T10_TRIED, SEGMENT_T11_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t11/best.pt --out runs/seg_t11/cand.onnx",
+                           _cand("seg_t11"),
                            PSEUDO_T13_TRIED, SEGMENT_T13_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t13/best.pt --out runs/seg_t13/cand.onnx"],
+                           _cand("seg_t13")],
          "selftrain-t14": _T14_CHAIN,
          # each round's teacher is the round before's student: those runs first (each resumes from its last.pt)
-         "selftrain-t15": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15],
+         "selftrain-t15": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15")],
          "selftrain-t16": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T16_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t16/best.pt --out runs/seg_t16/cand.onnx"],
-         "selftrain-t17": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
+                           _cand("seg_t16")],
+         "selftrain-t17": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
                            SEGMENT_T17_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t17/best.pt --out runs/seg_t17/cand.onnx"],
-         "selftrain-t18": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
+                           _cand("seg_t17")],
+         "selftrain-t18": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
                            SEGMENT_T18_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t18/best.pt --out runs/seg_t18/cand.onnx"],
-         "selftrain-t19": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED,
+                           _cand("seg_t18")],
+         "selftrain-t19": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
                            SEGMENT_T18_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t18/best.pt --out runs/seg_t18/cand.onnx",
+                           _cand("seg_t18"),
                            PSEUDO_T19_TRIED, SEGMENT_T19_TRIED,
-                           "python -m export.onnx_export segment runs/seg_t19/best.pt --out runs/seg_t19/cand.onnx"]}
+                           _cand("seg_t19")]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
@@ -237,8 +242,8 @@ EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.
 # one's teacher: T8's labels -> T14, T14's -> T15, T15's -> T18; each student the synthetic net widened to
 # light2x and distilled towards it
 SELFTRAIN = [c.replace("models/torch/segment_synthetic.pt", "runs/segment_cam/best.pt")
-             for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _EXPORT_T14,
-                       PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _EXPORT_T15, PSEUDO_T17_TRIED, SEGMENT_T18_TRIED)]
+             for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14"),
+                       PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED, SEGMENT_T18_TRIED)]
 # no --int8: the runtime reads the manifest's fp32 file only, so a kept int8 copy would ship unread
 EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t18/best.pt --out models/segment.onnx "
                   "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 "

@@ -64,7 +64,7 @@ def partial_cross_entropy(logits: torch.Tensor, target: torch.Tensor, weight: to
     plain = (target != 255) & (target != PARTIAL_TARGET)
     safe = torch.where(plain, target, torch.zeros_like(target))
     nll = -logp.gather(1, safe[:, None])[:, 0]
-    w = weight[safe] if weight is not None else torch.ones_like(nll)
+    w = label_weights(target, weight) if weight is not None else torch.ones_like(nll)
     w = torch.where(plain, w, torch.zeros_like(w))
     total, norm = (nll * w).sum(), w.sum()
     if group is not None:
