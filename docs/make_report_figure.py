@@ -22,7 +22,9 @@ def main() -> None:
         run = lambda *a: subprocess.run([sys.executable, "-m", "reeffield.cli", *a], check=True)  # noqa: E731
         run("synth", "--out", str(tmp / "dive"), "--seed", "0", "--size", "1280x720", "--duration", "30",
             "--gt-every", "30")
-        run("map", str(tmp / "dive/dive.mp4"), "--out", str(tmp / "reef.ply"), "--markers", "0.15")
+        # a thinned 3D view keeps the example small enough to keep in the repository
+        run("map", str(tmp / "dive/dive.mp4"), "--out", str(tmp / "reef.ply"), "--markers", "0.15",
+            "--view-points", "20000")
         shutil.copy(tmp / "reef.ortho.png", DOCS / "example.ortho.png")
         shutil.copy(tmp / "reef.report.html", DOCS / "example.report.html")
         subprocess.run([sys.executable, "-m", "reeffield.cli", "eval", "--gt", str(tmp / "dive"), "--map",

@@ -250,6 +250,7 @@ def map_(
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Also write the orthomosaic at the video's resolution (reef.mosaic.tif, for TagLab; a second pass over the video).")] = None,
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
+    view_points: Annotated[Optional[int], typer.Option(rich_help_panel="Outputs", help="At most this many points in the report's 3D view (default 300000; fewer: a smaller report).")] = None,
     resume: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Checkpoint the map as it goes (in OUT's .resume/ folder) and continue from the checkpoint a killed run of the same map left; the map is the one an uninterrupted run makes.")] = False,
     checkpoint_every: Annotated[float, typer.Option(rich_help_panel="Outputs", help="With --resume: seconds of video between checkpoints (a kill costs at most this much mapping).")] = 120.0,
     force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs (an earlier map's outputs this run does not write go too; with --resume: start over from a checkpoint of other inputs or settings).")] = False,
@@ -270,7 +271,8 @@ def map_(
             "depth.refine": refine, "depth.sweep_baseline_s": sweep, "segment.flip": flip, "segment.zoom": seg_zoom,
             "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
             "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
-            "ortho.mosaic": mosaic, "ortho.mosaic_px": mosaic_px, "device": device, "threads": threads})
+            "ortho.mosaic": mosaic, "ortho.mosaic_px": mosaic_px, "device": device, "threads": threads,
+            "view_points": view_points})
         import warnings
 
         with warnings.catch_warnings(record=True) as caught, progress_bars() as progress:

@@ -17,7 +17,7 @@ CLI_FLAGS = {
     "fusion.voxel": "--voxel", "scale.factor": "--scale", "scale.transect_length_m": "--transect-length",
     "scale.marker_size_m": "--markers", "ortho.cell_m": "--cell", "ortho.top_fraction": "--top-fraction",
     "ortho.mosaic_px": "--mosaic-px",
-    "threads": "--threads",
+    "threads": "--threads", "view_points": "--view-points",
 }
 
 
@@ -188,9 +188,13 @@ class MapConfig:
     device: str = "auto"
     threads: int | None = None  # CPU threads of the two networks together (None: all cores)
     preset: str = "balanced"
+    # points of the report's 3D view, a uniform sample of the cloud: a browser takes the default;
+    # fewer make a smaller report (one to mail, or keep as an example)
+    view_points: int = 300_000
 
     def __post_init__(self):
         _check("", self, "threads", 1, optional=True, integer=True)
+        _check("", self, "view_points", 1, integer=True)
         if self.device not in ("auto", "cpu", "cuda"):
             raise InputError(f"--device {self.device} is not a device", "use auto, cpu or cuda")
 

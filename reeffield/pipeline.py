@@ -123,7 +123,7 @@ def map_key(cfg: MapConfig, videos: list[Path], models: list[str] | None = None)
     sha256 (``models``: :func:`model_digests`, computed when not given), its settings; threads and
     device change how fast, not what."""
     models = model_digests(cfg) if models is None else models
-    settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device")}
+    settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device", "view_points")}
     return content_key([Path(v) for v in videos], models, settings)
 
 
@@ -664,7 +664,7 @@ def write_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
     write_text_atomic(paths["run"], json.dumps(record.to_dict(), indent=2) + "\n")
     area_units = "m²" if placed.metric else "model units²"
     ok, png = cv2.imencode(".png", cv2.cvtColor(ortho.panels, cv2.COLOR_RGB2BGR))
-    view = viewer_html(viewer_payload(cloud_sample(paths["ply"]), inp.classes, placed.units))
+    view = viewer_html(viewer_payload(cloud_sample(paths["ply"], cfg.view_points), inp.classes, placed.units))
     write_text_atomic(paths["report"], report_html(png.tobytes(), ortho.rows, inp.classes,
                                                    report_facts(cfg, inp, tracked, placed, ortho, record),
                                                    inp.warnings, area_units, report_heading(inp, placed, label), view))

@@ -89,6 +89,7 @@ def _copy_of(previous: Path, tmp_path: Path) -> tuple[Path, dict]:
     (["--voxel", "-1"], "--voxel -1 is out of range"), (["--scale", "nan"], "--scale nan is out of range"),
     (["--scale", "0"], "--scale 0 is out of range"), (["--sweep", "nan"], "--sweep nan is out of range"),
     (["--threads", "0"], "--threads 0 is out of range"), (["--transect-length", "inf"], "--transect-length inf"),
+    (["--view-points", "0"], "--view-points 0 is out of range"),
 ])
 def test_a_bad_option_is_one_line_and_leaves_earlier_results(kit, previous, tmp_path, args, needle):
     out, before = _copy_of(previous, tmp_path)

@@ -134,3 +134,17 @@ def test_reeffield_view_writes_the_clouds_3d_page(mapped, tmp_path):
     if CHROMIUM:
         dom = _chromium(["--virtual-time-budget=5000", "--dump-dom", page.as_uri()], tmp_path).stdout
         assert re.search(r'data-drawn="([1-9]\d*)"', dom)
+
+
+def test_view_points_thins_the_reports_3d_view(mapped, tmp_path):
+    def shown(html: str) -> int:
+        m = re.search(r"([\d,]+) points\s+\(a uniform sample", html)
+        assert m, "the report's 3D view names its points"
+        return int(m.group(1).replace(",", ""))
+
+    full = shown((mapped / "reef.report.html").read_text())
+    r = runner.invoke(app, ["map", str(mapped / "clip.mp4"), "--out", str(tmp_path / "reef.ply"), "--camera",
+                            str(mapped / "cam.json"), "--depth-model", str(mapped / "dp.onnx"), "--segment-model",
+                            str(mapped / "seg.onnx"), "--rate", "10", "--no-refine", "--no-flip", "--view-points", "50"])
+    assert r.exit_code == 0, r.output
+    assert full > 50 and 0 < shown((tmp_path / "reef.report.html").read_text()) <= 50
