@@ -191,6 +191,9 @@ SEGMENT_T18_TRIED = SEGMENT_T17_TRIED.replace("runs/seg_t17", "runs/seg_t18") + 
 PSEUDO_T19_TRIED = (f"python -m export.pseudo_label --model runs/seg_t18/cand.onnx --video {REAL_STYLE} "
                     f"--frames {CHOOSE_HALF} --sand-at 0.1 --not-sand-below 0.03 --out runs/pseudo/demo_t19.npz")
 SEGMENT_T19_TRIED = SEGMENT_T18_TRIED.replace("runs/seg_t18", "runs/seg_t19").replace("demo_t17.npz", "demo_t19.npz")
+# T21 (twenty-first session): T18 trained on for as many steps again, from its own weights, on its own labels
+SEGMENT_T21_TRIED = (SEGMENT_T18_TRIED.replace("--init runs/seg_w1/init.pt", "--init runs/seg_t18/best.pt")
+                     .replace("--out runs/seg_t18", "--out runs/seg_t21") + " --seed 1")
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 _T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14")]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
@@ -229,7 +232,12 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
                            SEGMENT_T18_TRIED,
                            _cand("seg_t18"),
                            PSEUDO_T19_TRIED, SEGMENT_T19_TRIED,
-                           _cand("seg_t19")]}
+                           _cand("seg_t19")],
+         "selftrain-t21": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
+                           SEGMENT_T18_TRIED,
+                           _cand("seg_t18"),
+                           SEGMENT_T21_TRIED,
+                           _cand("seg_t21")]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")
