@@ -3,11 +3,12 @@
     python -m export.defaults data      # render the synthetic training, validation and test dives
     python -m export.defaults train     # train both networks (concurrently, one thread each), then
                                         # fine-tune the segmentation net on camera-like dives, then
-                                        # self-train it on the real clip (three rounds: T18)
+                                        # self-train it on the real clip (three rounds: T18,
+                                        # then T18 trained on: T21)
     python -m export.defaults ship      # export to ONNX (parity, int8 check), manifest, accuracy
     python -m export.defaults tried [transfer|transfer-t2|imagenorm-t5|cam|cam3|grad|seg2|more|more2|
-                                     selftrain-t9|...|selftrain-t19]  # rerun one tried, not
-                                        # shipped (depth-pose 2026-12-17 and -18, segmentation 2026-12-18):
+                                     selftrain-t9|...|selftrain-t21]  # rerun one tried
+                                        # (depth-pose 2026-12-17 and -18, segmentation 2026-12-18 on):
                                         # trains (resumes from its last.pt), then exports; seg2, more and
                                         # more2 first render the sixteen dives they add
 
@@ -244,16 +245,17 @@ EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.
 # the patch: the whole 16:9 frame at any resolution up to GoPro's 5.3K, as the net was trained (whole
 # 1280x720 frames); shipped first with 1920x1080 and changed by export.set_patch on 2026-12-18 (the
 # manifest's metadata_command), which leaves the network as it was
-# the shipped segmentation net since 2026-12-24 (docs/decisions.md, "Twentieth session", T18): the synthetic
+# the shipped segmentation net since 2026-12-24 (docs/decisions.md, "Twenty-first session", T21): the synthetic
 # fine-tune above (runs/segment_cam, in the repo as models/torch/segment_synthetic.pt, which the tried commands
 # start from), then three rounds of self-training on the real clip's choose half, each round's student the next
 # one's teacher: T8's labels -> T14, T14's -> T15, T15's -> T18; each student the synthetic net widened to
-# light2x and distilled towards it
+# light2x and distilled towards it; then T18 trained on for as many steps again (T21)
 SELFTRAIN = [c.replace("models/torch/segment_synthetic.pt", "runs/segment_cam/best.pt")
              for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14"),
-                       PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED, SEGMENT_T18_TRIED)]
+                       PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED, SEGMENT_T18_TRIED,
+                       SEGMENT_T21_TRIED)]
 # no --int8: the runtime reads the manifest's fp32 file only, so a kept int8 copy would ship unread
-EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t18/best.pt --out models/segment.onnx "
+EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t21/best.pt --out models/segment.onnx "
                   "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 "
                   "--manifest models/manifest.json --name segment")
 
@@ -308,7 +310,7 @@ def main() -> None:
 _SAVE_TORCH = """
 import pathlib, torch
 pathlib.Path("models/torch").mkdir(exist_ok=True)
-for name, run in (("depthpose", "depthpose"), ("segment", "seg_t18"), ("segment_synthetic", "segment_cam")):
+for name, run in (("depthpose", "depthpose"), ("segment", "seg_t21"), ("segment_synthetic", "segment_cam")):
     s = torch.load(f"runs/{run}/best.pt", map_location="cpu", weights_only=True)
     torch.save({"model": s["model"], "meta": s["meta"], "step": s["step"], "val": s.get("val", {})},
                f"models/torch/{name}.pt")

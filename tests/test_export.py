@@ -623,24 +623,26 @@ def test_the_recorded_depthpose_commands_still_parse():
 
 def test_the_recorded_segmentation_commands_still_parse():
     """The same for the segmentation runs: the shipped net's two, the fine-tune tried on it, the
-    per-image normalisation tried (T5), the self-training's teacher (T8) and students (T9-T19), and
-    the students' pseudo-labels."""
+    per-image normalisation tried (T5), the self-training's teacher (T8) and students (T9-T19, T21),
+    and the students' pseudo-labels."""
     from export import defaults
     from export.pseudo_label import parser as pseudo_parser
     from export.train_segment import parser
 
     commands = [defaults.SEGMENT, defaults.SEGMENT_FT, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     trainings = sorted({c for c in commands if "export.train_segment" in c})
-    assert len(trainings) == 16
+    assert len(trainings) == 17
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.size == "384x224" and args.backbone in ("light", "light2x") and args.balance == 0.5
     students = [parser().parse_args(shlex.split(defaults.shown(c))[3:]) for c in trainings if "--pseudo " in c]
-    assert len(students) == 11
-    # each starts from the synthetic net shipped before T14, T14 through export.widen's checkpoint of it
-    assert {str(a.init) for a in students} == {"models/torch/segment_synthetic.pt", "runs/seg_w1/init.pt"}
-    widen = next(a for a in students if a.backbone == "light2x")
-    assert str(widen.init) == "runs/seg_w1/init.pt"
+    assert len(students) == 12
+    # each starts from the synthetic net shipped before T14, T14 through export.widen's checkpoint of it;
+    # T21 from T18, one of them
+    assert {str(a.init) for a in students} == {"models/torch/segment_synthetic.pt", "runs/seg_w1/init.pt",
+                                               "runs/seg_t18/best.pt"}
+    wide = [str(a.init) for a in students if a.backbone == "light2x"]
+    assert wide.count("runs/seg_t18/best.pt") == 1 and set(wide) == {"runs/seg_w1/init.pt", "runs/seg_t18/best.pt"}
     assert defaults.WIDEN_T14_TRIED.split()[3] == "models/torch/segment_synthetic.pt"
     labellings = sorted({c for c in commands if "export.pseudo_label" in c})
     assert len(labellings) == 6
@@ -649,11 +651,11 @@ def test_the_recorded_segmentation_commands_still_parse():
         assert args.frames == defaults.CHOOSE_HALF and args.out.suffix == ".npz"
 
 
-def test_the_shipped_segmentation_chain_is_t18_from_the_synthetic_fine_tune():
+def test_the_shipped_segmentation_chain_is_t21_from_the_synthetic_fine_tune():
     """`export.defaults train` ends with three self-training rounds (T14, T15, T18), started from the
-    synthetic fine-tune's own output (not from a file in the repo); each round's labels come from the
-    round before's exported student, never from the installed `segment` (which changes when a net
-    ships), and `ship` exports the last student."""
+    synthetic fine-tune's own output (not from a file in the repo), and T18 trained on (T21); each
+    round's labels come from the round before's exported student, never from the installed `segment`
+    (which changes when a net ships), and `ship` exports the last student."""
     from export import defaults
     from export.pseudo_label import parser as pseudo_parser
     from export.train_segment import parser
@@ -663,11 +665,17 @@ def test_the_shipped_segmentation_chain_is_t18_from_the_synthetic_fine_tune():
     widen = next(c for c in chain if "export.widen" in c)
     assert widen.split()[3] == "runs/segment_cam/best.pt" and "--backbone light2x" in widen
     students = [parser().parse_args(shlex.split(c)[3:]) for c in chain if "export.train_segment" in c]
-    assert [a.out.name for a in students] == ["seg_t8", "seg_t14", "seg_t15", "seg_t18"]
+    assert [a.out.name for a in students] == ["seg_t8", "seg_t14", "seg_t15", "seg_t18", "seg_t21"]
     for a in students[1:]:
-        assert a.backbone == "light2x" and str(a.init) == "runs/seg_w1/init.pt"
-        assert a.distil == "runs/segment_cam/best.pt" and a.pseudo_share == 0.1
-    assert students[-1].distil_balance and students[-1].distil_weight == 2
+        assert a.backbone == "light2x" and a.distil == "runs/segment_cam/best.pt" and a.pseudo_share == 0.1
+    assert [str(a.init) for a in students[1:]] == ["runs/seg_w1/init.pt"] * 3 + ["runs/seg_t18/best.pt"]
+    t18, t21 = students[-2:]
+    assert t18.distil_balance and t18.distil_weight == 2
+    # T21 is T18's own recipe from T18's weights: the same labels and hold, another seed
+    assert {k: v for k, v in vars(t21).items() if k not in ("init", "out", "seed")} == \
+        {k: v for k, v in vars(t18).items() if k not in ("init", "out", "seed")}
+    assert chain.index(next(c for c in chain if "--out runs/seg_t18 " in c)) < chain.index(
+        next(c for c in chain if "--init runs/seg_t18/best.pt" in c))
     teachers = [pseudo_parser().parse_args(shlex.split(c)[3:]).model for c in chain if "export.pseudo_label" in c]
     assert teachers[1:] == ["runs/seg_t14/cand.onnx", "runs/seg_t15/cand.onnx"]
     exported = [c.split()[-1] for c in chain if "export.onnx_export" in c]
@@ -675,7 +683,7 @@ def test_the_shipped_segmentation_chain_is_t18_from_the_synthetic_fine_tune():
     assert chain.index(next(c for c in chain if c.endswith("runs/seg_t15/cand.onnx"))) < chain.index(
         next(c for c in chain if "demo_t17.npz" in c))
     assert str(students[-1].out) in defaults.EXPORT_SEGMENT and "--int8" not in defaults.EXPORT_SEGMENT
-    assert '("segment", "seg_t18")' in defaults._SAVE_TORCH
+    assert '("segment", "seg_t21")' in defaults._SAVE_TORCH
     # no tried command labels with the installed net: it is not the teacher it was
     assert not any("export.pseudo_label --model segment " in c for cmds in defaults.TRIED.values() for c in cmds)
 
