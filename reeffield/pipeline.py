@@ -121,7 +121,7 @@ def model_digests(cfg: MapConfig) -> list[str]:
 def map_key(cfg: MapConfig, videos: list[Path], models: list[str] | None = None) -> str:
     """The key a map is known by (reeffield.checkpoint.content_key): its videos' content, its models'
     sha256 (``models``: :func:`model_digests`, computed when not given), its settings; threads and
-    device change how fast, not what."""
+    device change how fast, not what, and view_points only how much of the cloud the report shows."""
     models = model_digests(cfg) if models is None else models
     settings = {k: v for k, v in cfg.to_dict().items() if k not in ("threads", "device", "view_points")}
     return content_key([Path(v) for v in videos], models, settings)
