@@ -197,6 +197,8 @@ SEGMENT_T21_TRIED = (SEGMENT_T18_TRIED.replace("--init runs/seg_w1/init.pt", "--
                      .replace("--out runs/seg_t18", "--out runs/seg_t21") + " --seed 1")
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 _T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14")]
+_T15_CHAIN = [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15")]
+_T18_CHAIN = [*_T15_CHAIN, PSEUDO_T17_TRIED, SEGMENT_T18_TRIED, _cand("seg_t18")]
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
          "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
@@ -220,25 +222,12 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
                            _cand("seg_t13")],
          "selftrain-t14": _T14_CHAIN,
          # each round's teacher is the round before's student: those runs first (each resumes from its last.pt)
-         "selftrain-t15": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15")],
-         "selftrain-t16": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T16_TRIED,
-                           _cand("seg_t16")],
-         "selftrain-t17": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
-                           SEGMENT_T17_TRIED,
-                           _cand("seg_t17")],
-         "selftrain-t18": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
-                           SEGMENT_T18_TRIED,
-                           _cand("seg_t18")],
-         "selftrain-t19": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
-                           SEGMENT_T18_TRIED,
-                           _cand("seg_t18"),
-                           PSEUDO_T19_TRIED, SEGMENT_T19_TRIED,
-                           _cand("seg_t19")],
-         "selftrain-t21": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED,
-                           SEGMENT_T18_TRIED,
-                           _cand("seg_t18"),
-                           SEGMENT_T21_TRIED,
-                           _cand("seg_t21")]}
+         "selftrain-t15": _T15_CHAIN,
+         "selftrain-t16": [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T16_TRIED, _cand("seg_t16")],
+         "selftrain-t17": [*_T15_CHAIN, PSEUDO_T17_TRIED, SEGMENT_T17_TRIED, _cand("seg_t17")],
+         "selftrain-t18": _T18_CHAIN,
+         "selftrain-t19": [*_T18_CHAIN, PSEUDO_T19_TRIED, SEGMENT_T19_TRIED, _cand("seg_t19")],
+         "selftrain-t21": [*_T18_CHAIN, SEGMENT_T21_TRIED, _cand("seg_t21")]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

@@ -22,7 +22,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from . import __version__
-from .config import OrthoConfig
+from .config import VIEW_POINTS, OrthoConfig
 from .errors import ReeffieldError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -250,7 +250,7 @@ def map_(
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Also write the orthomosaic at the video's resolution (reef.mosaic.tif, for TagLab; a second pass over the video).")] = None,
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
-    view_points: Annotated[Optional[int], typer.Option(rich_help_panel="Outputs", help="At most this many points in the report's 3D view (default 300000; fewer: a smaller report).")] = None,
+    view_points: Annotated[Optional[int], typer.Option(rich_help_panel="Outputs", help=f"At most this many points in the report's 3D view (default {VIEW_POINTS}; fewer: a smaller report).")] = None,
     resume: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Checkpoint the map as it goes (in OUT's .resume/ folder) and continue from the checkpoint a killed run of the same map left; the map is the one an uninterrupted run makes.")] = False,
     checkpoint_every: Annotated[float, typer.Option(rich_help_panel="Outputs", help="With --resume: seconds of video between checkpoints (a kill costs at most this much mapping).")] = 120.0,
     force: Annotated[bool, typer.Option(rich_help_panel="Outputs", help="Overwrite existing outputs (an earlier map's outputs this run does not write go too; with --resume: start over from a checkpoint of other inputs or settings).")] = False,
@@ -642,7 +642,7 @@ def info(video: Annotated[Path, typer.Argument(help="A video file.")]) -> None:
 def view(
     cloud: Annotated[Path, typer.Argument(help="A point cloud written by reeffield map (reef.ply), or any PLY with x, y, z and a class field.")],
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="The page to write (default: next to the cloud, .view.html).")] = None,
-    points: Annotated[int, typer.Option(help="At most this many points (a uniform sample of the cloud).")] = 300_000,
+    points: Annotated[int, typer.Option(help="At most this many points (a uniform sample of the cloud).")] = VIEW_POINTS,
     force: Annotated[bool, typer.Option(help="Overwrite an existing page.")] = False,
 ) -> None:
     """Write the cloud's 3D view (the report's WebGL viewer) as one offline HTML page to open in a browser."""

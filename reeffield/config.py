@@ -11,6 +11,9 @@ from dataclasses import asdict, dataclass, field, replace
 
 from .errors import InputError
 
+# points of a cloud's 3D view (the report's, `reeffield view`'s) unless asked otherwise: what a browser takes
+VIEW_POINTS = 300_000
+
 # the command-line flag of a setting, so a refused value is named as the user typed it
 CLI_FLAGS = {
     "depth.rate_fps": "--rate", "depth.sweep_baseline_s": "--sweep", "segment.zoom": "--seg-zoom",
@@ -190,7 +193,7 @@ class MapConfig:
     preset: str = "balanced"
     # points of the report's 3D view, a uniform sample of the cloud: a browser takes the default;
     # fewer make a smaller report (one to mail, or keep as an example)
-    view_points: int = 300_000
+    view_points: int = VIEW_POINTS
 
     def __post_init__(self):
         _check("", self, "threads", 1, optional=True, integer=True)

@@ -17,9 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import ClassTable
+from ..config import VIEW_POINTS as MAX_POINTS
 from .ply import VERTEX, ply_chunks, read_header
-
-MAX_POINTS = 300_000
 
 
 def cloud_sample(ply_path: Path, max_points: int = MAX_POINTS, seed: int = 0) -> dict:
