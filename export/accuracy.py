@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from reeffield.evaluate import confusion_png, evaluate_depthpose, evaluate_segmentation
-from reeffield.models import models_dir
+from reeffield.models import models_dir, resolve, session_graph
 from reeffield.timing import machine_description
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,6 +36,8 @@ def main(argv=None) -> None:
     # what `reeffield map` does by default (SegmentConfig.flip): each frame averaged with its mirror
     segf = evaluate_segmentation(args.segment_model, args.dives, args.every, flip=True)
     confusion_png(segf["confusion"], segf["classes"], ROOT / "docs" / "confusion.png")
+    # as a CPU map runs it: the int8 copy where the model ships one (segment.int8)
+    precision = session_graph(resolve(args.segment_model, "segment"), "cpu", int8=True)[1]
     seeds = ", ".join(d.name for d in args.dives)
     manifest_path = models_dir() / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
@@ -48,7 +50,8 @@ def main(argv=None) -> None:
             "ate_percent_refined": dpr["ate_percent_mean"], "per_dive": dp["dives"], "per_dive_refined": dpr["dives"]}
     if args.segment_model in manifest["models"]:
         manifest["models"][args.segment_model]["accuracy"] = {
-            "test_dives": seeds, "date": stamp, "command": cmd, "pixel_accuracy": seg["pixel_accuracy"],
+            "test_dives": seeds, "date": stamp, "command": cmd, "precision": precision,
+            "pixel_accuracy": seg["pixel_accuracy"],
             "mean_class_accuracy": seg["mean_class_accuracy"], "per_class": seg["per_class"], "pixels": seg["pixels"],
             "flip_averaged": {"pixel_accuracy": segf["pixel_accuracy"], "mean_class_accuracy": segf["mean_class_accuracy"],
                               "per_class": segf["per_class"]}}
@@ -59,7 +62,7 @@ def main(argv=None) -> None:
              "| depth AbsRel | RMSE m | δ<1.25 | ATE % (network poses) | ATE % (refined) |", "|---|---|---|---|---|",
              f"| {dp['absrel']:.3f} | {dp['rmse_m']:.3f} | {100 * dp['delta1']:.1f}% | {dp['ate_percent_mean']:.2f}% | "
              f"{dpr['ate_percent_mean']:.2f}% |", "",
-             f"Segmentation, one pass: pixel accuracy **{100 * seg['pixel_accuracy']:.1f}%**, mean class accuracy "
+             f"Segmentation ({precision} graph, as a CPU map runs it), one pass: pixel accuracy **{100 * seg['pixel_accuracy']:.1f}%**, mean class accuracy "
              f"**{100 * seg['mean_class_accuracy']:.1f}%**; averaged with the mirrored frame (the default preset's "
              f"`flip`): **{100 * segf['pixel_accuracy']:.1f}%** and **{100 * segf['mean_class_accuracy']:.1f}%** "
              "(confusion matrix of the latter: docs/confusion.png).\n",

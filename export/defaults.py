@@ -243,9 +243,11 @@ SELFTRAIN = [c.replace("models/torch/segment_synthetic.pt", "runs/segment_cam/be
              for c in (*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14"),
                        PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15"), PSEUDO_T17_TRIED, SEGMENT_T18_TRIED,
                        SEGMENT_T21_TRIED)]
-# no --int8: the runtime reads the manifest's fp32 file only, so a kept int8 copy would ship unread
+# --int8: the copy the runtime runs on the CPU (segment.int8), calibrated on the synthetic val dive and on
+# the real clip's pseudo-labelled frames, so its ranges are those of the footage it runs on
 EXPORT_SEGMENT = ("python -m export.onnx_export segment runs/seg_t21/best.pt --out models/segment.onnx "
                   "--patch 5312x2988 --overlap 0.1 --calib data/synth/val/dive2000 "
+                  "--int8 --calib-real runs/pseudo/demo_t17.npz --calib-frames 16 "
                   "--manifest models/manifest.json --name segment")
 
 

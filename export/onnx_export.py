@@ -6,8 +6,14 @@ write the manifest entry.
 
 The wrappers take uint8 NHWC and normalise inside the graph, so the runtime feeds raw RGB. Batch is
 dynamic. The parity check runs onnxruntime and torch on real frames and fails above a tolerance.
-With ``--int8`` a statically quantised copy (calibrated on real frames) is evaluated next to the
-fp32 graph and kept only when its accuracy loss is small.
+With ``--int8`` a statically quantised copy is evaluated next to the fp32 graph and kept only when
+it is faster and its accuracy loss is small; a segment copy is calibrated on ``--calib-frames`` frames
+of each ``--calib`` dive and of each ``--calib-real`` file (export.pseudo_label's frames of real
+video), so its activation ranges are those of the footage it will run on. A kept copy sits beside
+the graph and is named in its manifest entry; the runtime runs it on the CPU (``segment.int8``).
+
+    python -m export.onnx_export segment runs/seg/best.pt --out models/segment.onnx --calib data/synth/val/dive2000 \
+        --int8 --calib-real runs/pseudo/demo_t17.npz
 """
 
 from __future__ import annotations
@@ -167,6 +173,21 @@ def quantize_int8(fp32: Path, out: Path, calib: list[np.ndarray], input_name: st
     pre.unlink()
 
 
+def calibration_images(clips, real: list[Path], size: tuple[int, int], per_source: int) -> list[np.ndarray]:
+    """``per_source`` frames, evenly spaced, of each synthetic clip (already at ``size``) and of each
+    real-frame file (``frames`` uint8 [N, H, W, 3], resized to ``size`` by pixel area): [1, H, W, 3] each."""
+    import cv2
+
+    out = []
+    for frames in [c.frames for c in clips] + [np.load(p)["frames"] for p in real]:
+        for i in np.linspace(0, len(frames) - 1, per_source).astype(int):
+            f = frames[i]
+            if f.shape[1::-1] != tuple(size):
+                f = cv2.resize(f, tuple(size), interpolation=cv2.INTER_AREA)
+            out.append(np.ascontiguousarray(f[None]))
+    return out
+
+
 def accuracy_on(sess, kind: str, clips, meta: dict, max_items: int = 60) -> dict:
     """Quick accuracy of a session on calibration clips: pixel accuracy against the GT labels
     (segment) or AbsRel against GT depth (depthpose), for the int8-vs-fp32 decision."""
@@ -227,6 +248,10 @@ def main(argv=None) -> None:
     ap.add_argument("--calib", nargs="*", default=[], help="synthetic dives for parity, calibration and accuracy")
     ap.add_argument("--cache", type=Path, default=Path("data/cache"))
     ap.add_argument("--int8", action="store_true")
+    ap.add_argument("--calib-real", nargs="*", type=Path, default=[],
+                    help="segment --int8: real frames to calibrate on too (export.pseudo_label's .npz files)")
+    ap.add_argument("--calib-frames", type=int, default=16,
+                    help="segment --int8: frames calibrated on per --calib dive and per --calib-real file")
     ap.add_argument("--tolerance", type=float, default=1e-3)
     ap.add_argument("--size", default=None,
                     help="segment: network input W x H of the graph (default: the training crops' size). The "
@@ -289,7 +314,9 @@ def main(argv=None) -> None:
     print(f"ms per call: onnxruntime {ort_ms:.1f}, torch eager {torch_ms:.1f}")
     if args.int8:
         q = args.out.with_name(args.out.stem + ".int8.onnx")
-        quantize_int8(args.out, q, inputs, input_name)
+        calib = (calibration_images(clips, args.calib_real, (W, H), args.calib_frames) if args.kind == "segment"
+                 else inputs)
+        quantize_int8(args.out, q, calib, input_name)
         set_metadata(q, metadata)
         sq = ort_session(q)
         fp = accuracy_on(sess, args.kind, clips, meta)
@@ -299,7 +326,8 @@ def main(argv=None) -> None:
         loss = (fp["pixel_accuracy"] - i8["pixel_accuracy"]) if args.kind == "segment" else (i8["absrel"] - fp["absrel"])
         keep = loss <= (0.01 if args.kind == "segment" else 0.01) and ms < ort_ms
         extra["int8"] = {"file": q.name if keep else None, "kept": keep, "ms_per_call": ms, "fp32_accuracy": fp,
-                         "int8_accuracy": i8, "sha256": sha256(q) if keep else None}
+                         "int8_accuracy": i8, "sha256": sha256(q) if keep else None,
+                         "calibration": [str(p) for p in [*args.calib, *args.calib_real]], "calibration_frames": len(calib)}
         print("int8:", extra["int8"])
         if not keep:
             q.unlink()

@@ -248,6 +248,7 @@ def map_(
     seg_zoom: Annotated[Optional[float], typer.Option(rich_help_panel="Models", help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
     device: Annotated[str, typer.Option(rich_help_panel="Performance", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
+    fp32: Annotated[bool, typer.Option("--fp32", rich_help_panel="Performance", help="Run the segmentation net's float graph on the CPU too (default: its int8 copy where the model ships one, faster for the same answers within a tenth of a point).")] = False,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Also write the orthomosaic at the video's resolution (reef.mosaic.tif, for TagLab; a second pass over the video).")] = None,
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
     view_points: Annotated[Optional[int], typer.Option(rich_help_panel="Outputs", help=f"At most this many points in the report's 3D view (default {VIEW_POINTS}; fewer: a smaller report).")] = None,
@@ -272,7 +273,7 @@ def map_(
             "fusion.voxel": voxel, "scale.factor": scale, "scale.transect_length_m": transect_length,
             "scale.marker_size_m": markers, "depth.model": depth_model, "segment.model": segment_model,
             "ortho.mosaic": mosaic, "ortho.mosaic_px": mosaic_px, "device": device, "threads": threads,
-            "view_points": view_points})
+            "view_points": view_points, "segment.int8": False if fp32 else None})
         import warnings
 
         with warnings.catch_warnings(record=True) as caught, progress_bars() as progress:
@@ -306,6 +307,7 @@ def batch(
     segment_model: Annotated[Optional[str], typer.Option(help="Segmentation model: manifest name or .onnx path.")] = None,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", help="Also write each dive's orthomosaic.")] = None,
     threads: Annotated[Optional[int], typer.Option(help="CPU threads for the networks (default: all cores).")] = None,
+    fp32: Annotated[bool, typer.Option("--fp32", help="Run the segmentation net's float graph on the CPU too (default: its int8 copy where the model ships one).")] = False,
     engine: Annotated[str, typer.Option(help="local (one dive after another here) or ray (each dive a Ray task; pip install 'reeffield[ray]').")] = "local",
     address: Annotated[Optional[str], typer.Option(help="With --engine ray: the cluster's address (default: start a local one).")] = None,
     cpus_per_dive: Annotated[int, typer.Option(help="With --engine ray: CPUs each dive's task asks for.")] = 2,
@@ -330,7 +332,8 @@ def batch(
             raise InputError("nothing to map", "give video files or folders, or --dives dives.csv")
         cfg = with_overrides(get_preset(preset), **{
             "video.camera": camera, "scale.marker_size_m": markers, "scale.transect_length_m": transect_length,
-            "depth.model": depth_model, "segment.model": segment_model, "ortho.mosaic": mosaic, "threads": threads})
+            "depth.model": depth_model, "segment.model": segment_model, "ortho.mosaic": mosaic, "threads": threads,
+            "segment.int8": False if fp32 else None})
         if cpus_per_dive < 1:
             raise InputError(f"--cpus-per-dive {cpus_per_dive} is not a CPU count", "give 1 or more")
         _check_checkpoint_every(resume, checkpoint_every)
@@ -444,6 +447,8 @@ def eval_cmd(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing --overlay folder or --json file.")] = False,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write all numbers as JSON.")] = None,
     confusion: Annotated[Optional[Path], typer.Option(help="Write the confusion matrix as a PNG.")] = None,
+    fp32: Annotated[bool, typer.Option("--fp32", help="Judge the segmentation net's float graph, not the int8 copy a "
+                                                      "map runs on the CPU where the model ships one.")] = False,
 ) -> None:
     """Measure a map and/or models against ground truth: trajectory ATE/RPE, cloud-to-seabed
     distance, corridor cover, marker distances (paper Table 1), segmentation (paper Table 2), depth;
@@ -457,19 +462,21 @@ def eval_cmd(
             raise InputError(f"{json_out} already exists", "pass --force to overwrite it")
         if points is not None:
             results = _eval_points(points, video, images, mapping, frames, segment_model or "segment", preset_name,
-                                   camera, overlay, force)
+                                   camera, overlay, force, not fp32)
         elif gt is None:
             raise InputError("nothing to evaluate", "give --gt DIVE (with --map, --depth-model and/or --segment-model), "
                              "or --points POINTS.csv VIDEO")
         else:
-            results = _eval_gt(gt, cloud, depth_model, segment_model, confusion)
+            results = _eval_gt(gt, cloud, depth_model, segment_model, confusion, not fp32)
         if json_out:
             from .io.atomic import write_text_atomic
 
             write_text_atomic(json_out, json.dumps(results, indent=2, default=float))
 
 
-def _eval_points(points, video, images, mapping, frames, model, preset_name, camera, overlay, force) -> dict:
+def _eval_points(points, video, images, mapping, frames, model, preset_name, camera, overlay, force, int8) -> dict:
+    from dataclasses import replace
+
     from .config import preset
     from .errors import InputError
     from .io.atomic import atomic_dir
@@ -488,12 +495,12 @@ def _eval_points(points, video, images, mapping, frames, model, preset_name, cam
         raise InputError("--points on video frames needs the video", "give it: reeffield eval --points POINTS.csv VIDEO")
     if overlay is not None and overlay.exists() and any(overlay.iterdir()) and not force:
         raise InputError(f"{overlay} already exists and is not empty", "pass --force to replace it")
-    cfg = preset(preset_name)
+    seg_cfg = replace(preset(preset_name).segment, int8=int8)
     with progress_bars() as progress:
-        scored, skipped, names, kept = predict_points(labelled, model, cfg.segment, camera, video, read_mapping(mapping),
+        scored, skipped, names, kept = predict_points(labelled, model, seg_cfg, camera, video, read_mapping(mapping),
                                                       keep_frames=overlay is not None, progress=progress)
     summary = score(scored, names, skipped).summary()
-    summary.update(model=model, preset=preset_name, points_file=str(points), video=str(video) if video else None,
+    summary.update(model=model, precision=_precision(model, int8), preset=preset_name, points_file=str(points), video=str(video) if video else None,
                    frames=sorted({s.point.source for s in scored}, key=lambda v: (isinstance(v, str), v)))
     for line in report_lines(summary):
         typer.echo(line)
@@ -509,7 +516,14 @@ def _eval_points(points, video, images, mapping, frames, model, preset_name, cam
     return {"points": summary}
 
 
-def _eval_gt(gt, cloud, depth_model, segment_model, confusion) -> dict:
+def _precision(model: str, int8: bool) -> str:
+    """"int8" or "fp32": the graph a CPU session of ``model`` runs (models.session_graph)."""
+    from .models import resolve, session_graph
+
+    return session_graph(resolve(model, "segment"), "cpu", int8)[1]
+
+
+def _eval_gt(gt, cloud, depth_model, segment_model, confusion, int8=True) -> dict:
     from .errors import InputError
     from .evaluate import confusion_png, evaluate_depthpose, evaluate_map, evaluate_segmentation
 
@@ -537,8 +551,9 @@ def _eval_gt(gt, cloud, depth_model, segment_model, confusion) -> dict:
             typer.echo(f"markers: {m['pairs']} of {m.get('of_pairs', m['pairs'])} distances, "
                        f"MARE {m['mare_percent']:.2f}% (paper: 7.84%)")
     if segment_model:
-        s = results["segmentation"] = evaluate_segmentation(segment_model, [gt])
-        typer.echo(f"segmentation: pixel accuracy {100 * s['pixel_accuracy']:.1f}%, "
+        s = results["segmentation"] = evaluate_segmentation(segment_model, [gt], int8=int8)
+        s["precision"] = _precision(segment_model, int8)
+        typer.echo(f"segmentation ({s['precision']}): pixel accuracy {100 * s['pixel_accuracy']:.1f}%, "
                    f"mean class accuracy {100 * s['mean_class_accuracy']:.1f}%")
         for name, acc in s["per_class"].items():
             if acc is not None:
@@ -568,7 +583,7 @@ def models(ctx: typer.Context) -> None:
     with user_errors():
         from rich.table import Table
 
-        from .models import available_providers, models_dir, read_manifest, resolve, user_models_dir
+        from .models import available_providers, int8_copy, models_dir, read_manifest, resolve, user_models_dir
 
         manifest = read_manifest()
         refused: list[str] = []
@@ -580,10 +595,11 @@ def models(ctx: typer.Context) -> None:
                 info = resolve(name)
                 detail = (f"{len(info.classes)} classes" if info.kind == "segment" else f"window {info.window}, "
                           f"{info.depth_units}")
+                q = int8_copy(info)  # checked like the model: a CPU map runs it
+                size = f"{info.path.stat().st_size / 1e6:.1f}" + (f" (int8 {q.stat().st_size / 1e6:.1f})" if q else "")
                 table.add_row(name, info.kind, "x".join(map(str, info.input_size)), detail,
                               f"{info.domain}: {_clip(info.trained_on, 60)}",
-                              str(info.metadata.get("reeffield.license", "")), f"{info.path.stat().st_size / 1e6:.1f}",
-                              "[green]ok[/]")
+                              str(info.metadata.get("reeffield.license", "")), size, "[green]ok[/]")
             except ReeffieldError as e:
                 table.add_row(name, entry.get("kind", "?"), "", "", "", "", "", "[red]refused[/]")
                 refused.append(f"{name}: {e.message}")

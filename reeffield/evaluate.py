@@ -218,16 +218,17 @@ def gt_frames(dive: Path, size: tuple[int, int], every: int = 1):
 
 
 def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device: str = "cpu",
-                          flip: bool = False, zoom: float | None = None) -> dict:
+                          flip: bool = False, zoom: float | None = None, int8: bool = True) -> dict:
     """Pixel accuracy, mean class accuracy, per-class accuracy and the confusion matrix of a
     segment model on GT frames, over the model's classes (truth pixels of other classes ignored);
     ``flip`` averages each frame with its mirror image, as the default preset does; ``zoom`` cuts
-    tiles of 1/zoom of the frame (``segment.zoom``; None: the model's own patch, one tile)."""
+    tiles of 1/zoom of the frame (``segment.zoom``; None: the model's own patch, one tile); ``int8``:
+    the model's int8 copy on the CPU where it ships one, as a map runs it (``segment.int8``)."""
     from .models import create_session, resolve
     from .segment import Segmenter, zoom_patch
 
     info = resolve(model, "segment")
-    sess = create_session(info, device)
+    sess = create_session(info, device, int8=int8)
     ids = info.classes.ids
     lut = np.full(256, 255, np.uint8)
     lut[ids] = np.arange(len(ids))

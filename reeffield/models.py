@@ -290,17 +290,51 @@ def available_providers() -> list[str]:
     return list(ort.get_available_providers())
 
 
-def create_session(info: ModelInfo, device: str = "auto", threads: int | None = None):
-    """The one place sessions are made. device: auto (CUDA when onnxruntime has it), cpu, cuda.
+def int8_copy(info: ModelInfo) -> Path | None:
+    """The statically quantised copy of a shipped model that its manifest entry keeps
+    (``export.onnx_export --int8``: ``int8.kept``, ``int8.file``, ``int8.sha256``), checked like the
+    model itself; None when the entry keeps none (a model given by a path outside a models folder,
+    an added model, or a kind whose copy was not faster)."""
+    q = (info.manifest or {}).get("int8") or {}
+    if not q.get("kept") or not q.get("file"):
+        return None
+    path = Path(info.manifest["folder"]) / q["file"]
+    if not path.exists():
+        raise ModelError(f"model file {path} is missing", "reinstall reeffield, or run with --fp32")
+    if sha256(path) != q.get("sha256"):
+        raise ModelError(f"{path.name} fails its sha256 check (the file differs from the one shipped)",
+                         "reinstall reeffield, or run with --fp32")
+    return path
+
+
+def _providers(device: str) -> list[str]:
+    if device not in ("auto", "cpu", "cuda"):
+        raise ModelError(f"unknown device '{device}'", "use auto, cpu or cuda")
+    if device in ("auto", "cuda") and "CUDAExecutionProvider" in available_providers():
+        return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    return ["CPUExecutionProvider"]
+
+
+def session_graph(info: ModelInfo, device: str = "auto", int8: bool = False) -> tuple[Path, str]:
+    """The graph a session of ``info`` runs and its precision (``"fp32"`` or ``"int8"``): with
+    ``int8``, the model's int8 copy where it has one and the session runs on the CPU (on a GPU the
+    float graph is the fast one), otherwise the model's own file."""
+    if int8 and _providers(device) == ["CPUExecutionProvider"]:
+        q = int8_copy(info)
+        if q is not None:
+            return q, "int8"
+    return info.path, "fp32"
+
+
+def create_session(info: ModelInfo, device: str = "auto", threads: int | None = None, int8: bool = False):
+    """The one place sessions are made. device: auto (CUDA when onnxruntime has it), cpu, cuda;
+    ``int8``: on the CPU, run the model's int8 copy where it ships one (:func:`session_graph`).
     Warns when CUDA was asked for but the session runs on the CPU."""
     import onnxruntime as ort
 
-    if device not in ("auto", "cpu", "cuda"):
-        raise ModelError(f"unknown device '{device}'", "use auto, cpu or cuda")
+    providers = _providers(device)
     have = available_providers()
-    providers = ["CPUExecutionProvider"]
-    if device in ("auto", "cuda") and "CUDAExecutionProvider" in have:
-        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    graph, _ = session_graph(info, device, int8)
     so = ort.SessionOptions()
     so.log_severity_level = 3
     so.intra_op_num_threads = threads or os.cpu_count() or 1
@@ -309,7 +343,7 @@ def create_session(info: ModelInfo, device: str = "auto", threads: int | None = 
     # the numba fusion and numpy refinement that run between calls (docs/decisions.md, "Code
     # comments' figures")
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    sess = ort.InferenceSession(str(info.path), so, providers=providers)
+    sess = ort.InferenceSession(str(graph), so, providers=providers)
     if device == "cuda" and "CUDAExecutionProvider" not in sess.get_providers():
         warnings.warn(f"CUDA was asked for but {info.path.name} runs on the CPU "
                       f"(onnxruntime providers: {', '.join(have)}); install onnxruntime-gpu instead of onnxruntime",

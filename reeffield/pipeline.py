@@ -51,7 +51,7 @@ from .io.report import ortho_panels, report_html, write_png
 from .io.taglab import project_text, taglab_dictionary, taglab_project
 from .io.trajectory import format_tum
 from .io.viewer import cloud_sample, viewer_html, viewer_payload
-from .models import create_session, resolve
+from .models import create_session, resolve, session_graph
 from .mosaic import (MosaicBuilder, MosaicGrid, dem_block, filled_heights, footprint_tiles, ground_sample_distance,
                      mosaic_grid, occupied_mask)
 from .record import (FramesRecord, LevellingRecord, MemoryRecord, ModelRecord, OrthoRecord, RunRecord, ScaleRecord,
@@ -233,7 +233,7 @@ def inputs_for(cfg: MapConfig, dive: Dive) -> Inputs:
     seg_info = resolve(cfg.segment.model, "segment")
     session_threads = network_threads(cfg.threads)
     dp_sess = create_session(dp_info, cfg.device, session_threads)
-    seg_sess = create_session(seg_info, cfg.device, session_threads)
+    seg_sess = create_session(seg_info, cfg.device, session_threads, int8=cfg.segment.int8)
     depth_adapter = FrameAdapter(camera, dp_info.input_size)
     segmenter, seg_adapter = map_segmenter(seg_info, seg_sess, camera, cfg.segment)
     estimator = DepthPoseEstimator(dp_info, dp_sess, cfg.depth.stride, K=depth_adapter.camera.K,
@@ -715,8 +715,8 @@ def run_record(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, or
                           dive.stats.get("decoder"), dive.stats.get("decoded"), dive.stats.get("passed")),
         config=cfg.to_dict(), camera=inp.camera.to_dict(), model_camera=inp.depth_adapter.camera.to_dict(),
         models={kind: ModelRecord(str(info.path), info.sha256, info.trained_on, info.domain,
-                                  info.metadata.get("reeffield.license"))
-                for kind, info in (("depthpose", inp.dp_info), ("segment", inp.seg_info))},
+                                  info.metadata.get("reeffield.license"), session_graph(info, cfg.device, int8)[1])
+                for kind, info, int8 in (("depthpose", inp.dp_info, False), ("segment", inp.seg_info, cfg.segment.int8))},
         units=placed.units, voxel=tracked.volume.voxel * placed.scale, frame_step=inp.step,
         levelling=LevellingRecord(placed.level.source, placed.level.spread_deg, placed.R.tolist(), placed.elevation),
         scale=ScaleRecord(placed.scale, placed.scale_source),
@@ -746,7 +746,8 @@ def report_facts(cfg: MapConfig, inp: Inputs, tracked: Tracked, placed: Placed, 
             "scale": f"{placed.scale:.4g} ({placed.scale_source or 'none'})", "ortho cell": f"{ortho.cell:.3g} {units}",
             "holes (cells)": int(ortho.holes.sum()),
             "wall time": f"{record.wall_s:.1f} s ({record.realtime_factor:.2f}x real time)",
-            "segmentation model": f"{inp.seg_info.name} ({inp.seg_info.domain} footage): {inp.seg_info.trained_on}",
+            "segmentation model": f"{inp.seg_info.name} ({inp.seg_info.domain} footage; "
+                                  f"{record.models['segment'].precision}): {inp.seg_info.trained_on}",
             "depth-pose model": f"{inp.dp_info.name} ({inp.dp_info.domain} footage): {inp.dp_info.trained_on}",
             "reeffield": __version__}
 

@@ -320,7 +320,7 @@ def predict_points(points: list[PointLabel], model: str, segment_cfg, camera_spe
                          "name a Coralscapes class or one of " + ", ".join(COARSE + (UNSURE,))
                          + ", or give --mapping label,target rows")
     info = resolve(model, "segment")
-    sess = create_session(info, device)
+    sess = create_session(info, device, int8=segment_cfg.int8)
     names = [c.name for c in info.classes]
     by_source: dict = {}
     skipped = 0
@@ -413,7 +413,8 @@ def report_lines(summary: dict) -> list[str]:
     def pct(v):
         return "  n/a" if v != v else f"{100 * v:5.1f}%"
 
-    lines = [f"points: {summary['points']} scored, {summary['skipped']} skipped (unsure, or outside the rectified view)",
+    lines = [f"model: {summary['model']} ({summary.get('precision', 'fp32')})"] if "model" in summary else []
+    lines += [f"points: {summary['points']} scored, {summary['skipped']} skipped (unsure, or outside the rectified view)",
              f"sand vs hard benthos: {pct(sh['accuracy'])} of {sh['points']} points (always answering 'hard': "
              f"{pct(sh['always_hard'])}); sand recall {pct(sh['sand_recall'])} of {sh['sand_points']}, "
              f"sand precision {pct(sh['sand_precision'])}, hard recall {pct(sh['hard_recall'])}",

@@ -35,13 +35,15 @@ class VideoRecord:
 
 @dataclass(frozen=True)
 class ModelRecord:
-    """One network: its file, sha256, what it was trained on, ``domain`` (synthetic/real) and licence."""
+    """One network: its file, sha256, what it was trained on, ``domain`` (synthetic/real), licence,
+    and ``precision``: ``"int8"`` where the CPU ran the model's int8 copy, else ``"fp32"``."""
 
     path: str
     sha256: str
     trained_on: str
     domain: str
     license: str | None
+    precision: str = "fp32"
 
 
 @dataclass(frozen=True)

@@ -682,7 +682,10 @@ def test_the_shipped_segmentation_chain_is_t21_from_the_synthetic_fine_tune():
     assert "runs/seg_t14/cand.onnx" in exported and "runs/seg_t15/cand.onnx" in exported
     assert chain.index(next(c for c in chain if c.endswith("runs/seg_t15/cand.onnx"))) < chain.index(
         next(c for c in chain if "demo_t17.npz" in c))
-    assert str(students[-1].out) in defaults.EXPORT_SEGMENT and "--int8" not in defaults.EXPORT_SEGMENT
+    assert str(students[-1].out) in defaults.EXPORT_SEGMENT
+    # the int8 copy is calibrated on real frames the chain labelled, not on a report frame's neighbours
+    assert "--int8 --calib-real runs/pseudo/demo_t17.npz" in defaults.EXPORT_SEGMENT
+    assert any("--out runs/pseudo/demo_t17.npz" in c for c in chain)
     assert '("segment", "seg_t21")' in defaults._SAVE_TORCH
     # no tried command labels with the installed net: it is not the teacher it was
     assert not any("export.pseudo_label --model segment " in c for cmds in defaults.TRIED.values() for c in cmds)
