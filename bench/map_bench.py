@@ -64,6 +64,7 @@ def realtime(args) -> None:
             stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs[m]]) for s in STAGES}
             # a file is named by its path (many candidates are runs/NAME/cand.onnx), an installed model by its name
             label = m if m.endswith(".onnx") else Path(m).stem
+            label += f" ({runs[m][0]['models']['segment'].get('precision', 'fp32')})"  # the graph the CPU ran
             rows.append((preset if len(models) == 1 else f"{preset}, {label}", window, median(walls), stage,
                          runs[m][0]))
     lines = ["| preset | depth fps | wall s (command) | real-time factor | " + " | ".join(STAGES) + " |",

@@ -34,7 +34,7 @@ SECTIONS = {
 # adapt_curve (python -m bench.adapt_curve); real_points_selftrain, real_points_shipped, real_points_t15, map_models and
 # cover_t14(_before), cover_t18, cover_t21 (side by sides with nets in runs/ or on the dives one machine had; the command in each file)
 ORDER = ["synth", "tsdf", "models", "map", "map_models", "resolution", "scale", "colmap",
-         "cover", "cover_t21", "cover_t18", "cover_t14", "cover_t14_before", "accuracy",
+         "cover", "cover_int8", "cover_t21", "cover_t18", "cover_t14", "cover_t14_before", "accuracy",
          "real_points", "real_points_shipped", "real_points_t15", "real_points_selftrain", "adapt_curve",
          "peer_models", "peer_maps", "fuzz", "mosaic", "quickstart", "batch", "resume"]
 
