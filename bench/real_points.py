@@ -16,7 +16,7 @@ from pathlib import Path
 
 from reeffield import points as P
 from reeffield.config import preset
-from reeffield.models import resolve
+from reeffield.models import resolve, session_graph
 
 from .common import write_section
 
@@ -39,14 +39,16 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if not (REEF / "demo_points.csv").exists():
         raise SystemExit(f"{REEF} is not here: this bench needs the real clip and its points")
-    lines = ["| model | sha256 | frames | points | sand vs hard | always 'hard' | sand recall | sand precision | "
-             "hard recall | live vs other hard (rough) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| model | sha256 | graph | frames | points | sand vs hard | always 'hard' | sand recall | sand precision | "
+             "hard recall | live vs other hard (rough) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for model in args.models:
-        sha = resolve(model, "segment").sha256[:12]
+        info = resolve(model, "segment")
+        sha = info.sha256[:12]
+        graph = session_graph(info, "cpu", preset("balanced").segment.int8)[1]  # what a CPU map runs
         for split, frames in SPLIT.items():
             s = score_model(model, frames)
             sh, lh = s["sand_vs_hard"], s["live_vs_other_hard"]
-            lines.append(f"| {model} | {sha} | {split} | {sh['points']} | **{100 * sh['accuracy']:.1f}%** | "
+            lines.append(f"| {model} | {sha} | {graph} | {split} | {sh['points']} | **{100 * sh['accuracy']:.1f}%** | "
                          f"{100 * sh['always_hard']:.1f}% | {100 * sh['sand_recall']:.1f}% | "
                          f"{100 * sh['sand_precision']:.1f}% | {100 * sh['hard_recall']:.1f}% | "
                          f"{100 * lh['accuracy']:.1f}% |")

@@ -248,7 +248,7 @@ def map_(
     seg_zoom: Annotated[Optional[float], typer.Option(rich_help_panel="Models", help="Segment in tiles of 1/Z of the frame (1: one tile; overrides the preset's patches).")] = None,
     device: Annotated[str, typer.Option(rich_help_panel="Performance", help="auto, cpu or cuda.")] = "auto",
     threads: Annotated[Optional[int], typer.Option(rich_help_panel="Performance", help="CPU threads for the networks (default: all cores); depth-pose and segmentation run side by side on half each.")] = None,
-    fp32: Annotated[bool, typer.Option("--fp32", rich_help_panel="Performance", help="Run the segmentation net's float graph on the CPU too (default: its int8 copy where the model ships one, faster for the same answers within a tenth of a point).")] = False,
+    fp32: Annotated[bool, typer.Option("--fp32", rich_help_panel="Performance", help="Run the segmentation net's float graph on the CPU too (default: its int8 copy where the model ships one: faster, nearly the same answers).")] = False,
     mosaic: Annotated[Optional[bool], typer.Option("--mosaic/--no-mosaic", rich_help_panel="Outputs", help="Also write the orthomosaic at the video's resolution (reef.mosaic.tif, for TagLab; a second pass over the video).")] = None,
     mosaic_px: Annotated[Optional[float], typer.Option(rich_help_panel="Outputs", help="Mosaic pixel size in the map's units (default: the video's ground sample distance).")] = None,
     view_points: Annotated[Optional[int], typer.Option(rich_help_panel="Outputs", help=f"At most this many points in the report's 3D view (default {VIEW_POINTS}; fewer: a smaller report).")] = None,
@@ -500,7 +500,8 @@ def _eval_points(points, video, images, mapping, frames, model, preset_name, cam
         scored, skipped, names, kept = predict_points(labelled, model, seg_cfg, camera, video, read_mapping(mapping),
                                                       keep_frames=overlay is not None, progress=progress)
     summary = score(scored, names, skipped).summary()
-    summary.update(model=model, precision=_precision(model, int8), preset=preset_name, points_file=str(points), video=str(video) if video else None,
+    summary.update(model=model, precision=_precision(model, int8), preset=preset_name, points_file=str(points),
+                   video=str(video) if video else None,
                    frames=sorted({s.point.source for s in scored}, key=lambda v: (isinstance(v, str), v)))
     for line in report_lines(summary):
         typer.echo(line)

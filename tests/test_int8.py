@@ -107,3 +107,12 @@ def test_point_scores_use_the_graph_a_map_would(shipped, tmp_path):
         scored = P.predict_points(pts, "segment", replace(cfg, int8=int8), str(cam), video)[0]
         said[int8] = scored[0].predicted
     assert said[False] != said[True]
+
+
+def test_a_gpu_runs_the_float_graph(shipped, monkeypatch):
+    import reeffield.models as M
+
+    info = resolve("segment", "segment")
+    monkeypatch.setattr(M, "available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert session_graph(info, "auto", int8=True) == (info.path, "fp32")
+    assert session_graph(info, "cpu", int8=True)[1] == "int8"  # --device cpu on that machine: the copy
