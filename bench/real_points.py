@@ -24,11 +24,23 @@ REEF = Path(__file__).resolve().parents[2] / "shared/data/reef"
 SPLIT = {"report": (41, 103, 165, 227, 289), "choose": (10, 72, 134, 196, 258)}
 
 
-def score_model(model: str, frames) -> dict:
+def predict(model: str, frames) -> tuple[list, int, list[str]]:
+    """``model``'s answers at the labelled points of ``frames`` (points.predict_points, as the balanced
+    preset segments): scored points, points skipped, class names."""
     pts = [p for p in P.read_points(REEF / "demo_points.csv") if p.source in frames]
     scored, skipped, names, _ = P.predict_points(pts, model, preset("balanced").segment, "hero10-linear-housing",
                                                  REEF / "demo_input.mp4")
+    return scored, skipped, names
+
+
+def score_model(model: str, frames) -> dict:
+    scored, skipped, names = predict(model, frames)
     return P.score(scored, names, skipped).summary()
+
+
+def by_confidence(scored: list, names: list[str], levels=(2, 3)) -> dict:
+    """Summaries of only the points whose label confidence is at least c, for each c of ``levels``."""
+    return {c: P.score([s for s in scored if s.point.confidence >= c], names).summary() for c in levels}
 
 
 def main(argv=None) -> None:
@@ -41,13 +53,20 @@ def main(argv=None) -> None:
         raise SystemExit(f"{REEF} is not here: this bench needs the real clip and its points")
     lines = ["| model | sha256 | graph | frames | points | sand vs hard | always 'hard' | sand recall | sand precision | "
              "hard recall | live vs other hard (rough) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    sure = ["| model | label confidence | points | sand vs hard | sand points | sand recall | hard recall |",
+            "|---|---|---|---|---|---|---|"]
     for model in args.models:
         info = resolve(model, "segment")
         sha = info.sha256[:12]
         graph = session_graph(info, "cpu", preset("balanced").segment.int8)[1]  # what a CPU map runs
         for split, frames in SPLIT.items():
-            s = score_model(model, frames)
+            scored, skipped, names = predict(model, frames)
+            s = P.score(scored, names, skipped).summary()
             sh, lh = s["sand_vs_hard"], s["live_vs_other_hard"]
+            for c, cs in (by_confidence(scored, names) if split == "report" else {}).items():
+                ch = cs["sand_vs_hard"]
+                sure.append(f"| {model} | >= {c} | {ch['points']} | {100 * ch['accuracy']:.1f}% | {ch['sand_points']} | "
+                            f"{100 * ch['sand_recall']:.1f}% | {100 * ch['hard_recall']:.1f}% |")
             lines.append(f"| {model} | {sha} | {graph} | {split} | {sh['points']} | **{100 * sh['accuracy']:.1f}%** | "
                          f"{100 * sh['always_hard']:.1f}% | {100 * sh['sand_recall']:.1f}% | "
                          f"{100 * sh['sand_precision']:.1f}% | {100 * sh['hard_recall']:.1f}% | "
@@ -56,7 +75,9 @@ def main(argv=None) -> None:
             "`unsure` skipped; sand vs hard benthos is the firm number (live coral + other hard = hard; any other "
             "answer counts wrong), live coral vs other hard a rough one (its labels are often a guess). Segmented as "
             "the balanced preset maps (HERO10 lens rectified, whole-frame patch, flip-averaged). Goal (issue 34): "
-            ">= 90% sand vs hard and >= 85% sand recall on the report frames.\n\n" + "\n".join(lines))
+            ">= 90% sand vs hard and >= 85% sand recall on the report frames (all their points).\n\n" + "\n".join(lines)
+            + "\n\nThe report frames' points whose label the labeller was surer of (confidence 1-3, 3 = certain; "
+            "the goal is on all points, this says where the misses are):\n\n" + "\n".join(sure))
     title = "Segmentation on real footage (point labels)" + ("" if args.name == "real_points" else f": {args.name}")
     command = "python -m bench.real_points " + " ".join(args.models)
     write_section(args.name, title, command + ("" if args.name == "real_points" else f" --name {args.name}"), body)

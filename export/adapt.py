@@ -1,7 +1,7 @@
 """Site adaptation: fine-tune a segmentation net on a reef scientist's own point labels, on a laptop CPU.
 
     python -m export.adapt --points my_points.csv --video GX010042.MP4 --out site.onnx
-    reeffield map GX010043.MP4 --out reef.ply --segment-model site.onnx
+    reeffield models add site.onnx && reeffield map GX010043.MP4 --out reef.ply --segment-model site
 
 The points are the CSVs ``reeffield eval --points`` reads (video ``frame,x,y,label[,confidence]``
 or CoralNet's ``Name,Row,Column,Label`` with ``--images``). Their frames go through the map's own
@@ -18,11 +18,16 @@ points move the classes they name and little else.
 
 The ONNX written keeps the starting model's class table, patch and contract, and records in its
 metadata where it came from (the starting model's sha256, the points file, frames, point count).
+Beside it goes its int8 copy (``site.int8.onnx``, calibrated on the site's frames, kept when its
+labels agree with the float graph's on 98% of their pixels; ``--no-int8``: none), which `reeffield
+models add` installs with it, so that a CPU map of the installed name runs it as the shipped net's
+copy is run. Given by its path (``--segment-model site.onnx``) the float graph runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -186,6 +191,29 @@ def export(net: SegNet, base, out: Path, provenance: dict) -> float:
     return parity(wrapper, out, [x], "image")
 
 
+def int8_copy(fp32: Path, images: np.ndarray, min_agreement: float = 0.98) -> tuple[Path | None, float]:
+    """An int8 copy of the adapted graph beside it (``SITE.int8.onnx``, the file `reeffield models add`
+    installs with it so that a CPU map runs it), calibrated on the site's own frames (``images``
+    (F, h, w, 3) u1 at the net's input size); kept only if its labels agree with the float graph's on
+    at least ``min_agreement`` of those frames' pixels. Returns (the copy or None, the agreement)."""
+    import onnx
+    import onnxruntime as ort
+
+    from .onnx_export import quantize_int8
+
+    q = fp32.with_name(fp32.stem + ".int8.onnx")
+    batches = [np.ascontiguousarray(f[None]) for f in images]
+    quantize_int8(fp32, q, batches, "image")
+    set_metadata(q, {p.key: json.loads(p.value) for p in onnx.load(str(fp32)).metadata_props})
+    a, b = (ort.InferenceSession(str(f), providers=["CPUExecutionProvider"]) for f in (fp32, q))
+    agree = float(np.mean([np.mean(a.run(None, {"image": x})[0].argmax(1) == b.run(None, {"image": x})[0].argmax(1))
+                           for x in batches]))
+    if agree < min_agreement:
+        q.unlink()
+        return None, agree
+    return q, agree
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=Path, required=True)
@@ -204,6 +232,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True, help="the adapted model (.onnx)")
+    ap.add_argument("--no-int8", dest="int8", action="store_false",
+                    help="do not write the int8 copy (OUT.int8.onnx) that `reeffield models add` installs beside it")
     return ap
 
 
@@ -220,8 +250,9 @@ def select_points(points, frames: str | None, max_points: int, seed: int):
 def main(argv=None) -> None:
     args = parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.out.exists():
-        raise SystemExit(f"{args.out} exists; choose another --out")
+    for f in (args.out, args.out.with_name(args.out.stem + ".int8.onnx")):
+        if f.exists():
+            raise SystemExit(f"{f} exists; choose another --out")
     base = resolve(args.base, "segment")
     net, meta = load_net(args.init)
     names = [c.name for c in base.classes]
@@ -246,6 +277,12 @@ def main(argv=None) -> None:
     err = export(net, base, args.out, provenance)
     print(f"wrote {args.out} in {time.time() - t0:.0f} s; parity onnxruntime vs torch {err:.1e}; use it with "
           f"reeffield map VIDEO --segment-model {args.out}")
+    if args.int8:
+        q, agree = int8_copy(args.out, images)
+        print(f"wrote {q} (labels agree with the float graph's on {100 * agree:.1f}% of the site's pixels); "
+              f"`reeffield models add {args.out}` installs both, and a CPU map of --segment-model "
+              f"{args.out.stem} runs the copy" if q else
+              f"int8 copy dropped: it agrees with the float graph on only {100 * agree:.1f}% of the site's pixels")
     ckpt = args.out.with_suffix(".pt")
     torch.save({"model": net.state_dict(), "meta": {**meta, "adapted_from": provenance}, "step": args.steps},
                ckpt)

@@ -290,6 +290,20 @@ def available_providers() -> list[str]:
     return list(ort.get_available_providers())
 
 
+def _int8_sibling(source: Path, meta: dict) -> Path | None:
+    """``STEM.int8.onnx`` beside ``source`` when there is one; refused unless it is the same model
+    quantised: the same contract and metadata (a stale copy of another model must not be run)."""
+    q = source.with_name(source.stem + ".int8.onnx")
+    if source.name.endswith(".int8.onnx") or not q.is_file():
+        return None
+    q_meta, q_in, q_out = _graph_io(q)
+    check_contract(q, q_meta, q_in, q_out, meta["reeffield.kind"])
+    if q_meta != meta:
+        raise ModelError(f"{q.name} beside {source.name} is not its int8 copy (their metadata differ)",
+                         f"remove {q.name}, or write both again with python -m export.adapt")
+    return q
+
+
 def int8_copy(info: ModelInfo) -> Path | None:
     """The statically quantised copy of a shipped model that its manifest entry keeps
     (``export.onnx_export --int8``: ``int8.kept``, ``int8.file``, ``int8.sha256``), checked like the
@@ -355,7 +369,9 @@ def add_model(source: Path, name: str | None = None, force: bool = False, folder
     """Install an ONNX model that honours the contract into the user's model folder: the file
     copied beside its manifest entry (sha256, bytes, kind, the contract's metadata with its licence
     and class table, where it came from). Returns the entry. Refuses a name already taken (by a
-    shipped model always, by an added one without ``force``)."""
+    shipped model always, by an added one without ``force``). An int8 copy beside the source
+    (``STEM.int8.onnx``, as ``python -m export.adapt`` writes one) is installed with it, named with
+    its sha256 in the entry, once it honours the same contract with the same metadata."""
     import shutil
 
     source = Path(source)
@@ -375,9 +391,14 @@ def add_model(source: Path, name: str | None = None, force: bool = False, folder
         raise ModelError(f"a model named '{name}' is already added ({folder})", "pass --force to replace it, or --name")
     from .io.atomic import atomic_path, write_text_atomic
 
+    copy = _int8_sibling(source, meta)
     try:
         folder.mkdir(parents=True, exist_ok=True)
         target = folder / f"{name}.onnx"
+        if copy is not None:
+            with atomic_path(folder / f"{name}.int8.onnx") as tmp:
+                shutil.copyfile(copy, tmp)
+                int8 = {"kept": True, "file": f"{name}.int8.onnx", "sha256": sha256(tmp), "added_from": str(copy.resolve())}
         with atomic_path(target) as tmp:  # renamed onto target only once copied whole
             shutil.copyfile(source, tmp)
             entry = {"file": target.name, "sha256": sha256(tmp), "bytes": tmp.stat().st_size, "kind": kind,
@@ -386,6 +407,8 @@ def add_model(source: Path, name: str | None = None, force: bool = False, folder
                      "added_from": str(source.resolve())}
             if kind == "segment":
                 entry["classes"] = meta["reeffield.classes"]
+            if copy is not None:
+                entry["int8"] = int8
         manifest["models"][name] = entry
         write_text_atomic(folder / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     except OSError as e:

@@ -54,7 +54,7 @@ def base(tmp_path):
     return onnx, ckpt
 
 
-def test_adapting_on_points_learns_them_and_keeps_the_contract(tmp_path, base):
+def test_adapting_on_points_learns_them_and_keeps_the_contract(tmp_path, base, monkeypatch):
     onnx, ckpt = base
     video = _two_tone_clip(tmp_path / "site.mp4")
     cam = pinhole_json(tmp_path / "cam.json")
@@ -81,6 +81,18 @@ def test_adapting_on_points_learns_them_and_keeps_the_contract(tmp_path, base):
     prov = info.metadata["reeffield.adapted_from"]
     assert prov["points"] == len(rows) and prov["frames"] == [2, 5, 8] and prov["base_sha256"] == resolve(str(onnx)).sha256
     assert info.domain == "synthetic+real" and "point labels" in info.trained_on
+    # its int8 copy: written beside it, installed with it, run by a CPU map of the installed name
+    from reeffield.models import add_model, session_graph
+
+    q = tmp_path / "adapted.int8.onnx"
+    assert q.exists() and resolve(str(q), "segment").metadata == info.metadata
+    monkeypatch.setenv("REEFFIELD_USER_MODELS", str(tmp_path / "user"))
+    entry = add_model(out, "site")
+    assert entry["int8"]["kept"] and entry["int8"]["file"] == "site.int8.onnx"
+    graph, precision = session_graph(resolve("site", "segment"), "cpu", int8=True)
+    assert precision == "int8" and graph == tmp_path / "user" / "site.int8.onnx"
+    said = P.score(P.predict_points(points, "site", cfg, str(cam), video)[0], ["sand", "unknown hard substrate"])
+    assert said.sand_vs_hard()["accuracy"] > 0.9
     with pytest.raises(SystemExit, match="exists"):
         A.main(["--points", str(pts), "--video", str(video), "--base", str(onnx), "--init", str(ckpt), "--out", str(out)])
 

@@ -116,3 +116,20 @@ def test_a_gpu_runs_the_float_graph(shipped, monkeypatch):
     monkeypatch.setattr(M, "available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
     assert session_graph(info, "auto", int8=True) == (info.path, "fp32")
     assert session_graph(info, "cpu", int8=True)[1] == "int8"  # --device cpu on that machine: the copy
+
+
+def test_models_add_installs_an_int8_copy_only_of_the_same_model(shipped, tmp_path):
+    from reeffield.models import add_model
+
+    src = shutil.copy(shipped / "segment.onnx", tmp_path / "site.onnx")
+    assert "int8" not in add_model(src, "plain")  # nothing beside it: nothing more installed
+    shutil.copy(shipped / "segment.int8.onnx", tmp_path / "site.int8.onnx")
+    entry = add_model(src, "site")
+    assert entry["int8"]["sha256"] == sha256(tmp_path / "site.int8.onnx")
+    assert session_graph(resolve("site", "segment"), "cpu", int8=True)[1] == "int8"
+    # a copy of another model (other metadata) beside it is refused, and nothing is installed
+    segment_graph(tmp_path / "other.onnx", class_ids=(5, 6), metadata={"reeffield.trained_on": "another site"})
+    shutil.copy(shipped / "segment.int8.onnx", tmp_path / "other.int8.onnx")
+    with pytest.raises(ModelError, match="is not its int8 copy"):
+        add_model(tmp_path / "other.onnx", "other")
+    assert not (tmp_path / "user" / "other.onnx").exists() and not (tmp_path / "user" / "other.int8.onnx").exists()
