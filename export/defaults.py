@@ -195,6 +195,10 @@ SEGMENT_T19_TRIED = SEGMENT_T18_TRIED.replace("runs/seg_t18", "runs/seg_t19").re
 # T21 (twenty-first session): T18 trained on for as many steps again, from its own weights, on its own labels
 SEGMENT_T21_TRIED = (SEGMENT_T18_TRIED.replace("--init runs/seg_w1/init.pt", "--init runs/seg_t18/best.pt")
                      .replace("--out runs/seg_t18", "--out runs/seg_t21") + " --seed 1")
+# T22 (twenty-second session): T21 from its own weights, held twice as firmly at half the learning rate
+SEGMENT_T22_TRIED = (SEGMENT_T21_TRIED.replace("--init runs/seg_t18/best.pt", "--init runs/seg_t21/best.pt")
+                     .replace("--out runs/seg_t21", "--out runs/seg_t22").replace("--lr 2e-4", "--lr 1e-4")
+                     .replace("--distil-weight 2", "--distil-weight 4").replace("--seed 1", "--seed 2"))
 _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER_TRIED]
 _T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14")]
 _T15_CHAIN = [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15")]
@@ -227,7 +231,8 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "selftrain-t17": [*_T15_CHAIN, PSEUDO_T17_TRIED, SEGMENT_T17_TRIED, _cand("seg_t17")],
          "selftrain-t18": _T18_CHAIN,
          "selftrain-t19": [*_T18_CHAIN, PSEUDO_T19_TRIED, SEGMENT_T19_TRIED, _cand("seg_t19")],
-         "selftrain-t21": [*_T18_CHAIN, SEGMENT_T21_TRIED, _cand("seg_t21")]}
+         "selftrain-t21": [*_T18_CHAIN, SEGMENT_T21_TRIED, _cand("seg_t21")],
+         "selftrain-t22": [*_T18_CHAIN, SEGMENT_T21_TRIED, SEGMENT_T22_TRIED, _cand("seg_t22")]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

@@ -287,7 +287,7 @@ def map_(
         console.print(f"wrote {result.paths['ply']} ({r.points:,} points, {r.units}), "
                       f"{r.frames.with_pose} poses, {r.realtime_factor:.2f}x real time", highlight=False)
         for kind, m in r.models.items():
-            console.print(f"{kind} model: {Path(m.path).stem} ({m.domain} footage) — {_clip(m.trained_on, 110)}",
+            console.print(f"{kind} model: {Path(m.path).stem} ({m.domain} footage, {m.precision}) — {_clip(m.trained_on, 110)}",
                           highlight=False)
         _print_cover(r)
         for w in r.warnings:

@@ -92,6 +92,7 @@ def test_map_records_which_graph_ran(shipped, tmp_path):
         assert record["models"]["segment"]["precision"] == precision
         assert record["models"]["depthpose"]["precision"] == "fp32"
         assert record["config"]["segment"]["int8"] is (precision == "int8")
+        assert f"footage, {precision})" in " ".join(r.output.split())  # the terminal summary says it too
         cover[precision] = out.with_name("reef.cover.csv").read_text()
     assert cover["int8"] != cover["fp32"]  # the copy's answers, not the float graph's
 
