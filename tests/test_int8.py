@@ -134,3 +134,15 @@ def test_models_add_installs_an_int8_copy_only_of_the_same_model(shipped, tmp_pa
     with pytest.raises(ModelError, match="is not its int8 copy"):
         add_model(tmp_path / "other.onnx", "other")
     assert not (tmp_path / "user" / "other.onnx").exists() and not (tmp_path / "user" / "other.int8.onnx").exists()
+
+
+def test_a_changed_copy_stops_a_map_with_one_error_line(shipped, tmp_path):
+    video, cam = write_clip(tmp_path / "clip.mp4", frames=45), pinhole_json(tmp_path / "cam.json")
+    segment_graph(shipped / "segment.int8.onnx", class_ids=(5, 6), label_map=np.zeros((24, 32), np.int64))
+    r = runner.invoke(app, ["map", str(video), "--out", str(tmp_path / "m" / "reef.ply"), "--camera", str(cam)])
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(errors) == 1 and "Traceback" not in r.output, r.output
+    assert "segment.int8.onnx fails its sha256 check" in r.output and "--fp32" in r.output
+    assert not (tmp_path / "m").exists() or not any((tmp_path / "m").iterdir())
+    r = runner.invoke(app, ["map", str(video), "--out", str(tmp_path / "m" / "reef.ply"), "--camera", str(cam), "--fp32"])
+    assert r.exit_code == 0, r.output
