@@ -103,8 +103,9 @@ class SegmentConfig:
     # (docs/decisions.md), at twice the network time
     flip: bool = True
     # on the CPU, run the model's int8 copy where its manifest keeps one (export.onnx_export
-    # --int8): the segmentation worker, a third of a map's CPU on two cores, does less work for
-    # the same answers within the rule's tolerance (docs/decisions.md, "Twenty-second session")
+    # --int8): the segmentation worker, which shares the cores with the decoder and the depth
+    # stage, does less work for the same answers within the rule's tolerance (docs/decisions.md,
+    # "Twenty-second session")
     int8: bool = True
 
     def __post_init__(self):

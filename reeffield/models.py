@@ -308,7 +308,7 @@ def int8_copy(info: ModelInfo) -> Path | None:
     """The statically quantised copy of a shipped model that its manifest entry keeps
     (``export.onnx_export --int8``: ``int8.kept``, ``int8.file``, ``int8.sha256``), checked like the
     model itself; None when the entry keeps none (a model given by a path outside a models folder,
-    an added model, or a kind whose copy was not faster)."""
+    one added without a copy beside it, or a kind whose copy was not faster)."""
     q = (info.manifest or {}).get("int8") or {}
     if not q.get("kept") or not q.get("file"):
         return None
@@ -316,8 +316,8 @@ def int8_copy(info: ModelInfo) -> Path | None:
     if not path.exists():
         raise ModelError(f"model file {path} is missing", "reinstall reeffield, or run with --fp32")
     if sha256(path) != q.get("sha256"):
-        raise ModelError(f"{path.name} fails its sha256 check (the file differs from the one shipped)",
-                         "reinstall reeffield, or run with --fp32")
+        raise ModelError(f"{path.name} fails its sha256 check (the file differs from the one installed)",
+                         "reinstall reeffield (or add the model again), or run with --fp32")
     return path
 
 
