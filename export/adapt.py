@@ -27,7 +27,6 @@ copy is run. Given by its path (``--segment-model site.onnx``) the float graph r
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -191,12 +190,11 @@ def export(net: SegNet, base, out: Path, provenance: dict) -> float:
     return parity(wrapper, out, [x], "image")
 
 
-def int8_copy(fp32: Path, images: np.ndarray, min_agreement: float = 0.98) -> tuple[Path | None, float]:
+def write_int8_copy(fp32: Path, images: np.ndarray, min_agreement: float = 0.98) -> tuple[Path | None, float]:
     """An int8 copy of the adapted graph beside it (``SITE.int8.onnx``, the file `reeffield models add`
     installs with it so that a CPU map runs it), calibrated on the site's own frames (``images``
     (F, h, w, 3) u1 at the net's input size); kept only if its labels agree with the float graph's on
     at least ``min_agreement`` of those frames' pixels. Returns (the copy or None, the agreement)."""
-    import onnx
     import onnxruntime as ort
 
     from .onnx_export import quantize_int8
@@ -204,7 +202,7 @@ def int8_copy(fp32: Path, images: np.ndarray, min_agreement: float = 0.98) -> tu
     q = fp32.with_name(fp32.stem + ".int8.onnx")
     batches = [np.ascontiguousarray(f[None]) for f in images]
     quantize_int8(fp32, q, batches, "image")
-    set_metadata(q, {p.key: json.loads(p.value) for p in onnx.load(str(fp32)).metadata_props})
+    set_metadata(q, resolve(str(fp32), "segment").metadata)  # the same contract: models add checks it
     a, b = (ort.InferenceSession(str(f), providers=["CPUExecutionProvider"]) for f in (fp32, q))
     agree = float(np.mean([np.mean(a.run(None, {"image": x})[0].argmax(1) == b.run(None, {"image": x})[0].argmax(1))
                            for x in batches]))
@@ -278,7 +276,7 @@ def main(argv=None) -> None:
     print(f"wrote {args.out} in {time.time() - t0:.0f} s; parity onnxruntime vs torch {err:.1e}; use it with "
           f"reeffield map VIDEO --segment-model {args.out}")
     if args.int8:
-        q, agree = int8_copy(args.out, images)
+        q, agree = write_int8_copy(args.out, images)
         print(f"wrote {q} (labels agree with the float graph's on {100 * agree:.1f}% of the site's pixels); "
               f"`reeffield models add {args.out}` installs both, and a CPU map of --segment-model "
               f"{args.out.stem} runs the copy" if q else

@@ -104,3 +104,14 @@ def test_a_coarse_label_allows_every_class_of_its_group():
     coords, masks = A.target_masks([[(1.0, 1.0, pt), (2.0, 2.0, P.PointLabel(0, 2, 2, "branching alive"))]], targets, names)
     assert masks[0].tolist() == [[False, True, False, False], [False, False, True, False]]
     assert json.dumps(coords[0].tolist()) == "[[1.0, 1.0], [2.0, 2.0]]"
+
+
+def test_an_int8_copy_that_disagrees_is_not_kept(tmp_path, base):
+    onnx, _ = base
+    images = np.random.default_rng(0).integers(0, 255, (3, 64, 96, 3), dtype=np.uint8)
+    kept, agree = A.write_int8_copy(onnx, images, min_agreement=0.0)
+    assert kept == tmp_path / "base.int8.onnx" and kept.exists() and 0.0 < agree <= 1.0
+    assert resolve(str(kept), "segment").metadata == resolve(str(onnx), "segment").metadata
+    kept.unlink()
+    dropped, same = A.write_int8_copy(onnx, images, min_agreement=1.01)  # no copy can agree that well
+    assert dropped is None and same == agree and not (tmp_path / "base.int8.onnx").exists()

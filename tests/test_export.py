@@ -725,3 +725,16 @@ def test_the_recorded_transfer_commands_still_parse():
         assert len(args.dives) == 8 and args.steps == 1200 and args.samples == 3000 and args.real
     assert "--pseudo-rounds 2" in defaults.SEGMENT_TRANSFER_T2_TRIED
     assert "pseudo" not in defaults.SEGMENT_TRANSFER_T1_TRIED
+
+
+def test_calibration_images_take_even_frames_of_each_source_at_the_net_size(tmp_path):
+    from types import SimpleNamespace
+
+    from export.onnx_export import calibration_images
+
+    synth = SimpleNamespace(frames=np.stack([np.full((64, 96, 3), i, np.uint8) for i in range(10)]))
+    real = tmp_path / "real.npz"
+    np.savez(real, frames=np.stack([np.full((72, 128, 3), 100 + i, np.uint8) for i in range(5)]))
+    out = calibration_images([synth], [real], (96, 64), 3)
+    assert [x.shape for x in out] == [(1, 64, 96, 3)] * 6 and all(x.flags["C_CONTIGUOUS"] for x in out)
+    assert [int(x[0, 0, 0, 0]) for x in out] == [0, 4, 9, 100, 102, 104]  # first, middle, last of each

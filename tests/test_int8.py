@@ -146,3 +146,18 @@ def test_a_changed_copy_stops_a_map_with_one_error_line(shipped, tmp_path):
     assert not (tmp_path / "m").exists() or not any((tmp_path / "m").iterdir())
     r = runner.invoke(app, ["map", str(video), "--out", str(tmp_path / "m" / "reef.ply"), "--camera", str(cam), "--fp32"])
     assert r.exit_code == 0, r.output
+
+
+def test_eval_points_judges_the_graph_a_map_runs_unless_fp32(shipped, tmp_path):
+    video, cam = write_clip(tmp_path / "clip.mp4", frames=5), pinhole_json(tmp_path / "cam.json")
+    pts = tmp_path / "pts.csv"
+    pts.write_text("frame,x,y,label\n2,40,30,sand\n2,60,20,sand\n")
+    said = {}
+    for flag in ([], ["--fp32"]):
+        out = tmp_path / f"eval{len(flag)}.json"
+        r = runner.invoke(app, ["eval", "--points", str(pts), str(video), "--camera", str(cam), "--json", str(out), *flag])
+        assert r.exit_code == 0, r.output
+        said[bool(flag)] = json.loads(out.read_text())["points"]
+    assert said[False]["precision"] == "int8" and said[True]["precision"] == "fp32"
+    # the float graph reads sand (channel 0) everywhere, the copy class 6: the copy's answers were scored
+    assert said[True]["sand_vs_hard"]["sand_recall"] == 1.0 and said[False]["sand_vs_hard"]["sand_recall"] == 0.0

@@ -177,3 +177,16 @@ def test_bad_frames_and_a_missing_video_are_one_clear_error(lens_dive, tmp_path)
         video = [] if not args else [str(lens_dive / "dive.mp4")]
         r = runner.invoke(app, ["eval", "--points", str(pts), *video, *args])
         assert r.exit_code == 1 and says in r.output and "Traceback" not in r.output, r.output
+
+
+def test_the_bench_splits_scores_by_label_confidence():
+    from bench.real_points import by_confidence
+
+    def point(label, conf, said):
+        return P.ScoredPoint(P.PointLabel(0, 1, 1, label, conf), P.resolve_label(label, {}), said, P.coarse_of_class(said))
+
+    scored = [point("sand", 1, "rubble"), point("sand", 2, "sand"), point("sand", 3, "sand"),
+              point("hard_other", 2, "rubble"), point("hard_other", 3, "sand")]
+    got = by_confidence(scored, ["sand", "rubble"])
+    assert got[2]["sand_vs_hard"]["points"] == 4 and got[2]["sand_vs_hard"]["sand_recall"] == 1.0
+    assert got[3]["sand_vs_hard"]["points"] == 2 and got[3]["sand_vs_hard"]["accuracy"] == 0.5
