@@ -8,8 +8,7 @@ world's rarer classes) without another training run.
     python -m export.interpolate runs/seg_w1/init.pt runs/seg_t21/best.pt --alpha 0.8 --out runs/seg_wise80/best.pt
     python -m export.onnx_export segment runs/seg_wise80/best.pt --out runs/seg_wise80/cand.onnx
 
-The checkpoint written keeps ``end``'s metadata (classes, size, backbone, what it was trained on, which
-now includes both ends' data) and adds ``interpolated`` (both paths and sha256s, alpha); integer buffers
+The checkpoint written keeps ``end``'s metadata (classes, size, backbone; ``trained_on`` both ends' data) and adds ``interpolated`` (both paths and sha256s, alpha); integer buffers
 (BatchNorm's batch counters) are ``end``'s.
 """
 
@@ -34,7 +33,8 @@ def interpolate_states(start: dict, end: dict, alpha: float) -> dict:
         a = start[name]
         if a.shape != b.shape:
             raise ValueError(f"{name}: {tuple(a.shape)} against {tuple(b.shape)}: not one architecture")
-        out[name] = a + alpha * (b - a) if b.is_floating_point() else b.clone()
+        # lerp is exact at both ends (alpha 0 gives start, 1 gives end, bit for bit)
+        out[name] = torch.lerp(a, b, alpha) if b.is_floating_point() else b.clone()
     return out
 
 
@@ -52,19 +52,21 @@ def interpolate(start: Path, end: Path, alpha: float) -> dict:
         if a["meta"].get(key) != b["meta"].get(key):
             raise ValueError(f"the checkpoints differ in {key}: {a['meta'].get(key)} against {b['meta'].get(key)}")
     meta = dict(b["meta"])
+    trained = list(b["meta"].get("trained_on", []))
+    meta["trained_on"] = trained + [t for t in a["meta"].get("trained_on", []) if t not in trained]
     meta["interpolated"] = {"start": str(start), "start_sha256": sha256(start), "end": str(end),
                             "end_sha256": sha256(end), "alpha": alpha}
     return {"model": interpolate_states(a["model"], b["model"], alpha), "step": int(b.get("step", 0)), "meta": meta}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("start", type=Path, help="the checkpoint alpha 0 gives (the net fine-tuned from)")
     ap.add_argument("end", type=Path, help="the checkpoint alpha 1 gives (the fine-tune)")
     ap.add_argument("--alpha", type=float, required=True, help="how far from start to end, 0-1")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--force", action="store_true", help="overwrite --out")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if not 0.0 <= args.alpha <= 1.0:
         raise SystemExit(f"error: --alpha {args.alpha} is outside 0-1; give how far from start to end")
     if args.out.exists() and not args.force:
