@@ -8,6 +8,14 @@ for each fold the net is adapted (``export.adapt``, decoder only) on N points dr
 the other eight frames' usable points, exported to ONNX, and scored by ``reeffield eval``'s path
 on the fold's two frames. Each held-out point is scored once per N, so the pooled numbers cover all
 ten frames; N = 0 is the starting model. Needs ../shared/data/reef and torch.
+
+    python -m bench.adapt_curve --split choose-report --draws 3 --out bench/results/adapt_curve_shipped.md
+
+``--split choose-report``: one fold, the real-points split every model choice uses (bench.real_points):
+adapted on points of the five choose frames only, scored on the five report frames. For a net
+self-trained on pseudo-labels of the choose frames' neighbourhoods (the shipped one) the pairs' folds
+are not held out for the starting model; this split is. N runs up to all the choose frames' usable
+points; ``--draws`` repeats each smaller N with other random points, pooled.
 """
 
 from __future__ import annotations
@@ -28,10 +36,17 @@ from reeffield.config import preset
 from reeffield.models import resolve
 
 from .common import machine
+from .real_points import SPLIT
 
 REEF = Path(__file__).resolve().parents[2] / "shared/data/reef"
 FRAMES = (10, 41, 72, 103, 134, 165, 196, 227, 258, 289)
 SIZES = (0, 25, 50, 100, 200)
+# None: every usable point of the training frames
+SPLITS = {"pairs": ([set(FRAMES[i:i + 2]) for i in range(0, len(FRAMES), 2)], SIZES,
+                    "five folds of two held-out frames of the real clip, each point scored once"),
+          "choose-report": ([set(SPLIT["report"])], (0, 25, 50, 100, None),
+                            "adapted on points of the choose frames " + ", ".join(map(str, SPLIT["choose"]))
+                            + ", scored on the report frames " + ", ".join(map(str, SPLIT["report"])))}
 
 
 def fold_points(usable, test: set[int], n: int, seed: int):
@@ -39,23 +54,27 @@ def fold_points(usable, test: set[int], n: int, seed: int):
     return A.select_points(train, None, n, seed) if n else []
 
 
-def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: int) -> dict:
+def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: int, split: str = "pairs",
+        draws: int = 1) -> dict:
     torch.set_num_threads(threads)
     base = resolve(base_name, "segment")
     names = [c.name for c in base.classes]
     usable = [p for p in P.read_points(REEF / "demo_points.csv")
               if (t := P.resolve_label(p.label, {})) is not None and t.coarse != P.UNSURE]
-    folds = [set(FRAMES[i:i + 2]) for i in range(0, len(FRAMES), 2)]
+    folds, sizes, _ = SPLITS[split]
     seg_cfg = preset("balanced").segment
     rows = []
-    for n in SIZES:
+    for n in sizes:
         scored, minutes, used = [], [], []
-        for k, test in enumerate(folds):
+        runs = [(k, test, d) for d in range(draws if n else 1) for k, test in enumerate(folds)]
+        if n is None:
+            runs = [(k, test, 0) for k, test in enumerate(folds)]
+        for k, test, d in runs:
             test_points = [p for p in usable if p.source in test]
             model = base_name
             with tempfile.TemporaryDirectory() as tmp:
-                if n:
-                    pts = fold_points(usable, test, n, seed + k)
+                if n != 0:
+                    pts = fold_points(usable, test, n or len(usable), seed + k + 100 * d)
                     targets = {p.label: P.resolve_label(p.label, {}) for p in pts}
                     net, _ = A.load_net(init)
                     t0 = time.perf_counter()
@@ -72,15 +91,16 @@ def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: i
                 scored += s
         summary = P.score(scored, names).summary()
         sh = summary["sand_vs_hard"]
-        rows.append({"points": n, "points_used_per_fold": used, "scored": summary["points"],
+        rows.append({"points": n if n is not None else "all", "points_used_per_fold": used, "scored": summary["points"],
                      "sand_vs_hard": sh["accuracy"], "sand_recall": sh["sand_recall"], "hard_recall": sh["hard_recall"],
                      "coarse": summary["coarse_accuracy"], "live_vs_other_hard": summary["live_vs_other_hard"]["accuracy"],
                      "minutes_median": float(np.median(minutes)) if minutes else 0.0})
         print(rows[-1], flush=True)
     result = {"date": datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": f"{machine()}, {threads} threads",
               "base": base_name, "base_sha256": base.sha256, "init": str(init), "steps": steps, "seed": seed,
-              "folds": [sorted(f) for f in folds], "rows": rows, "command": "python -m bench.adapt_curve "
-              f"--base {base_name} --init {init} --steps {steps}"}
+              "split": split, "draws": draws, "folds": [sorted(f) for f in folds], "rows": rows,
+              "command": "python -m bench.adapt_curve " f"--base {base_name} --init {init} --steps {steps}"
+              + (f" --split {split} --draws {draws} --out {out}" if split != "pairs" else "")}
     write(result, out)
     return result
 
@@ -91,14 +111,17 @@ def write(result: dict, out: Path) -> None:
     lines = ["## Site adaptation from point labels", "", f"_Measured {result['date']} on {result['machine']}._  ",
              f"_Command:_ `{result['command']}`", "",
              f"Model `{result['base']}` ({result['base_sha256'][:12]}), decoder adapted "
-             f"{result['steps']} steps; five folds of two held-out frames of the real clip, each point scored once.", "",
+             f"{result['steps']} steps; {SPLITS[result.get('split', 'pairs')][2]}"
+             + (f"; each smaller N drawn {result['draws']} times, pooled" if result.get("draws", 1) > 1 else "") + ".", "",
              "| training points | sand vs hard | sand recall | hard recall | coarse groups | live vs other hard (rough) "
              "| minutes (median) |", "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
-        lines.append(f"| {r['points'] or 'none (the starting model)'} | {100 * r['sand_vs_hard']:.1f}% | "
+        n = r["points"]
+        label = "none (the starting model)" if n == 0 else (f"all ({r['points_used_per_fold'][0]})" if n == "all" else n)
+        lines.append(f"| {label} | {100 * r['sand_vs_hard']:.1f}% | "
                      f"{100 * r['sand_recall']:.1f}% | {100 * r['hard_recall']:.1f}% | {100 * r['coarse']:.1f}% | "
                      f"{100 * r['live_vs_other_hard']:.1f}% | {r['minutes_median']:.2f} |")
-    lines += ["", f"Held-out points scored per row: {result['rows'][0]['scored']}. Training points actually used per "
+    lines += ["", f"Held-out points (per fold and draw): {result['rows'][0]['scored']}. Training points actually used per "
               "fold (those inside the rectified view) are in the JSON beside this file."]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
@@ -110,11 +133,13 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=A.DEFAULT_STEPS)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--split", choices=sorted(SPLITS), default="pairs")
+    ap.add_argument("--draws", type=int, default=1, help="random draws of each smaller N (pooled)")
     ap.add_argument("--out", type=Path, default=Path("bench/results/adapt_curve.md"))
     args = ap.parse_args(argv)
     if not (REEF / "demo_points.csv").exists():
         raise SystemExit(f"{REEF} is not here: the curve needs the real clip and its points")
-    run(args.base, args.init, args.steps, args.seed, args.out, args.threads)
+    run(args.base, args.init, args.steps, args.seed, args.out, args.threads, args.split, args.draws)
 
 
 if __name__ == "__main__":
