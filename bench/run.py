@@ -21,6 +21,7 @@ SECTIONS = {
     "scale": ["-m", "bench.map_bench", "--scale"],
     "colmap": ["-m", "bench.colmap_bench"],
     "cover": ["-m", "bench.cover_bench"],
+    "cover_check": ["-m", "bench.cover_bench", "--roles", "check", "--name", "cover_check"],
     "real_points": ["-m", "bench.real_points"],
     "peer_models": ["-m", "bench.peer_models"],
     "fuzz": ["-m", "bench.fuzz"],
@@ -31,11 +32,12 @@ SECTIONS = {
     "peer_maps": ["-m", "bench.peer_maps"],
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
-# adapt_curve (python -m bench.adapt_curve); real_points_selftrain, real_points_shipped, real_points_t15, map_models and
+# adapt_curve (python -m bench.adapt_curve) and adapt_curve_shipped (its --split choose-report); real_points_selftrain, real_points_shipped, real_points_t15, map_models and
 # cover_t14(_before), cover_t18, cover_t21 (side by sides with nets in runs/ or on the dives one machine had; the command in each file)
 ORDER = ["synth", "tsdf", "models", "map", "map_models", "resolution", "scale", "colmap",
-         "cover", "cover_int8", "cover_t21", "cover_t18", "cover_t14", "cover_t14_before", "accuracy",
+         "cover", "cover_check", "cover_int8", "cover_t21", "cover_t18", "cover_t14", "cover_t14_before", "accuracy",
          "real_points", "real_points_shipped", "real_points_t15", "real_points_selftrain", "adapt_curve",
+         "adapt_curve_shipped",
          "peer_models", "peer_maps", "fuzz", "mosaic", "quickstart", "batch", "resume"]
 
 
