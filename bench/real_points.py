@@ -38,11 +38,6 @@ def score_model(model: str, frames) -> dict:
     return P.score(scored, names, skipped).summary()
 
 
-def by_confidence(scored: list, names: list[str], levels=(2, 3)) -> dict:
-    """Summaries of only the points whose label confidence is at least c, for each c of ``levels``."""
-    return {c: P.score([s for s in scored if s.point.confidence >= c], names).summary() for c in levels}
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("models", nargs="*", default=["segment"])
@@ -63,7 +58,7 @@ def main(argv=None) -> None:
             scored, skipped, names = predict(model, frames)
             s = P.score(scored, names, skipped).summary()
             sh, lh = s["sand_vs_hard"], s["live_vs_other_hard"]
-            for c, cs in (by_confidence(scored, names) if split == "report" else {}).items():
+            for c, cs in (P.by_confidence(scored, names) if split == "report" else {}).items():
                 ch = cs["sand_vs_hard"]
                 sure.append(f"| {model} | >= {c} | {ch['points']} | {100 * ch['accuracy']:.1f}% | {ch['sand_points']} | "
                             f"{100 * ch['sand_recall']:.1f}% | {100 * ch['hard_recall']:.1f}% |")

@@ -480,7 +480,7 @@ def _eval_points(points, video, images, mapping, frames, model, preset_name, cam
     from .config import preset
     from .errors import InputError
     from .io.atomic import atomic_dir
-    from .points import overlay_png, predict_points, read_mapping, read_points, report_lines, score
+    from .points import by_confidence, overlay_png, predict_points, read_mapping, read_points, report_lines, score
 
     labelled = read_points(points, images)
     if frames:
@@ -500,6 +500,7 @@ def _eval_points(points, video, images, mapping, frames, model, preset_name, cam
         scored, skipped, names, kept = predict_points(labelled, model, seg_cfg, camera, video, read_mapping(mapping),
                                                       keep_frames=overlay is not None, progress=progress)
     summary = score(scored, names, skipped).summary()
+    summary["by_label_confidence"] = by_confidence(scored, names)
     summary.update(model=model, precision=_precision(model, int8), preset=preset_name, points_file=str(points),
                    video=str(video) if video else None,
                    frames=sorted({s.point.source for s in scored}, key=lambda v: (isinstance(v, str), v)))

@@ -232,6 +232,15 @@ def score(scored: list[ScoredPoint], class_names: list[str], skipped: int = 0) -
     return PointScores(coarse, fine, list(class_names), skipped)
 
 
+def by_confidence(scored: list[ScoredPoint], class_names: list[str], levels=(2, 3)) -> dict:
+    """{c: PointScores.summary() of only the points whose label confidence is at least c} for each c
+    of ``levels`` (a points file's 1-3, 3 = certain): how the net does on the labels the labeller was
+    surer of. Empty when no point carries a confidence (0: not given)."""
+    if not any(s.point.confidence for s in scored):
+        return {}
+    return {c: score([s for s in scored if s.point.confidence >= c], class_names).summary() for c in levels}
+
+
 def rectified_pixels(camera, target, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (x, y) of the source camera's frame -> pixels of the rectified pinhole ``target``
     (a FrameAdapter's camera at any size)."""
@@ -429,4 +438,8 @@ def report_lines(summary: dict) -> list[str]:
     if summary["fine_points"]:
         lines.append(f"classes (points labelled with a class name): {pct(summary['fine_accuracy'])} of "
                      f"{summary['fine_points']}")
+    for c, cs in summary.get("by_label_confidence", {}).items():
+        s = cs["sand_vs_hard"]
+        lines.append(f"labels of confidence >= {c}: sand vs hard {pct(s['accuracy'])} of {s['points']} points, "
+                     f"sand recall {pct(s['sand_recall'])} of {s['sand_points']}, hard recall {pct(s['hard_recall'])}")
     return lines

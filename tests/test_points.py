@@ -101,7 +101,9 @@ def test_points_sampled_from_the_truth_give_the_pixel_accuracy(lens_dive, tmp_pa
         H, W = lab.shape
         # inside the part of the distorted frame the rectified view keeps
         xs, ys = rng.integers(int(0.1 * W), int(0.9 * W), 150), rng.integers(int(0.1 * H), int(0.9 * H), 150)
-        rows += [[int(png.stem), int(x), int(y), names[int(lab[y, x])], 3] for x, y in zip(xs, ys) if lab[y, x]]
+        # confidence 3 and 1 in turn: the report splits by it
+        rows += [[int(png.stem), int(x), int(y), names[int(lab[y, x])], 3 - 2 * (i % 2)]
+                 for i, (x, y) in enumerate(zip(xs, ys)) if lab[y, x]]
     pts = _write(tmp_path / "pts.csv", ["frame", "x", "y", "label", "confidence"], rows)
     out = tmp_path / "eval.json"
     r = runner.invoke(app, ["eval", "--points", str(pts), str(lens_dive / "dive.mp4"), "--json", str(out),
@@ -114,6 +116,8 @@ def test_points_sampled_from_the_truth_give_the_pixel_accuracy(lens_dive, tmp_pa
     assert summary["fine_points"] > 400
     assert abs(summary["fine_accuracy"] - pixels["pixel_accuracy"]) < 0.05, (summary["fine_accuracy"], pixels)
     assert len(list((tmp_path / "ov").glob("frame*.png"))) == len({r[0] for r in rows})
+    sure = summary["by_label_confidence"]["3"]["sand_vs_hard"]["points"]
+    assert 0 < sure < summary["sand_vs_hard"]["points"] and "labels of confidence >= 3" in r.output
 
 
 def test_points_on_frames_the_video_does_not_have_are_refused(lens_dive, tmp_path):
@@ -138,6 +142,7 @@ def test_the_real_clip_is_scored_on_its_points(tmp_path):
     s = json.loads(out.read_text())["points"]
     assert s["frames"] == [41, 103]
     assert s["points"] + s["skipped"] == 60  # 30 points a frame
+    assert set(s["by_label_confidence"]) == {"2", "3"}  # the file has a confidence column
 
 
 @needs_models
@@ -179,8 +184,8 @@ def test_bad_frames_and_a_missing_video_are_one_clear_error(lens_dive, tmp_path)
         assert r.exit_code == 1 and says in r.output and "Traceback" not in r.output, r.output
 
 
-def test_the_bench_splits_scores_by_label_confidence():
-    from bench.real_points import by_confidence
+def test_scores_split_by_label_confidence():
+    by_confidence = P.by_confidence
 
     def point(label, conf, said):
         return P.ScoredPoint(P.PointLabel(0, 1, 1, label, conf), P.resolve_label(label, {}), said, P.coarse_of_class(said))
@@ -190,3 +195,5 @@ def test_the_bench_splits_scores_by_label_confidence():
     got = by_confidence(scored, ["sand", "rubble"])
     assert got[2]["sand_vs_hard"]["points"] == 4 and got[2]["sand_vs_hard"]["sand_recall"] == 1.0
     assert got[3]["sand_vs_hard"]["points"] == 2 and got[3]["sand_vs_hard"]["accuracy"] == 0.5
+    assert by_confidence([P.ScoredPoint(P.PointLabel(0, 1, 1, "sand"), P.resolve_label("sand", {}), "sand", "sand")],
+                         ["sand"]) == {}  # no confidence column: no split
