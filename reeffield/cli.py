@@ -433,8 +433,8 @@ def eval_cmd(
     segment_model: Annotated[Optional[str], typer.Option(help="Judge this segmentation model (with --points: "
                                                                  "default the shipped one).")] = None,
     points: Annotated[Optional[Path], typer.Option("--points", help="Point labels on real footage: "
-                      "frame,x,y,label[,confidence] on VIDEO's frames, or CoralNet's Name,Row,Column,Label with "
-                      "--images.")] = None,
+                      "frame,x,y,label[,confidence] on VIDEO's frames (a confidence 1-3 also splits the score by it), "
+                      "or CoralNet's Name,Row,Column,Label with --images.")] = None,
     images: Annotated[Optional[Path], typer.Option(help="With CoralNet points: the folder of the images.")] = None,
     mapping: Annotated[Optional[Path], typer.Option(help="With --points: a label,target CSV renaming your labels to "
                        "Coralscapes classes or groups (sand, live_coral, hard_other, water, tape, other, unsure).")] = None,
