@@ -199,6 +199,9 @@ SEGMENT_T21_TRIED = (SEGMENT_T18_TRIED.replace("--init runs/seg_w1/init.pt", "--
 SEGMENT_T22_TRIED = (SEGMENT_T21_TRIED.replace("--init runs/seg_t18/best.pt", "--init runs/seg_t21/best.pt")
                      .replace("--out runs/seg_t21", "--out runs/seg_t22").replace("--lr 2e-4", "--lr 1e-4")
                      .replace("--distil-weight 2", "--distil-weight 4").replace("--seed 1", "--seed 2"))
+# T23 (twenty-third session): T22 trained on from its own weights, the same hold and learning rate
+SEGMENT_T23_TRIED = (SEGMENT_T22_TRIED.replace("--init runs/seg_t21/best.pt", "--init runs/seg_t22/best.pt")
+                     .replace("--out runs/seg_t22", "--out runs/seg_t23").replace("--seed 2", "--seed 3"))
 # twenty-third session: nets between the widened synthetic net and T21 in weight space (export.interpolate)
 WISE_T21_TRIED = [c for a in (50, 60, 70, 80, 90) for c in (
     f"python -m export.interpolate runs/seg_w1/init.pt runs/seg_t21/best.pt --alpha 0.{a} "
@@ -238,7 +241,8 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "selftrain-t21": [*_T18_CHAIN, SEGMENT_T21_TRIED, _cand("seg_t21")],
          "selftrain-t22": [*_T18_CHAIN, SEGMENT_T21_TRIED, SEGMENT_T22_TRIED, _cand("seg_t22")],
          # its ends: "selftrain-t21" (runs/seg_w1/init.pt, runs/seg_t21/best.pt) first
-         "wise-t21": WISE_T21_TRIED}
+         "wise-t21": WISE_T21_TRIED,
+         "selftrain-t23": [*_T18_CHAIN, SEGMENT_T21_TRIED, SEGMENT_T22_TRIED, SEGMENT_T23_TRIED, _cand("seg_t23")]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "
                     "--name depthpose")

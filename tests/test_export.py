@@ -624,28 +624,30 @@ def test_the_recorded_depthpose_commands_still_parse():
 def test_the_recorded_segmentation_commands_still_parse():
     """The same for the segmentation runs: the shipped net's two, the fine-tune tried on it, the
     per-image normalisation tried (T5), the self-training's teacher (T8) and students (T9-T19, T21,
-    T22), and the students' pseudo-labels."""
+    T22, T23), and the students' pseudo-labels."""
     from export import defaults
     from export.pseudo_label import parser as pseudo_parser
     from export.train_segment import parser
 
     commands = [defaults.SEGMENT, defaults.SEGMENT_FT, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     trainings = sorted({c for c in commands if "export.train_segment" in c})
-    assert len(trainings) == 18
+    assert len(trainings) == 19
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
         assert args.size == "384x224" and args.backbone in ("light", "light2x") and args.balance == 0.5
     students = [parser().parse_args(shlex.split(defaults.shown(c))[3:]) for c in trainings if "--pseudo " in c]
-    assert len(students) == 13
+    assert len(students) == 14
     # each starts from the synthetic net shipped before T14, T14 through export.widen's checkpoint of it;
-    # T21 from T18, T22 from T21
+    # T21 from T18, T22 from T21, T23 from T22
     assert {str(a.init) for a in students} == {"models/torch/segment_synthetic.pt", "runs/seg_w1/init.pt",
-                                               "runs/seg_t18/best.pt", "runs/seg_t21/best.pt"}
+                                               "runs/seg_t18/best.pt", "runs/seg_t21/best.pt", "runs/seg_t22/best.pt"}
     wide = [str(a.init) for a in students if a.backbone == "light2x"]
-    assert wide.count("runs/seg_t18/best.pt") == 1 and wide.count("runs/seg_t21/best.pt") == 1
-    assert set(wide) == {"runs/seg_w1/init.pt", "runs/seg_t18/best.pt", "runs/seg_t21/best.pt"}
-    t22 = next(a for a in students if str(a.init) == "runs/seg_t21/best.pt")
-    assert t22.distil_weight == 4 and t22.lr == 1e-4 and t22.pseudo == ["runs/pseudo/demo_t17.npz"]
+    for run in ("runs/seg_t18/best.pt", "runs/seg_t21/best.pt", "runs/seg_t22/best.pt"):
+        assert wide.count(run) == 1
+    assert set(wide) == {"runs/seg_w1/init.pt", "runs/seg_t18/best.pt", "runs/seg_t21/best.pt", "runs/seg_t22/best.pt"}
+    for init, out in (("runs/seg_t21/best.pt", "runs/seg_t22"), ("runs/seg_t22/best.pt", "runs/seg_t23")):
+        t = next(a for a in students if str(a.init) == init)
+        assert t.distil_weight == 4 and t.lr == 1e-4 and t.pseudo == ["runs/pseudo/demo_t17.npz"] and str(t.out) == out
     assert defaults.WIDEN_T14_TRIED.split()[3] == "models/torch/segment_synthetic.pt"
     labellings = sorted({c for c in commands if "export.pseudo_label" in c})
     assert len(labellings) == 6
