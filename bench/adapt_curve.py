@@ -66,9 +66,8 @@ def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: i
     rows = []
     for n in sizes:
         scored, minutes, used = [], [], []
+        # one run per fold for the starting model (0) and for all the points (None): no draw to repeat
         runs = [(k, test, d) for d in range(draws if n else 1) for k, test in enumerate(folds)]
-        if n is None:
-            runs = [(k, test, 0) for k, test in enumerate(folds)]
         for k, test, d in runs:
             test_points = [p for p in usable if p.source in test]
             model = base_name
@@ -99,7 +98,7 @@ def run(base_name: str, init: Path, steps: int, seed: int, out: Path, threads: i
     result = {"date": datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": f"{machine()}, {threads} threads",
               "base": base_name, "base_sha256": base.sha256, "init": str(init), "steps": steps, "seed": seed,
               "split": split, "draws": draws, "folds": [sorted(f) for f in folds], "rows": rows,
-              "command": "python -m bench.adapt_curve " f"--base {base_name} --init {init} --steps {steps}"
+              "command": f"python -m bench.adapt_curve --base {base_name} --init {init} --steps {steps}"
               + (f" --split {split} --draws {draws} --out {out}" if split != "pairs" else "")}
     write(result, out)
     return result

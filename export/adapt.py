@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from reeffield import points as P
 from reeffield.camera import FrameAdapter
-from reeffield.models import resolve
+from reeffield.models import int8_path, resolve
 from reeffield.pipeline import load_camera
 from reeffield.segment import Segmenter
 
@@ -199,7 +199,7 @@ def write_int8_copy(fp32: Path, images: np.ndarray, min_agreement: float = 0.98)
 
     from .onnx_export import quantize_int8
 
-    q = fp32.with_name(fp32.stem + ".int8.onnx")
+    q = int8_path(fp32)
     batches = [np.ascontiguousarray(f[None]) for f in images]
     quantize_int8(fp32, q, batches, "image")
     set_metadata(q, resolve(str(fp32), "segment").metadata)  # the same contract: models add checks it
@@ -248,7 +248,7 @@ def select_points(points, frames: str | None, max_points: int, seed: int):
 def main(argv=None) -> None:
     args = parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    for f in (args.out, args.out.with_name(args.out.stem + ".int8.onnx")):
+    for f in (args.out, int8_path(args.out)):
         if f.exists():
             raise SystemExit(f"{f} exists; choose another --out")
     base = resolve(args.base, "segment")

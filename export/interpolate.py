@@ -8,8 +8,9 @@ world's rarer classes) without another training run.
     python -m export.interpolate runs/seg_w1/init.pt runs/seg_t21/best.pt --alpha 0.8 --out runs/seg_wise80/best.pt
     python -m export.onnx_export segment runs/seg_wise80/best.pt --out runs/seg_wise80/cand.onnx
 
-The checkpoint written keeps ``end``'s metadata (classes, size, backbone; ``trained_on`` both ends' data) and adds ``interpolated`` (both paths and sha256s, alpha); integer buffers
-(BatchNorm's batch counters) are ``end``'s.
+The checkpoint written keeps ``end``'s metadata (classes, size, backbone; ``trained_on`` both ends'
+data) and adds ``interpolated`` (both paths and sha256s, alpha); integer buffers (BatchNorm's batch
+counters) are ``end``'s.
 """
 
 from __future__ import annotations

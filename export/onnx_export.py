@@ -29,7 +29,7 @@ import torch
 import torch.nn as nn
 
 from reeffield import classes as C
-from reeffield.models import sha256
+from reeffield.models import int8_path, sha256
 
 from .nets import DepthPoseNet, SegNet, normalise
 
@@ -313,7 +313,7 @@ def main(argv=None) -> None:
              "trained_on": trained_on}
     print(f"ms per call: onnxruntime {ort_ms:.1f}, torch eager {torch_ms:.1f}")
     if args.int8:
-        q = args.out.with_name(args.out.stem + ".int8.onnx")
+        q = int8_path(args.out)
         calib = (calibration_images(clips, args.calib_real, (W, H), args.calib_frames) if args.kind == "segment"
                  else inputs)
         quantize_int8(args.out, q, calib, input_name)

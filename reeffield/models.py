@@ -290,10 +290,16 @@ def available_providers() -> list[str]:
     return list(ort.get_available_providers())
 
 
+def int8_path(graph: Path) -> Path:
+    """Where a graph's int8 copy sits: ``STEM.int8.onnx`` beside ``STEM.onnx`` (export.onnx_export
+    --int8 and export.adapt write it there, ``models add`` looks for it there)."""
+    return graph.with_name(graph.stem + ".int8.onnx")
+
+
 def _int8_sibling(source: Path, meta: dict) -> Path | None:
     """``STEM.int8.onnx`` beside ``source`` when there is one; refused unless it is the same model
     quantised: the same contract and metadata (a stale copy of another model must not be run)."""
-    q = source.with_name(source.stem + ".int8.onnx")
+    q = int8_path(source)
     if source.name.endswith(".int8.onnx") or not q.is_file():
         return None
     q_meta, q_in, q_out = _graph_io(q)
