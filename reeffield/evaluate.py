@@ -225,7 +225,6 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
     tiles of 1/zoom of the frame (``segment.zoom``; None: the model's own patch, one tile); ``int8``:
     the model's int8 copy on the CPU where it ships one, as a map runs it (``segment.int8``)."""
     from .models import create_session, resolve
-    from .segment import Segmenter, zoom_patch
 
     info = resolve(model, "segment")
     sess = create_session(info, device, int8=int8)
@@ -234,6 +233,22 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
     lut[ids] = np.arange(len(ids))
     lut[0] = 255
     conf = np.zeros((len(ids), len(ids)), np.int64)
+    for seg, canvas, lab, target in gt_segmenter_frames(info, sess, dives, every, flip, zoom):
+        s = seg(canvas, (target.width, target.height))
+        conf += M.confusion(lut[lab], lut[s.labels], len(ids))
+    scores = M.segmentation_scores(conf)
+    names = [c.name for c in info.classes]
+    return {"pixel_accuracy": scores.pixel_accuracy, "mean_class_accuracy": scores.mean_class_accuracy,
+            "per_class": {n: (None if np.isnan(a) else float(a)) for n, a in zip(names, scores.per_class)},
+            "pixels": {n: int(p) for n, p in zip(names, scores.pixels)}, "confusion": conf.tolist(), "classes": names}
+
+
+def gt_segmenter_frames(info, sess, dives: list[Path], every: int = 3, flip: bool = False, zoom: float | None = None):
+    """(segmenter, canvas, labels, target camera) at every ``every``-th GT frame of the dives, the
+    canvas at the size the segmenter takes and the GT class ids (H, W) at the target camera's size:
+    what evaluate_segmentation scores, for anything that scores the same frames the same way."""
+    from .segment import Segmenter, zoom_patch
+
     seg = None
     for dive in dives:
         truth_cam = load_truth(dive)["camera"]
@@ -241,15 +256,7 @@ def evaluate_segmentation(model: str, dives: list[Path], every: int = 3, device:
             tile = zoom_patch((target.width, target.height), zoom)
             if seg is None or seg.canvas_size != _canvas(info, target, tile):
                 seg = Segmenter(info, sess, (target.width, target.height), tile, flip=flip)
-            canvas = cv2.resize(rgb_full, seg.canvas_size, interpolation=cv2.INTER_AREA)
-            s = seg(canvas, (target.width, target.height))
-            pred_idx = lut[s.labels]
-            conf += M.confusion(lut[lab], pred_idx, len(ids))
-    scores = M.segmentation_scores(conf)
-    names = [c.name for c in info.classes]
-    return {"pixel_accuracy": scores.pixel_accuracy, "mean_class_accuracy": scores.mean_class_accuracy,
-            "per_class": {n: (None if np.isnan(a) else float(a)) for n, a in zip(names, scores.per_class)},
-            "pixels": {n: int(p) for n, p in zip(names, scores.pixels)}, "confusion": conf.tolist(), "classes": names}
+            yield seg, cv2.resize(rgb_full, seg.canvas_size, interpolation=cv2.INTER_AREA), lab, target
 
 
 def _canvas(info, target, patch=None):

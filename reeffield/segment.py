@@ -149,6 +149,13 @@ class Segmenter:
             self.seconds += time.perf_counter() - start
 
     def _segment(self, canvas: np.ndarray, out_size: tuple[int, int]) -> Segmentation:
+        probs = self.probabilities_at(canvas, out_size)
+        best = probs.argmax(0)
+        return Segmentation(self.ids[best], np.take_along_axis(probs, best[None], 0)[0].astype(np.float32))
+
+    def probabilities_at(self, canvas: np.ndarray, out_size: tuple[int, int]) -> np.ndarray:
+        """Canvas RGB (ch, cw, 3) u1 -> probabilities (C, H, W) f4 at ``out_size`` (W, H): what the
+        labels are the argmax of (tiles averaged, flip-averaged where ``flip``)."""
         W, H = out_size
         if len(self.tiles()) == 1:
             # one tile (the fast and balanced presets): straight from the network's output to
@@ -160,8 +167,7 @@ class Segmenter:
         if probs.shape[1:] != (H, W):
             probs = cv2.resize(probs.transpose(1, 2, 0), (W, H), interpolation=cv2.INTER_LINEAR)
             probs = probs.reshape(H, W, -1).transpose(2, 0, 1)
-        best = probs.argmax(0)
-        return Segmentation(self.ids[best], np.take_along_axis(probs, best[None], 0)[0].astype(np.float32))
+        return probs
 
 
 def map_segmenter(info: ModelInfo, session, camera, cfg) -> tuple[Segmenter, FrameAdapter]:
