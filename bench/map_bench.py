@@ -33,13 +33,14 @@ def make_dive(cache: Path, name: str, args: list[str]) -> Path:
     return out
 
 
-def map_once(video: Path, preset: str, threads: int = 2, segment_model: str = "segment") -> dict:
+def map_once(video: Path, preset: str, threads: int = 2, segment_model: str = "segment",
+             depth_model: str = "depthpose") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "reef.ply"
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str(video), "--out", str(out), "--preset",
-                        preset, "--threads", str(threads), "--segment-model", segment_model], check=True,
-                       capture_output=True)
+                        preset, "--threads", str(threads), "--segment-model", segment_model,
+                        "--depth-model", depth_model], check=True, capture_output=True)
         wall = time.perf_counter() - t0
         run = json.loads(out.with_suffix(".run.json").read_text())
     run["command_wall_s"] = wall
@@ -51,22 +52,22 @@ def realtime(args) -> None:
                                             "--gt-every", "300"])
     video = dive / "dive.mp4"
     rows = []
-    models = args.segment_models.split(",")
+    segs, depths = args.segment_models.split(","), args.depth_models.split(",")
+    models = [(s, d) for s in segs for d in depths]
     for preset in args.presets.split(","):
+        for s, d in models * args.warmup:  # untimed: numba's cache and the page cache warm for each alike
+            map_once(video, preset, segment_model=s, depth_model=d)
         # the models of one preset alternate run by run, so a noisy machine slows each alike
         runs = {m: [] for m in models}
         for _ in range(args.repeat):
             for m in models:
-                runs[m].append(map_once(video, preset, segment_model=m))
+                runs[m].append(map_once(video, preset, segment_model=m[0], depth_model=m[1]))
         for m in models:
             window = runs[m][0]["video"]["window_s"]
             walls = [r["command_wall_s"] for r in runs[m]]
             stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs[m]]) for s in STAGES}
-            # a file is named by its path (many candidates are runs/NAME/cand.onnx), an installed model by its name
-            label = m if m.endswith(".onnx") else Path(m).stem
-            label += f" ({runs[m][0]['models']['segment'].get('precision', 'fp32')})"  # the graph the CPU ran
-            rows.append((preset if len(models) == 1 else f"{preset}, {label}", window, median(walls), stage,
-                         runs[m][0]))
+            rows.append((preset if len(models) == 1 else f"{preset}, {model_label(runs[m][0], m, segs, depths)}",
+                         window, median(walls), stage, runs[m][0]))
     lines = ["| preset | depth fps | wall s (command) | real-time factor | " + " | ".join(STAGES) + " |",
              "|---|---|---|---|" + "---|" * len(STAGES)]
     for preset, window, wall, stage, run in rows:
@@ -79,12 +80,29 @@ def realtime(args) -> None:
             f"{args.repeat}. Per stage: video seconds per second spent in that stage (higher is faster); decoding and "
             "segmentation run in threads of their own, so theirs is the time the main thread waited for them.\n\n"
             + "\n".join(lines))
-    if len(models) == 1 and models[0] == "segment" and args.presets == PRESETS:
+    if models == [("segment", "depthpose")] and args.presets == PRESETS and args.name == "map_models":
         write_section("map", "`reeffield map` real-time factor per preset and stage", "python -m bench.map_bench", body)
     else:
-        write_section("map_models", "`reeffield map` with other segmentation models, side by side",
-                      f"python -m bench.map_bench --presets {args.presets} --segment-models {args.segment_models}"
-                      + (f" --repeat {args.repeat}" if args.repeat != 2 else ""), body)
+        command = (f"python -m bench.map_bench --presets {args.presets} --segment-models {args.segment_models}"
+                   + (f" --depth-models {args.depth_models}" if args.depth_models != "depthpose" else "")
+                   + (f" --repeat {args.repeat}" if args.repeat != 2 else "")
+                   + (f" --warmup {args.warmup}" if args.warmup else "")
+                   + (f" --name {args.name}" if args.name != "map_models" else ""))
+        write_section(args.name, "`reeffield map` with other models, side by side", command, body)
+
+
+def model_label(run: dict, model: tuple[str, str], segs: list[str], depths: list[str]) -> str:
+    """How a row names its models: the one the runs differ in (both when both vary); a file by its path
+    (many candidates are runs/NAME/cand.onnx), an installed model by its name."""
+    def name(m: str) -> str:
+        return m if m.endswith(".onnx") else Path(m).stem
+
+    parts = []
+    if len(segs) > 1 or len(depths) == 1:
+        parts.append(f"{name(model[0])} ({run['models']['segment'].get('precision', 'fp32')})")  # the graph the CPU ran
+    if len(depths) > 1:
+        parts.append(f"depth {name(model[1])}")
+    return ", ".join(parts)
 
 
 def scale(args) -> None:
@@ -110,6 +128,11 @@ def main() -> None:
     ap.add_argument("--presets", default=PRESETS, help="comma-separated presets to time")
     ap.add_argument("--segment-models", default="segment",
                     help="comma-separated segmentation models (names or .onnx), each timed on each preset, interleaved")
+    ap.add_argument("--depth-models", default="depthpose",
+                    help="comma-separated depth-pose models, likewise (every segmentation model with every one)")
+    ap.add_argument("--warmup", type=int, default=0, help="untimed runs of each model pair first")
+    ap.add_argument("--name", default="map_models",
+                    help="the results file of a side-by-side run (bench/results/NAME.md)")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     scale(args) if args.scale else realtime(args)

@@ -210,6 +210,32 @@ _TEACHER = [SEGMENT_T8_TEACHER_TRIED, EXPORT_T8_TEACHER_TRIED, COLOUR_T8_TEACHER
 _T14_CHAIN = [*_TEACHER, PSEUDO_T10_TRIED, WIDEN_T14_TRIED, SEGMENT_T14_TRIED, _cand("seg_t14")]
 _T15_CHAIN = [*_T14_CHAIN, PSEUDO_T15_TRIED, SEGMENT_T15_TRIED, _cand("seg_t15")]
 _T18_CHAIN = [*_T15_CHAIN, PSEUDO_T17_TRIED, SEGMENT_T18_TRIED, _cand("seg_t18")]
+# twenty-fourth session: the shipped depth-pose net with ReLUs in its depth decoder (onnxruntime fuses them into
+# the convolutions; ELUs leave its blocked layout), fine-tuned from the shipped weights with its own losses and
+# distilled towards itself (docs/decisions.md, "DP-R")
+# the six pinhole training dives spelt out: the machine it ran on had those six of the shipped net's twelve
+DEPTHPOSE_RELU_TRIED = ("python -m export.train_depthpose --init models/torch/depthpose.pt --dives "
+                        + " ".join(f"data/synth/train/dive{s}" for s in range(1000, 1006)) + " --val {val} "
+                        "--out runs/dp_relu --window 5 --size 320x192 --backbone light --batch 4 --lr 1e-4 --steps 400 "
+                        "--sup-depth 1 --sup-pose 10 --threads 2 --save-every 100 --act relu "
+                        "--distil models/torch/depthpose.pt --distil-weight 1")
+EXPORT_RELU_TRIED = ("python -m export.onnx_export depthpose runs/dp_relu/best.pt --out runs/dp_relu/cand.onnx "
+                     "--calib data/synth/val/dive2000")
+# twenty-fourth session: per-class logit offsets on T21, fitted on the twelve camera-like validation dives through
+# the installed net as a CPU map runs it (`segment` was T21, sha256 ccbbef2a7ffb), folded into its head's bias
+# and exported as T21 was (docs/decisions.md, "Class offsets"): mean class up, pixel accuracy down; not shipped
+OFFSETS_T21_TRIED = [
+    "python -m export.class_offsets runs/seg_t21/best.pt --graph segment --dives "
+    + " ".join(f"data/synth/val_camera/dive{s}" for s in range(2100, 2112)) + " --out runs/seg_t21o/best.pt",
+    "python -m export.onnx_export segment runs/seg_t21o/best.pt --out runs/seg_t21o/cand.onnx --patch 5312x2988 "
+    "--overlap 0.1 --calib data/synth/val/dive2000 --int8 --calib-real runs/pseudo/demo_t17.npz --calib-frames 16"]
+# DP-C: the depth decoder alone (encoders and pose decoder frozen), max(x, -1) for ELU, taught to answer as the
+# shipped net on the pinhole and the camera-like training dives (docs/decisions.md, "DP-C")
+DEPTHPOSE_CLAMP_TRIED = (f"python -m export.train_depthpose --init models/torch/depthpose.pt --dives {FT_DIVES} "
+                         "--val {val} --out runs/dp_clamp --window 5 --size 320x192 --backbone light --batch 4 --lr 1e-4 "
+                         "--steps 400 --sup-depth 0 --sup-pose 0 --threads 2 --save-every 100 --act clamp "
+                         "--freeze-encoders --distil models/torch/depthpose.pt --distil-weight 5 --rank-by absrel_scaled")
+EXPORT_CLAMP_TRIED = EXPORT_RELU_TRIED.replace("dp_relu", "dp_clamp")
 TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transfer-t2": [SEGMENT_TRANSFER_T2_TRIED],
          "imagenorm-t5": [SEGMENT_IMAGENORM_T5_TRIED, EXPORT_IMAGENORM_T5_TRIED],
          "cam": [DEPTHPOSE_CAM_TRIED], "cam3": [DEPTHPOSE_CAM3_TRIED, EXPORT_CAM3_TRIED],
@@ -242,6 +268,9 @@ TRIED = {"transfer": [SEGMENT_TRANSFER_T1_TRIED, EXPORT_TRANSFER_TRIED], "transf
          "selftrain-t22": [*_T18_CHAIN, SEGMENT_T21_TRIED, SEGMENT_T22_TRIED, _cand("seg_t22")],
          # its ends: "selftrain-t21" (runs/seg_w1/init.pt, runs/seg_t21/best.pt) first
          "wise-t21": WISE_T21_TRIED,
+         "relu-depth": [DEPTHPOSE_RELU_TRIED, EXPORT_RELU_TRIED],
+         "clamp-depth": [DEPTHPOSE_CLAMP_TRIED, EXPORT_CLAMP_TRIED],
+         "offsets-t21": OFFSETS_T21_TRIED,
          "selftrain-t23": [*_T18_CHAIN, SEGMENT_T21_TRIED, SEGMENT_T22_TRIED, SEGMENT_T23_TRIED, _cand("seg_t23")]}
 EXPORT_DEPTHPOSE = ("python -m export.onnx_export depthpose runs/depthpose/best.pt --out models/depthpose.onnx "
                     "--calib data/synth/val/dive2000 data/synth/val/dive2001 --int8 --manifest models/manifest.json "

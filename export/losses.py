@@ -112,3 +112,14 @@ def window_loss(imgs, depth, uncertainty, pose, K, w: LossWeights, gt_depth=None
         terms["uncertainty"] = (err / uncertainty + torch.log(uncertainty)).mean()
         total = total + w.uncertainty * terms["uncertainty"]
     return total, {k: float(v.detach() if torch.is_tensor(v) else v) for k, v in terms.items()}
+
+
+def depthpose_distillation(depth, uncertainty, pose, t_depth, t_uncertainty, t_pose) -> torch.Tensor:
+    """How far a depth-pose net's outputs are from a teacher's on the same window: L1 of log depth, of
+    log uncertainty and (times 10, as the supervised pose term weighs it) of the poses' 3x4 [R | t].
+    depth, uncertainty -- [B, N, H, W] positive; pose -- [B, N-1, 4, 4]; the teacher's alike."""
+    d = (torch.log(depth.clamp(min=1e-4)) - torch.log(t_depth.clamp(min=1e-4))).abs().mean()
+    u = (torch.log(uncertainty.clamp(min=1e-4)) - torch.log(t_uncertainty.clamp(min=1e-4))).abs().mean()
+    p = (pose[..., :3, :] - t_pose[..., :3, :]).abs().mean()
+    return d + u + 10.0 * p
+

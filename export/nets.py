@@ -124,9 +124,23 @@ def load_imagenet(encoder: Encoder, path: str | Path) -> list[str]:
     return list(result.missing_keys)
 
 
+class ClampBelow(nn.Module):
+    """max(x, -1): ELU's two limits joined (exact for x >= 0, -1 far below zero), piecewise linear so
+    that onnxruntime fuses it (a Clip) into the convolution before it, as it does ReLU."""
+
+    def forward(self, x):
+        return torch.clamp(x, min=-1.0)
+
+
+ACTIVATIONS = ("elu", "relu", "clamp")
+
+
 def conv_block(cin: int, cout: int, act: str = "elu") -> nn.Sequential:
-    # ELU as monodepth2's decoder; ReLU fuses into the convolution in onnxruntime (cheaper on a CPU)
-    nonlin = nn.ELU(inplace=True) if act == "elu" else nn.ReLU(inplace=True)
+    # ELU as monodepth2's decoder; ReLU and clamp fuse into the convolution in onnxruntime (cheaper on a
+    # CPU: an ELU runs outside its blocked layout, between two reorders)
+    if act not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {act!r}: one of {', '.join(ACTIVATIONS)}")
+    nonlin = {"elu": lambda: nn.ELU(inplace=True), "relu": lambda: nn.ReLU(inplace=True), "clamp": ClampBelow}[act]()
     return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nonlin)
 
 
@@ -188,7 +202,7 @@ class DepthPoseNet(nn.Module):
     """
 
     def __init__(self, window: int = 3, backbone: str = "light", seq_backbone: str | None = None,
-                 min_depth: float = 0.1, max_depth: float = 40.0, dec_widths=(16, 24, 40, 64, 96)):
+                 min_depth: float = 0.1, max_depth: float = 40.0, dec_widths=(16, 24, 40, 64, 96), act: str = "elu"):
         super().__init__()
         if window < 2:
             raise ValueError("a window needs at least 2 frames")
@@ -198,7 +212,9 @@ class DepthPoseNet(nn.Module):
         self.frame_encoder = Encoder(backbone, 3)
         self.seq_encoder = Encoder(seq_backbone or backbone, 3 * window)
         ch = [a + b for a, b in zip(self.frame_encoder.channels, self.seq_encoder.channels)]
-        self.depth_decoder = UNetDecoder(ch, 2, dec_widths)
+        # act: the depth decoder's nonlinearity ("elu" as monodepth2; "relu" stays in onnxruntime's
+        # blocked layout, see conv_block)
+        self.depth_decoder = UNetDecoder(ch, 2, dec_widths, act)
         # start near 3 m (a diver's distance to the reef), not at the middle of the disparity range
         with torch.no_grad():
             p0 = (1.0 / 3.0 - self.min_disp) / (self.max_disp - self.min_disp)

@@ -230,7 +230,7 @@ def load_checkpoint(kind: str, path: Path):
     state = torch.load(path, map_location="cpu", weights_only=True)
     meta = state["meta"]
     if kind == "depthpose":
-        net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"))
+        net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"), act=meta.get("act", "elu"))
     else:
         net = SegNet(len(meta["class_ids"]), meta["backbone"], act=meta.get("act", "relu"), norm=meta.get("norm", "batch"))
     net.load_state_dict(state["model"])

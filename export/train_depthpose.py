@@ -23,8 +23,8 @@ from torch.utils.data import DataLoader, Subset
 from reeffield.camera import Camera, profile
 
 from .data import WindowDataset, load_synth_dive, load_video
-from .losses import LossWeights, window_loss
-from .nets import DepthPoseNet, load_imagenet, normalise
+from .losses import LossWeights, depthpose_distillation, window_loss
+from .nets import ACTIVATIONS, DepthPoseNet, load_imagenet, normalise
 from .training import Run, add_common_args, load_init, parse_size
 
 
@@ -140,13 +140,38 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--rank-by", choices=("absrel", "absrel_scaled"), default="absrel",
                     help="validation score best.pt keeps: metric AbsRel, or that of each frame scaled to GT "
                          "(the depth's shape: a map takes its scale from markers or the tape)")
+    ap.add_argument("--act", choices=ACTIVATIONS, default="elu",
+                    help="the depth decoder's nonlinearity (relu, clamp = max(x, -1): fused into the convolutions "
+                         "by onnxruntime)")
+    ap.add_argument("--freeze-encoders", action="store_true",
+                    help="train the depth decoder alone: both encoders and the pose decoder keep their weights "
+                         "and BatchNorm statistics (the net's poses stay those of --init)")
+    ap.add_argument("--distil", type=Path, default=None,
+                    help="a depth-pose checkpoint whose outputs the net is also pulled towards (e.g. the net it "
+                         "starts from, when --act changes it)")
+    ap.add_argument("--distil-weight", type=float, default=1.0)
     add_common_args(ap, size="320x192", batch=4, lr=1e-4, steps=20000, save_every=200)
     return ap
+
+
+def load_teacher(path: Path) -> tuple[DepthPoseNet, dict]:
+    """A depth-pose checkpoint's net, frozen in eval mode, and its metadata."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    meta = state["meta"]
+    net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"), act=meta.get("act", "elu"))
+    net.load_state_dict(state["model"])
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net.eval(), meta
 
 
 def main(argv=None) -> None:
     ap = parser()
     args = ap.parse_args(argv)
+    if args.distil is not None and not args.distil.is_file():
+        ap.error(f"--distil {args.distil}: not a file (give a depth-pose checkpoint)")
+    if args.distil_weight < 0:
+        ap.error("--distil-weight cannot be negative")
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
@@ -164,18 +189,29 @@ def main(argv=None) -> None:
         val_loader = DataLoader(spread_windows(val, VAL_BATCHES * args.batch), batch_size=args.batch, shuffle=False,
                                 num_workers=0)
 
-    net = DepthPoseNet(args.window, args.backbone, args.seq_backbone)
+    net = DepthPoseNet(args.window, args.backbone, args.seq_backbone, act=args.act)
     if args.imagenet:
         load_imagenet(net.frame_encoder, args.imagenet)
         load_imagenet(net.seq_encoder, args.imagenet)
-    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    frozen = [net.frame_encoder, net.seq_encoder, net.pose_decoder] if args.freeze_encoders else []
+    for module in frozen:
+        module.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=args.lr)
     weights = LossWeights(sup_depth=args.sup_depth, sup_pose=args.sup_pose, sup_grad=args.sup_grad)
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "weights": asdict(weights), "K": clips[0].K.tolist(), "window": args.window, "size": list(size),
             "backbone": args.backbone, "seq_backbone": args.seq_backbone or args.backbone,
+            "act": args.act, "frozen": ["frame_encoder", "seq_encoder", "pose_decoder"] if frozen else [],
             "trained_on": [c.name for c in clips]}
     if args.init:
         load_init(net, args.init, meta)
+    teacher = None
+    if args.distil is not None:
+        teacher, t_meta = load_teacher(args.distil)
+        if (t_meta["window"], t_meta["size"]) != (args.window, list(size)):
+            ap.error(f"--distil {args.distil} takes windows of {t_meta['window']} at {t_meta['size']}, "
+                     f"this run {args.window} at {list(size)}")
+        meta["distilled_from"] = str(args.distil)
     run = Run(args, net, opt, meta, lr_floor=0.1, higher_is_better=False)
     if val_loader is not None:
         run.validate, run.metric = (lambda: evaluate(net, val_loader)), args.rank_by
@@ -184,9 +220,17 @@ def main(argv=None) -> None:
     while not done:
         for batch in loader:
             run.set_lr()
+            for module in frozen:  # after validation's net.train(): their BatchNorm statistics stay
+                module.eval()
             imgs, depth, unc, pose = batch_forward(net, batch)
             loss, terms = window_loss(imgs, depth, unc, pose, batch["K"], weights, batch["depth"], batch["pose"],
                                       batch["has_gt"])
+            if teacher is not None:
+                with torch.no_grad():
+                    t_depth, t_unc, t_pose = teacher(normalise(batch["frames"]))
+                held = depthpose_distillation(depth, unc, pose, t_depth, t_unc, t_pose)
+                terms["distil"] = float(held.detach())
+                loss = loss + args.distil_weight * held
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)

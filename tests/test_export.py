@@ -364,6 +364,18 @@ def test_training_scripts_run_checkpoint_and_resume(tmp_path, capsys):
                         "--steps", "2", *common])
     for run in ("dp", "seg"):
         assert (tmp_path / run / "best.pt").exists() and (tmp_path / run / "last.pt").exists()
+    # the decoder alone, taught by the net it starts from: encoders, pose decoder and their BatchNorm
+    # statistics stay bit for bit, the decoder (another activation) moves
+    train_depthpose.main(["--dives", str(dive), "--out", str(tmp_path / "dpc"), "--window", "3", "--size", "128x64",
+                          "--steps", "2", "--lr", "1e-3", "--init", str(tmp_path / "dp" / "best.pt"), "--act", "clamp",
+                          "--freeze-encoders", "--distil", str(tmp_path / "dp" / "best.pt"), "--distil-weight", "5",
+                          *common])
+    start = torch.load(tmp_path / "dp" / "best.pt", weights_only=True)["model"]
+    taught = torch.load(tmp_path / "dpc" / "last.pt", weights_only=True)
+    kept = [k for k in start if not k.startswith("depth_decoder.")]
+    assert kept and all(torch.equal(start[k], taught["model"][k]) for k in kept)
+    assert not torch.equal(start["depth_decoder.head.weight"], taught["model"]["depth_decoder.head.weight"])
+    assert taught["meta"]["act"] == "clamp" and taught["meta"]["frozen"] == ["frame_encoder", "seq_encoder", "pose_decoder"]
     # export.score_depthpose scores a checkpoint as its training's validation did
     from export import score_depthpose
 
@@ -615,10 +627,11 @@ def test_the_recorded_depthpose_commands_still_parse():
     commands = [defaults.DEPTHPOSE, *(c for cmds in defaults.TRIED.values() for c in cmds)]
     # a chained run lists the run it starts from again: each training once
     trainings = sorted({c for c in commands if "export.train_depthpose" in c})
-    assert len(trainings) == 6
+    assert len(trainings) == 8
     for cmd in trainings:
         args = parser().parse_args(shlex.split(defaults.shown(cmd))[3:])
-        assert args.sup_depth == 1 and args.window == 5
+        # supervised, or (DP-C) taught by the shipped net alone
+        assert (args.sup_depth == 1 or args.distil is not None) and args.window == 5
 
 
 def test_the_recorded_segmentation_commands_still_parse():
@@ -740,3 +753,50 @@ def test_calibration_images_take_even_frames_of_each_source_at_the_net_size(tmp_
     out = calibration_images([synth], [real], (96, 64), 3)
     assert [x.shape for x in out] == [(1, 64, 96, 3)] * 6 and all(x.flags["C_CONTIGUOUS"] for x in out)
     assert [int(x[0, 0, 0, 0]) for x in out] == [0, 4, 9, 100, 102, 104]  # first, middle, last of each
+
+
+def test_a_relu_depth_decoder_takes_the_elu_nets_weights_and_leaves_no_elu_in_the_graph(tmp_path):
+    """act="relu": the same parameters as the ELU net (so it fine-tunes from the shipped weights), no ELU
+    in its exported graph, and export.onnx_export builds the decoder its checkpoint names."""
+    from export.onnx_export import load_checkpoint
+
+    torch.manual_seed(0)
+    elu, relu = DepthPoseNet(3, "light"), DepthPoseNet(3, "light", act="relu")
+    relu.load_state_dict(elu.state_dict())
+    assert not any(isinstance(m, torch.nn.ELU) for m in relu.modules())
+    assert sum(isinstance(m, torch.nn.ELU) for m in elu.modules()) == 10
+    ckpt = tmp_path / "dp.pt"
+    torch.save({"model": relu.state_dict(), "step": 1, "meta": {"window": 3, "backbone": "light", "act": "relu"}}, ckpt)
+    net, _, _ = load_checkpoint("depthpose", ckpt)
+    x = normalise(torch.from_numpy(np.random.default_rng(0).integers(0, 255, (1, 3, 64, 96, 3), dtype=np.uint8)))
+    with torch.no_grad():
+        assert torch.equal(net(x)[0], relu.eval()(x)[0]) and not torch.allclose(net(x)[0], elu.eval()(x)[0])
+    path = tmp_path / "dp.onnx"
+    export_graph(DepthPoseWrapper(net), torch.from_numpy(np.zeros((1, 3, 64, 96, 3), np.uint8)), path, "frames",
+                 ["depth", "pose", "uncertainty"], {"frames": {0: "batch"}})
+    import onnx
+
+    assert "Elu" not in {n.op_type for n in onnx.load(str(path)).graph.node}
+
+
+def test_depthpose_distillation_is_zero_on_the_teachers_own_answers():
+    from export.losses import depthpose_distillation
+
+    torch.manual_seed(0)
+    d, u = torch.rand(1, 3, 8, 8) + 0.5, torch.rand(1, 3, 8, 8) + 0.1
+    p = axis_angle_to_matrix(torch.tensor([0.01, 0.0, 0.0, 0.05, 0.0, 0.0]).expand(1, 2, 6))
+    assert float(depthpose_distillation(d, u, p, d, u, p)) == 0.0
+    # depth twice the teacher's: log 2 of L1 in the depth term alone
+    assert float(depthpose_distillation(2 * d, u, p, d, u, p)) == pytest.approx(np.log(2.0), rel=1e-5)
+    moved = p.clone()
+    moved[..., 0, 3] += 0.12  # one of the twelve [R | t] entries, by 12 cm: 10 x 0.12 / 12
+    assert float(depthpose_distillation(d, u, moved, d, u, p)) == pytest.approx(0.1, rel=1e-4)
+
+
+def test_depthpose_training_refuses_a_missing_teacher(tmp_path):
+    from export import train_depthpose
+
+    with pytest.raises(SystemExit) as e:
+        train_depthpose.main(["--dives", str(tmp_path), "--out", str(tmp_path / "dp"),
+                              "--distil", str(tmp_path / "none.pt")])
+    assert e.value.code == 2
