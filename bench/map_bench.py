@@ -88,7 +88,9 @@ def realtime(args) -> None:
                    + (f" --repeat {args.repeat}" if args.repeat != 2 else "")
                    + (f" --warmup {args.warmup}" if args.warmup else "")
                    + (f" --name {args.name}" if args.name != "map_models" else ""))
-        write_section(args.name, "`reeffield map` with other models, side by side", command, body)
+        title = "`reeffield map` with other models, side by side" if len(models) > 1 else \
+            f"`reeffield map` real-time factor ({args.presets})"
+        write_section(args.name, title, command, body)
 
 
 def model_label(run: dict, model: tuple[str, str], segs: list[str], depths: list[str]) -> str:

@@ -33,8 +33,9 @@ SECTIONS = {
 }
 # written on demand (its default base takes hours on two cores; the command is in the file):
 # adapt_curve (python -m bench.adapt_curve) and adapt_curve_shipped (its --split choose-report); real_points_selftrain, real_points_shipped, real_points_t15, map_models and
+# map_balanced (bench.map_bench --presets balanced --repeat 3 --warmup 1 --name map_balanced: the goal's preset alone);
 # cover_t14(_before), cover_t18, cover_t21 (side by sides with nets in runs/ or on the dives one machine had; the command in each file)
-ORDER = ["synth", "tsdf", "models", "map", "map_models", "resolution", "scale", "colmap",
+ORDER = ["synth", "tsdf", "models", "map", "map_balanced", "map_models", "resolution", "scale", "colmap",
          "cover", "cover_check", "cover_int8", "cover_t21", "cover_t18", "cover_t14", "cover_t14_before", "accuracy",
          "real_points", "real_points_shipped", "real_points_t15", "real_points_selftrain", "adapt_curve",
          "adapt_curve_shipped",
