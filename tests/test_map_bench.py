@@ -1,0 +1,18 @@
+"""bench.map_bench: how a side-by-side row names the models it ran."""
+
+from __future__ import annotations
+
+from bench.map_bench import model_label
+
+RUN = {"models": {"segment": {"precision": "int8"}}}
+
+
+def test_a_row_names_the_model_its_runs_differ_in():
+    # segmentation nets side by side: the net and the graph the CPU ran
+    assert model_label(RUN, ("segment", "depthpose"), ["segment", "x.onnx"], ["depthpose"]) == "segment (int8)"
+    # depth-pose nets side by side: a file by its path, the segmentation net left out
+    assert model_label(RUN, ("segment", "runs/dp/cand.onnx"), ["segment"], ["depthpose", "runs/dp/cand.onnx"]) == \
+        "depth runs/dp/cand.onnx"
+    # both vary: both named
+    assert model_label(RUN, ("a.onnx", "depthpose"), ["a.onnx", "segment"], ["depthpose", "b.onnx"]) == \
+        "a.onnx (int8), depth depthpose"
