@@ -121,6 +121,8 @@ def with_offsets(state: dict, offsets: np.ndarray, provenance: dict) -> dict:
 def main(argv: list[str] | None = None) -> None:
     import torch
 
+    from .interpolate import load_segment_state
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoint", type=Path, help="the segment checkpoint (export.train_segment's best.pt)")
     ap.add_argument("--graph", required=True, help="that checkpoint's exported graph (file or installed name), "
@@ -135,9 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.out.exists() and not args.force:
         raise SystemExit(f"error: {args.out} exists; add --force to overwrite it")
     try:
-        state = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-        if not isinstance(state, dict) or not {"model", "meta"} <= state.keys():
-            raise ValueError(f"{args.checkpoint} is not a segment checkpoint of export.train_segment")
+        state = load_segment_state(args.checkpoint)
         log_probs, truth = sample_log_probs(args.graph, args.dives, args.every, args.per_frame, args.seed)
         if log_probs.shape[1] != len(state["meta"]["class_ids"]):
             raise ValueError(f"the graph has {log_probs.shape[1]} classes, the checkpoint "

@@ -39,7 +39,9 @@ def interpolate_states(start: dict, end: dict, alpha: float) -> dict:
     return out
 
 
-def _load(path: Path) -> dict:
+def load_segment_state(path: Path) -> dict:
+    """A checkpoint of export.train_segment (a dict with ``model`` and ``meta``), loaded safely
+    (tensors only); ValueError for anything else."""
     state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, dict) or not {"model", "meta"} <= state.keys():
         raise ValueError(f"{path} is not a segment checkpoint of export.train_segment (no model and meta)")
@@ -48,7 +50,7 @@ def _load(path: Path) -> dict:
 
 def interpolate(start: Path, end: Path, alpha: float) -> dict:
     """The checkpoint dict of the net ``alpha`` of the way from ``start`` to ``end``."""
-    a, b = _load(start), _load(end)
+    a, b = load_segment_state(start), load_segment_state(end)
     for key in ("class_ids", "backbone", "size"):
         if a["meta"].get(key) != b["meta"].get(key):
             raise ValueError(f"the checkpoints differ in {key}: {a['meta'].get(key)} against {b['meta'].get(key)}")

@@ -122,4 +122,3 @@ def depthpose_distillation(depth, uncertainty, pose, t_depth, t_uncertainty, t_p
     u = (torch.log(uncertainty.clamp(min=1e-4)) - torch.log(t_uncertainty.clamp(min=1e-4))).abs().mean()
     p = (pose[..., :3, :] - t_pose[..., :3, :]).abs().mean()
     return d + u + 10.0 * p
-

@@ -212,8 +212,8 @@ class DepthPoseNet(nn.Module):
         self.frame_encoder = Encoder(backbone, 3)
         self.seq_encoder = Encoder(seq_backbone or backbone, 3 * window)
         ch = [a + b for a, b in zip(self.frame_encoder.channels, self.seq_encoder.channels)]
-        # act: the depth decoder's nonlinearity ("elu" as monodepth2; "relu" stays in onnxruntime's
-        # blocked layout, see conv_block)
+        # act: the depth decoder's nonlinearity ("elu" as monodepth2; "relu" and "clamp" stay in
+        # onnxruntime's blocked layout, see conv_block)
         self.depth_decoder = UNetDecoder(ch, 2, dec_widths, act)
         # start near 3 m (a diver's distance to the reef), not at the middle of the disparity range
         with torch.no_grad():

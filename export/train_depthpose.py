@@ -155,14 +155,12 @@ def parser() -> argparse.ArgumentParser:
 
 
 def load_teacher(path: Path) -> tuple[DepthPoseNet, dict]:
-    """A depth-pose checkpoint's net, frozen in eval mode, and its metadata."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    meta = state["meta"]
-    net = DepthPoseNet(meta["window"], meta["backbone"], meta.get("seq_backbone"), act=meta.get("act", "elu"))
-    net.load_state_dict(state["model"])
-    for p in net.parameters():
-        p.requires_grad_(False)
-    return net.eval(), meta
+    """A depth-pose checkpoint's net (the decoder its metadata names), frozen in eval mode, and its metadata."""
+    from .onnx_export import load_checkpoint
+
+    net, meta, _ = load_checkpoint("depthpose", path)
+    net.requires_grad_(False)
+    return net, meta
 
 
 def main(argv=None) -> None:
@@ -193,7 +191,8 @@ def main(argv=None) -> None:
     if args.imagenet:
         load_imagenet(net.frame_encoder, args.imagenet)
         load_imagenet(net.seq_encoder, args.imagenet)
-    frozen = [net.frame_encoder, net.seq_encoder, net.pose_decoder] if args.freeze_encoders else []
+    frozen_names = ["frame_encoder", "seq_encoder", "pose_decoder"] if args.freeze_encoders else []
+    frozen = [getattr(net, n) for n in frozen_names]
     for module in frozen:
         module.requires_grad_(False)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=args.lr)
@@ -201,7 +200,7 @@ def main(argv=None) -> None:
     meta = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
             "weights": asdict(weights), "K": clips[0].K.tolist(), "window": args.window, "size": list(size),
             "backbone": args.backbone, "seq_backbone": args.seq_backbone or args.backbone,
-            "act": args.act, "frozen": ["frame_encoder", "seq_encoder", "pose_decoder"] if frozen else [],
+            "act": args.act, "frozen": frozen_names,
             "trained_on": [c.name for c in clips]}
     if args.init:
         load_init(net, args.init, meta)

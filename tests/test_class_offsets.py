@@ -84,3 +84,17 @@ def test_the_sample_scores_as_the_pixel_metric_does(tmp_path):
     assert pixel == pytest.approx(pixels["pixel_accuracy"], abs=1e-4)
     assert mean_class == pytest.approx(pixels["mean_class_accuracy"], abs=1e-4)
     assert np.allclose(np.exp(logp).sum(1), 1.0, atol=1e-3)
+
+
+def test_the_command_refuses_an_existing_output_and_a_file_that_is_no_checkpoint(tmp_path):
+    from export.class_offsets import main
+
+    out = tmp_path / "best.pt"
+    out.write_bytes(b"kept")
+    with pytest.raises(SystemExit, match="exists; add --force"):
+        main([str(tmp_path / "in.pt"), "--graph", "segment", "--dives", str(tmp_path), "--out", str(out)])
+    assert out.read_bytes() == b"kept"
+    torch.save([1, 2], tmp_path / "list.pt")
+    with pytest.raises(SystemExit, match="not a segment checkpoint"):
+        main([str(tmp_path / "list.pt"), "--graph", "segment", "--dives", str(tmp_path), "--out", str(tmp_path / "o.pt")])
+    assert not (tmp_path / "o.pt").exists()

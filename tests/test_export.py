@@ -793,10 +793,12 @@ def test_depthpose_distillation_is_zero_on_the_teachers_own_answers():
     assert float(depthpose_distillation(d, u, moved, d, u, p)) == pytest.approx(0.1, rel=1e-4)
 
 
-def test_depthpose_training_refuses_a_missing_teacher(tmp_path):
+@pytest.mark.parametrize("extra, says", [(["--distil", "none.pt"], "not a file"),
+                                         (["--distil-weight", "-1"], "cannot be negative")])
+def test_depthpose_training_refuses_a_missing_teacher_and_a_negative_weight(tmp_path, capsys, extra, says):
     from export import train_depthpose
 
+    extra = [str(tmp_path / a) if a.endswith(".pt") else a for a in extra]
     with pytest.raises(SystemExit) as e:
-        train_depthpose.main(["--dives", str(tmp_path), "--out", str(tmp_path / "dp"),
-                              "--distil", str(tmp_path / "none.pt")])
-    assert e.value.code == 2
+        train_depthpose.main(["--dives", str(tmp_path), "--out", str(tmp_path / "dp"), *extra])
+    assert e.value.code == 2 and says in capsys.readouterr().err
