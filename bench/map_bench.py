@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import tempfile
@@ -37,14 +38,26 @@ def map_once(video: Path, preset: str, threads: int = 2, segment_model: str = "s
              depth_model: str = "depthpose") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "reef.ply"
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "reeffield.cli", "map", str(video), "--out", str(out), "--preset",
-                        preset, "--threads", str(threads), "--segment-model", segment_model,
-                        "--depth-model", depth_model], check=True, capture_output=True)
-        wall = time.perf_counter() - t0
+        wall, cpu = timed_run([sys.executable, "-m", "reeffield.cli", "map", str(video), "--out", str(out), "--preset",
+                               preset, "--threads", str(threads), "--segment-model", segment_model,
+                               "--depth-model", depth_model])
         run = json.loads(out.with_suffix(".run.json").read_text())
     run["command_wall_s"] = wall
+    run["command_cpu_s"] = cpu
     return run
+
+
+def timed_run(cmd: list[str]) -> tuple[float, float]:
+    """Run ``cmd`` to its end (raising if it fails); its wall seconds and the CPU seconds (user +
+    system, all its threads and children) it took. Against the cores' wall seconds the CPU seconds
+    say whether a run was short of cores or left them idle; on a shared host both grow with the
+    host's load (a core that shares its caches and its sibling thread runs the same work slower)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def realtime(args) -> None:
@@ -65,19 +78,23 @@ def realtime(args) -> None:
         for m in models:
             window = runs[m][0]["video"]["window_s"]
             walls = [r["command_wall_s"] for r in runs[m]]
+            cpus = [r["command_cpu_s"] for r in runs[m]]
             stage = {s: median([r["timings_s"].get(s, 0.0) for r in runs[m]]) for s in STAGES}
             rows.append((preset if len(models) == 1 else f"{preset}, {model_label(runs[m][0], m, segs, depths)}",
-                         window, median(walls), stage, runs[m][0]))
-    lines = ["| preset | depth fps | wall s (command) | real-time factor | " + " | ".join(STAGES) + " |",
-             "|---|---|---|---|" + "---|" * len(STAGES)]
-    for preset, window, wall, stage, run in rows:
+                         window, median(walls), median(cpus), stage, runs[m][0]))
+    lines = ["| preset | depth fps | wall s (command) | real-time factor | CPU s per video s | " + " | ".join(STAGES) + " |",
+             "|---|---|---|---|---|" + "---|" * len(STAGES)]
+    for preset, window, wall, cpu, stage, run in rows:
         per_stage = " | ".join(f"{window / v:.1f}x" if v > 0 else "—" for v in stage.values())
         lines.append(f"| {preset} | {run['video']['fps'] / run['frame_step']:.1f} | {wall:.1f} | **{window / wall:.2f}x** | "
-                     f"{per_stage} |")
+                     f"{cpu / window:.2f} | {per_stage} |")
     body = (f"A {rows[0][1]:.0f} s synthetic dive at 1920x1080, 30 fps (H.264), mapped by `reeffield map --preset P "
             "--threads 2` with the shipped models; real-time factor = video seconds / wall seconds of the whole "
             "command (start-up included), median of "
-            f"{args.repeat}. Per stage: video seconds per second spent in that stage (higher is faster); decoding and "
+            f"{args.repeat}. CPU s per video s: the command's user + system CPU seconds (all threads) per second of "
+            "video, median: what this run asked of the cores (at 2.0 or more, two cores cannot keep up with the "
+            "video; the real-time factor times it, over 2, is the share of the two cores' time the map kept "
+            "busy). Per stage: video seconds per second spent in that stage (higher is faster); decoding and "
             "segmentation run in threads of their own, so theirs is the time the main thread waited for them.\n\n"
             + "\n".join(lines))
     if models == [("segment", "depthpose")] and args.presets == PRESETS and args.name == "map_models":

@@ -16,3 +16,15 @@ def test_a_row_names_the_model_its_runs_differ_in():
     # both vary: both named
     assert model_label(RUN, ("a.onnx", "depthpose"), ["a.onnx", "segment"], ["depthpose", "b.onnx"]) == \
         "a.onnx (int8), depth depthpose"
+
+
+def test_timed_run_tells_cpu_from_wall():
+    # a child that sleeps takes wall time and almost no CPU; one that computes takes both
+    import sys
+
+    from bench.map_bench import timed_run
+
+    wall, cpu = timed_run([sys.executable, "-c", "import time; time.sleep(0.6)"])
+    assert wall >= 0.6 and cpu < 0.5
+    wall, cpu = timed_run([sys.executable, "-c", "x = sum(i * i for i in range(3_000_000))"])
+    assert cpu > 0.1 and cpu <= wall * 2.5
