@@ -414,6 +414,20 @@ def test_cover_waits_for_no_map_writing_its_cloud(previous, tmp_path):
     assert target.exists() and not (out / ".reef.ply.lock").exists()
 
 
+def _run_or_kill(cmd: list[str], seconds: float) -> float | None:
+    """Run ``cmd``; SIGKILL it after ``seconds`` unless it ends first. The seconds it ran when it
+    ended by itself, else None."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.perf_counter()
+    try:
+        proc.wait(timeout=seconds)
+        return time.perf_counter() - t0
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return None
+
+
 def test_a_killed_map_leaves_the_previous_or_the_new_result(kit, previous, tmp_path):
     """SIGKILL at random points of real maps (a fresh interpreter each): the outputs are the
     earlier complete set or a complete new one, once the next run has recovered what was left."""
@@ -428,20 +442,25 @@ def test_a_killed_map_leaves_the_previous_or_the_new_result(kit, previous, tmp_p
     subprocess.run(cmd, check=True, capture_output=True)
     full = time.perf_counter() - t0
     rng = np.random.default_rng(1)
-    interrupted = 0
-    for frac in sorted(rng.uniform(0.3, 1.0, 10)):
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(frac * full)
-        proc.kill()
-        proc.wait()
+    interrupted, extra = 0, 0
+    kills = sorted(rng.uniform(0.3, 1.0, 10))
+    while kills:
+        ended = _run_or_kill(cmd, kills.pop(0) * full)
+        if ended is not None:
+            # a run that ended before its kill: the machine is quicker now than when the run was
+            # timed (a shared host), so the next kills aim by this run
+            full = min(full, ended)
         interrupted += any(p.name.startswith(".") for p in out.iterdir())  # it died mid-run
+        if not kills and interrupted < 3 and extra < 6:
+            kills.append(rng.uniform(0.3, 0.9))
+            extra += 1
         with StagedOutputs({r: out / n for r, n in enumerate(OUTPUTS)}):
             pass
         names = _left(out)
         assert names == set(OUTPUTS), names
         record = json.loads((out / "reef.run.json").read_text())
         assert record["points"] == read_header(out / "reef.ply")[1]  # the cloud and its record belong together
-    assert interrupted >= 3, interrupted  # most kills landed inside a run, not after it
+    assert interrupted >= 3, interrupted  # kills landed inside runs, not only after them
 
 
 def test_numba_caches_in_a_temporary_folder_when_neither_the_package_nor_home_is_writable(tmp_path, monkeypatch):
