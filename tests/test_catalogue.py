@@ -350,9 +350,13 @@ def test_outputs_commit_all_or_nothing_under_sigkill(tmp_path):
     """))
     rng = np.random.default_rng(0)
     outcomes = set()
-    for _ in range(20):
+    for k in range(30):
+        if k >= 20 and outcomes:
+            break
         proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stderr=subprocess.PIPE)
-        time.sleep(0.3 + rng.uniform(0, 0.4))
+        # after twenty kills with none past a first commit (a loaded host starts Python slowly), later
+        # ones wait longer
+        time.sleep(0.3 + rng.uniform(0, 0.4) + 0.5 * max(0, k - 19))
         proc.kill()
         proc.wait()
         from reeffield.io.atomic import StagedOutputs
