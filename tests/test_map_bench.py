@@ -1,8 +1,10 @@
-"""bench.map_bench: how a side-by-side row names the models it ran."""
+"""bench.map_bench: how a side-by-side row names the models it ran; a run's wall and CPU seconds."""
 
 from __future__ import annotations
 
-from bench.map_bench import model_label
+import sys
+
+from bench.map_bench import model_label, timed_run
 
 RUN = {"models": {"segment": {"precision": "int8"}}}
 
@@ -20,10 +22,6 @@ def test_a_row_names_the_model_its_runs_differ_in():
 
 def test_timed_run_tells_cpu_from_wall():
     # a child that sleeps takes wall time and almost no CPU; one that computes takes both
-    import sys
-
-    from bench.map_bench import timed_run
-
     wall, cpu = timed_run([sys.executable, "-c", "import time; time.sleep(0.6)"])
     assert wall >= 0.6 and cpu < 0.5
     wall, cpu = timed_run([sys.executable, "-c", "x = sum(i * i for i in range(3_000_000))"])
